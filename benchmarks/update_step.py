@@ -1,0 +1,116 @@
+"""Learner throughput: update steps/s, ms/step, FLOPs/step and the fraction of the card's peak.
+
+    python benchmarks/update_step.py                       # the paper's setting + bf16 batches
+    python benchmarks/update_step.py --settings=tiny       # a CPU smoke run
+
+FLOPs are counted on the lowered (pre-optimisation) HLO: after GPU compilation XLA's cost
+analysis no longer counts the convolutions that it hands to cuDNN. Batches are random but
+realistic (uint8 images, rewards on a few steps) and already on the device, so the numbers measure
+the update step alone.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import statistics
+import time
+
+from absl import app, flags
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ptr_jax.agents import configs, cql
+from ptr_jax.types import Batch
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("settings", "paper", "paper | tiny | comma-separated names from SETTINGS")
+flags.DEFINE_integer("steps", 50, "timed steps per repeat")
+flags.DEFINE_integer("repeats", 5, "timed repeats (the median is reported)")
+flags.DEFINE_float("peak_tflops_fp32", 494.7, "card peak for float32 work (H100 SXM dense TF32)")
+flags.DEFINE_float("peak_tflops_bf16", 989.4, "card peak for bfloat16 work (H100 SXM dense)")
+flags.DEFINE_string("json_out", "", "also write the rows as JSON here")
+
+# name: (architecture, image size, batch, share_encoder, compute dtype)
+SETTINGS = {
+    "paper_shared_fp32": ("resnet34", 128, 64, True, "float32"),
+    "paper_independent_fp32": ("resnet34", 128, 64, False, "float32"),
+    "paper_shared_bf16": ("resnet34", 128, 64, True, "bfloat16"),
+    "paper_independent_bf16": ("resnet34", 128, 64, False, "bfloat16"),
+    "b256_shared_bf16": ("resnet34", 128, 256, True, "bfloat16"),
+    "b256_independent_bf16": ("resnet34", 128, 256, False, "bfloat16"),
+    "b512_independent_bf16": ("resnet34", 128, 512, False, "bfloat16"),
+    "tiny": ("small_conv", 32, 8, False, "float32"),
+}
+GROUPS = {"paper": [k for k in SETTINGS if k != "tiny"], "tiny": ["tiny"]}
+
+
+def random_batch(rng: np.random.Generator, batch_size: int, image_size: int, num_tasks: int = 16):
+  shape = (batch_size, image_size, image_size, 3)
+  return Batch(
+      images=rng.integers(0, 256, shape, dtype=np.uint8),
+      states=rng.normal(size=(batch_size, 7)).astype(np.float32),
+      actions=rng.uniform(-1, 1, (batch_size, 7)).astype(np.float32),
+      rewards=np.where(rng.random(batch_size) < 0.1, 10.0, -1.0).astype(np.float32),
+      masks=(rng.random(batch_size) > 0.1).astype(np.float32),
+      next_images=rng.integers(0, 256, shape, dtype=np.uint8),
+      next_states=rng.normal(size=(batch_size, 7)).astype(np.float32),
+      tasks=np.eye(num_tasks, dtype=np.float32)[rng.integers(0, num_tasks, batch_size)])
+
+
+def measure(name: str) -> dict:
+  architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
+  config = configs.cql_config(architecture)
+  config.critic.share_encoder = share_encoder
+  config.compute_dtype = dtype
+  batch = jax.device_put(random_batch(np.random.default_rng(0), batch_size, image_size))
+  state = cql.create(config, jax.random.key(0), batch)
+  step = jax.jit(functools.partial(cql.update, config=config), donate_argnums=0)
+  lowered = step.lower(state, batch)
+  flops = (lowered.cost_analysis() or {}).get("flops", float("nan"))
+  compiled = lowered.compile()
+  for _ in range(3):
+    state, metrics = compiled(state, batch)
+  jax.block_until_ready(metrics)
+  times = []
+  for _ in range(FLAGS.repeats):
+    start = time.perf_counter()
+    for _ in range(FLAGS.steps):
+      state, metrics = compiled(state, batch)
+    jax.block_until_ready(metrics)
+    times.append((time.perf_counter() - start) / FLAGS.steps)
+  seconds = statistics.median(times)
+  peak = FLAGS.peak_tflops_bf16 if dtype == "bfloat16" else FLAGS.peak_tflops_fp32
+  achieved = flops / seconds / 1e12
+  if not np.isfinite(float(metrics["critic_loss"])):
+    raise FloatingPointError(f"{name}: non-finite critic loss")
+  return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
+              share_encoder=share_encoder, dtype=dtype, steps_per_s=1.0 / seconds,
+              ms_per_step=1e3 * seconds, spread_ms=1e3 * (max(times) - min(times)),
+              tflop_per_step=flops / 1e12, achieved_tflops=achieved,
+              fraction_of_peak=achieved / peak, samples_per_s=batch_size / seconds)
+
+
+def main(argv):
+  del argv
+  names = GROUPS.get(FLAGS.settings) or FLAGS.settings.split(",")
+  print(f"devices: {jax.devices()}  jax {jax.__version__}")
+  rows = []
+  for name in names:
+    row = measure(name)
+    rows.append(row)
+    print(json.dumps(row), flush=True)
+  header = ("setting", "steps/s", "ms/step", "spread ms", "TFLOP/step", "TFLOP/s", "of peak")
+  print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
+  for r in rows:
+    print(f"| {r['setting']} | {r['steps_per_s']:.1f} | {r['ms_per_step']:.2f} | "
+          f"{r['spread_ms']:.2f} | {r['tflop_per_step']:.2f} | {r['achieved_tflops']:.0f} | "
+          f"{100 * r['fraction_of_peak']:.0f}% |")
+  if FLAGS.json_out:
+    with open(FLAGS.json_out, "w") as f:
+      json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+  app.run(main)

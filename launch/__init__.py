@@ -1,0 +1,1 @@
+"""Thin absl entrypoints; each calls one library function."""

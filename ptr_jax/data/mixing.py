@@ -1,0 +1,133 @@
+"""Exact prior/target mixing (paper Sec. 4.2): floor(B * tau) prior rows, the rest target rows.
+
+`MixingSchedule` says how many prior rows batch `step` takes: all of them before
+`prior_only_steps` (pre-training), floor(B * tau) from then on (fine-tuning). Pre-training alone
+is tau = 1; joint training (COG, BC-joint) is the mixture from step 0 (prior_only_steps = 0); a
+fine-tuning run that continues a pre-training run's step counter sets prior_only_steps to where
+pre-training stopped. `BatchMixer` draws from two sources, each with `sample(count) -> Batch`,
+`get_state()` and `set_state(state)`, and can be checkpointed with its JSON-ready state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fractions
+from typing import Protocol
+
+import numpy as np
+
+from ptr_jax.data.pipeline import concat_batches
+from ptr_jax.data.vocab import TaskVocabulary
+from ptr_jax.types import Batch
+
+
+class TransitionSampler(Protocol):
+  """What a mixer draws from (InMemorySampler, RldsTransitionSource)."""
+
+  def sample(self, count: int) -> Batch: ...
+
+  def get_state(self) -> dict: ...
+
+  def set_state(self, state: dict) -> None: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class MixingSchedule:
+  """tau: prior fraction after `prior_only_steps` steps (paper default 0.9; 0 = target only)."""
+
+  tau: float = 0.9
+  prior_only_steps: int = 0
+
+  def __post_init__(self):
+    if not 0.0 <= self.tau <= 1.0:
+      raise ValueError(f"MixingSchedule: tau must be in [0, 1], got {self.tau}")
+    if self.prior_only_steps < 0:
+      raise ValueError(f"MixingSchedule: prior_only_steps must be >= 0, got {self.prior_only_steps}")
+
+  @classmethod
+  def pretraining(cls) -> "MixingSchedule":
+    """Prior data only."""
+    return cls(tau=1.0)
+
+  @classmethod
+  def finetuning(cls, tau: float = 0.9, start_step: int = 0) -> "MixingSchedule":
+    """Prior only before `start_step` (the pre-training steps), tau from then on."""
+    return cls(tau=tau, prior_only_steps=start_step)
+
+  @classmethod
+  def joint(cls, tau: float = 0.9) -> "MixingSchedule":
+    """The mixture from step 0."""
+    return cls(tau=tau)
+
+  def tau_at(self, step: int) -> float:
+    return 1.0 if step < self.prior_only_steps else self.tau
+
+  def prior_count(self, step: int, batch_size: int) -> int:
+    """floor(batch_size * tau_at(step)), computed exactly (0.29 * 100 is 29, not 28)."""
+    return int(fractions.Fraction(str(float(self.tau_at(step)))) * batch_size)
+
+
+class BatchMixer:
+  """Batches of `batch_size`: the prior rows first, then the target rows.
+
+  prior / target: samplers; either may be None when the schedule never asks for it (pre-training
+  without target data, target-only training).
+  """
+
+  def __init__(self, prior: TransitionSampler | None, target: TransitionSampler | None,
+               schedule: MixingSchedule, batch_size: int, vocab: TaskVocabulary):
+    if batch_size < 1:
+      raise ValueError(f"BatchMixer: batch_size must be >= 1, got {batch_size}")
+    self.prior, self.target = prior, target
+    self.schedule, self.batch_size, self.vocab = schedule, batch_size, vocab
+    self.step = 0
+
+  def next(self) -> tuple[Batch, dict[str, float]]:
+    """The next batch and its metrics ("data/..." keys, plain Python numbers).
+
+    data/tau (scheduled), data/prior_fraction (realised), data/prior_count, data/target_count,
+    and data/task_count/<task> for every task present in the batch.
+    """
+    prior_count = self.schedule.prior_count(self.step, self.batch_size)
+    target_count = self.batch_size - prior_count
+    parts = []
+    for name, source, count in (("prior", self.prior, prior_count),
+                                ("target", self.target, target_count)):
+      if count == 0:
+        continue
+      if source is None:
+        raise ValueError(f"BatchMixer: step {self.step} needs {count} {name} rows "
+                         f"(tau={self.schedule.tau_at(self.step)}) but no {name} source was given")
+      part = source.sample(count)
+      if part.rewards.shape[0] != count:
+        raise ValueError(f"BatchMixer: the {name} source returned {part.rewards.shape[0]} rows "
+                         f"for {count}")
+      parts.append(part)
+    batch = concat_batches(parts)
+    task_counts = np.bincount(batch.tasks.argmax(axis=1), minlength=self.vocab.size)
+    metrics = {
+        "data/tau": float(self.schedule.tau_at(self.step)),
+        "data/prior_fraction": prior_count / self.batch_size,
+        "data/prior_count": prior_count,
+        "data/target_count": target_count,
+    }
+    metrics.update({f"data/task_count/{self.vocab.names[task_id]}": int(count)
+                    for task_id, count in enumerate(task_counts) if count})
+    self.step += 1
+    return batch, metrics
+
+  def get_state(self) -> dict:
+    """JSON-ready: {"step", "prior", "target"} (source states, None for absent sources)."""
+    return {"step": self.step,
+            "prior": self.prior.get_state() if self.prior is not None else None,
+            "target": self.target.get_state() if self.target is not None else None}
+
+  def set_state(self, state: dict) -> None:
+    self.step = int(state["step"])
+    for name, source in (("prior", self.prior), ("target", self.target)):
+      if (source is None) != (state[name] is None):
+        raise ValueError(f"BatchMixer.set_state: the checkpoint {'has' if state[name] else 'lacks'}"
+                         f" a {name} source state but this mixer {'lacks' if source is None else 'has'}"
+                         " one")
+      if source is not None:
+        source.set_state(state[name])

@@ -1,0 +1,75 @@
+"""Shared fixtures: tiny agent configs and batches for CPU-jit tests."""
+
+import functools
+
+import jax
+
+import numpy as np
+import pytest
+
+from ptr_jax.agents import configs
+from ptr_jax.types import Batch
+
+IMAGE_SIZE = 16
+NUM_TASKS = 3
+
+
+def tiny_encoder(config, architecture: str = "small_conv"):
+  config.encoder.architecture = architecture
+  config.encoder.num_filters = 4
+  config.encoder.embed_dim = 16
+  return config
+
+
+def tiny_cql_config(**overrides):
+  config = tiny_encoder(configs.cql_config())
+  config.critic.hidden_dims = (32, 32)
+  config.policy.hidden_dims = (32, 32)
+  for key, value in overrides.items():
+    target = config
+    *path, leaf = key.split(".")
+    for part in path:
+      target = target[part]
+    target[leaf] = value
+  return config
+
+
+def tiny_bc_config(kind: str = "deterministic"):
+  config = tiny_encoder(configs.bc_config())
+  config.policy.kind = kind
+  config.policy.hidden_dims = (32, 32)
+  config.policy.num_bins = 11
+  config.awbc.agent = tiny_cql_config()
+  return config
+
+
+def random_batch(seed: int = 0, batch_size: int = 8, image_size: int = IMAGE_SIZE,
+                 num_tasks: int = NUM_TASKS) -> Batch:
+  rng = np.random.default_rng(seed)
+  shape = (batch_size, image_size, image_size, 3)
+  return Batch(
+      images=rng.integers(0, 256, shape, dtype=np.uint8),
+      states=rng.normal(size=(batch_size, 7)).astype(np.float32),
+      actions=rng.uniform(-1, 1, (batch_size, 7)).astype(np.float32),
+      rewards=rng.choice([-1.0, 10.0], batch_size).astype(np.float32),
+      masks=rng.choice([0.0, 1.0], batch_size, p=[0.2, 0.8]).astype(np.float32),
+      next_images=rng.integers(0, 256, shape, dtype=np.uint8),
+      next_states=rng.normal(size=(batch_size, 7)).astype(np.float32),
+      tasks=np.eye(num_tasks, dtype=np.float32)[rng.integers(0, num_tasks, batch_size)])
+
+
+_COMPILED = {}
+
+
+def jitted_update(agent, config, donate: bool = False):
+  """jax.jit(agent.update) for `config`, compiled once per test session and config."""
+  key = (agent.__name__, config.to_json_best_effort(), donate)
+  if key not in _COMPILED:
+    _COMPILED[key] = jax.jit(functools.partial(agent.update, config=config),
+                             donate_argnums=0 if donate else ())
+  return _COMPILED[key]
+
+
+@pytest.fixture(scope="session")
+def batch():
+  return random_batch()

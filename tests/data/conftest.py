@@ -1,0 +1,24 @@
+"""Session-scoped tiny datasets in exactly the bridge layout (episodes from toy_bridge)."""
+
+import pytest
+
+from ptr_jax.data import Episode, load_index, write_rlds_dataset
+from tests.data.toy_bridge import DATASET_NAME, EPISODE_SPECS, IMAGE_SIZE, make_episode
+
+
+@pytest.fixture(scope="session")
+def episodes() -> list[Episode]:
+  return [make_episode(episode_id, *spec) for episode_id, spec in enumerate(EPISODE_SPECS)]
+
+
+@pytest.fixture(scope="session")
+def bridge_data_dir(tmp_path_factory, episodes) -> str:
+  """A data_dir holding DATASET_NAME (the EPISODE_SPECS episodes, 32x32 frames)."""
+  data_dir = str(tmp_path_factory.mktemp("bridge_data"))
+  write_rlds_dataset(episodes, data_dir, DATASET_NAME, image_size=IMAGE_SIZE)
+  return data_dir
+
+
+@pytest.fixture(scope="session")
+def bridge_index(bridge_data_dir):
+  return load_index(bridge_data_dir, DATASET_NAME, image_size=IMAGE_SIZE)

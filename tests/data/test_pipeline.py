@@ -1,0 +1,129 @@
+"""The tf.data pipeline: the same labels and frames as the in-memory path, filtering, resuming."""
+
+import numpy as np
+import pytest
+
+from tests.data.toy_bridge import DATASET_NAME, IMAGE_SIZE
+from ptr_jax.data import (EpisodeFilter, InMemoryDataset, PipelineConfig, RldsTransitionSource,
+                          TaskVocabulary, TransitionConfig, select_episodes)
+
+CONFIG = TransitionConfig(image_size=16, reward_steps=3, reward_scale=11.0, reward_shift=-1.0)
+
+
+@pytest.fixture(scope="module")
+def vocab(bridge_index):
+  return TaskVocabulary.build(bridge_index.report.tasks, num_placeholders=1)
+
+
+@pytest.fixture(scope="module")
+def memory(bridge_data_dir, vocab):
+  return InMemoryDataset.from_rlds(bridge_data_dir, DATASET_NAME, vocab=vocab, config=CONFIG,
+                                   stored_image_size=IMAGE_SIZE)
+
+
+def _source(bridge_index, vocab, episode_filter=EpisodeFilter(), **pipeline):
+  pipeline = PipelineConfig(**{"batch_size": 16, "shuffle_buffer": 64, "deterministic": True,
+                               "num_threads": 2, **pipeline})
+  records = select_episodes(bridge_index.records, episode_filter)
+  return RldsTransitionSource(bridge_index, records, vocab, CONFIG, pipeline)
+
+
+def _memory_rows(memory, batch):
+  """The in-memory row of each batch row, found from the state's (episode_id, step) code."""
+  positions = {int(key.rsplit("#", 1)[1]): p for p, key in enumerate(memory.episode_keys)}
+  return np.array([memory.episode_starts[positions[int(episode)]] + int(step)
+                   for episode, step in batch.states[:, :2]])
+
+
+def test_batches_have_the_batch_type(bridge_index, vocab):
+  batch = _source(bridge_index, vocab).sample(16)
+  assert batch.images.shape == batch.next_images.shape == (16, 16, 16, 3)
+  assert batch.images.dtype == batch.next_images.dtype == np.uint8
+  assert batch.states.shape == batch.next_states.shape == (16, 7)
+  assert batch.actions.shape == (16, 7) and batch.actions.dtype == np.float32
+  assert batch.rewards.shape == batch.masks.shape == (16,)
+  assert batch.tasks.shape == (16, vocab.size)
+  np.testing.assert_array_equal(batch.tasks.sum(axis=1), 1)
+
+
+def test_same_labels_and_frames_as_in_memory(bridge_index, vocab, memory):
+  source = _source(bridge_index, vocab)
+  seen = set()
+  for _ in range(8):
+    batch = source.sample(16)
+    rows = _memory_rows(memory, batch)
+    expected = memory.rows(rows)
+    for field in ("states", "rewards", "masks", "next_states", "tasks", "images", "next_images"):
+      np.testing.assert_array_equal(getattr(batch, field), getattr(expected, field), err_msg=field)
+    np.testing.assert_allclose(batch.actions, expected.actions, atol=1e-6)
+    seen.update(rows.tolist())
+  assert len(seen) > memory.num_transitions // 2, "the pipeline should cover most transitions"
+
+
+def test_in_memory_from_rlds_matches_from_episodes(memory, episodes, vocab):
+  in_index_order = sorted(episodes, key=lambda e: (e.file_path.split("/")[-2], e.episode_id))
+  direct = InMemoryDataset.from_episodes(in_index_order, vocab=vocab, config=CONFIG)
+  assert direct.episode_keys == memory.episode_keys
+  for field in ("states", "actions", "rewards", "masks", "next_rows", "task_ids", "episode_starts"):
+    np.testing.assert_array_equal(getattr(direct, field), getattr(memory, field), err_msg=field)
+  # The RLDS frames went through JPEG; the direct ones did not.
+  assert np.abs(direct.images.astype(int) - memory.images.astype(int)).mean() < 3
+
+
+def test_final_step_rule_in_the_pipeline(bridge_index, vocab, memory):
+  source = _source(bridge_index, vocab, batch_size=64)
+  lengths = {record.episode_id: record.length for record in bridge_index.records}
+  finals = 0
+  for _ in range(4):
+    batch = source.sample(64)
+    episode_ids, steps = batch.states[:, 0].astype(int), batch.states[:, 1].astype(int)
+    remaining = np.array([lengths[e] for e in episode_ids]) - steps
+    np.testing.assert_array_equal(batch.rewards, np.where(remaining <= 3, 10.0, -1.0))
+    np.testing.assert_array_equal(batch.masks, np.where(remaining <= 3, 0.0, 1.0))
+    final = remaining == 1
+    finals += final.sum()
+    np.testing.assert_array_equal(batch.next_states[final], batch.states[final])
+    np.testing.assert_array_equal(batch.next_images[final], batch.images[final])
+    np.testing.assert_array_equal(batch.next_states[~final, 1], steps[~final] + 1)
+  assert finals > 0
+
+
+def test_held_out_scene_never_streamed(bridge_index, vocab):
+  source = _source(bridge_index, vocab, EpisodeFilter(exclude_scenes=("toykitchen6",)))
+  episode_ids = set()
+  for _ in range(6):
+    episode_ids.update(source.sample(16).states[:, 0].astype(int).tolist())
+  assert episode_ids == {3, 4, 5, 6, 7, 9}
+
+
+def test_uneven_sample_sizes_and_deterministic_mode(bridge_index, vocab):
+  first, second = _source(bridge_index, vocab), _source(bridge_index, vocab)
+  sizes = [5, 16, 30, 1]
+  for size in sizes:
+    a, b = first.sample(size), second.sample(size)
+    assert a.rewards.shape == (size,)
+    np.testing.assert_array_equal(a.states, b.states)
+  whole = _source(bridge_index, vocab)
+  stream = np.concatenate([whole.sample(16).states for _ in range(4)])
+  replay = _source(bridge_index, vocab)
+  pieces = np.concatenate([replay.sample(size).states for size in sizes])
+  np.testing.assert_array_equal(pieces, stream[:sum(sizes)])
+
+
+def test_restored_source_is_deterministic(bridge_index, vocab):
+  source = _source(bridge_index, vocab, deterministic=False, seed=3)
+  source.sample(16)
+  state = source.get_state()
+  assert state == {"seed": 3, "restarts": 0, "rows_drawn": 16}
+  resumed = [_source(bridge_index, vocab, deterministic=True, seed=3) for _ in range(2)]
+  for restored in resumed:
+    restored.set_state(state)
+  np.testing.assert_array_equal(resumed[0].sample(16).states, resumed[1].sample(16).states)
+  assert resumed[0].get_state()["restarts"] == 1
+  with pytest.raises(ValueError, match="seed"):
+    resumed[0].set_state({**state, "seed": 4})
+
+
+def test_empty_selection_is_an_error(bridge_index, vocab):
+  with pytest.raises(ValueError, match="no episodes selected"):
+    _source(bridge_index, vocab, EpisodeFilter(scenes=("no_such_scene",)))

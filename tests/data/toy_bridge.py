@@ -1,0 +1,67 @@
+"""Tiny episodes for datasets in exactly the bridge layout (shared by the tests/data fixtures).
+
+The episodes cover what the loader must handle: several scenes including prefixed and suffixed
+toykitchen6 variants, empty instructions (task from the folder), zero-padded cameras, a second
+real camera on some episodes, varying lengths and both TFDS splits. Every state encodes its
+episode and step (state[0] = episode_id, state[1] = step), so a test can tell which transition a
+batch row came from.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ptr_jax.data import Episode, make_file_path
+
+IMAGE_SIZE = 32
+DATASET_NAME = "toy_bridge"
+
+# (collection, scene folder, task folder, instruction, length, cameras, split)
+EPISODE_SPECS = (
+    ("bridge_data_v2", "datacol1_toykitchen6", "put_spoon_in_pot", "Put the spoon in the pot.", 6,
+     ("image_0",), "train"),
+    ("bridge_data_v2", "toykitchen6_room8052", "put_spoon_in_pot", "put the spoon in the pot", 5,
+     ("image_0", "image_1"), "train"),
+    ("bridge_data_v2", "deepthought_toykitchen6_bww", "open_drawer", "", 4, ("image_0",), "train"),
+    ("bridge_data_v2", "toykitchen2", "put_spoon_in_pot", "put the spoon in the pot", 7,
+     ("image_0",), "train"),
+    ("bridge_data_v2", "datacol2_toykitchen2", "put_carrot_on_plate", "", 3, ("image_0",),
+     "train"),
+    ("bridge_data_v1/berkeley", "toysink3_bww", "put_carrot_on_plate", "put carrot on plate", 8,
+     ("image_0", "image_1"), "train"),
+    ("bridge_data_v2", "tabletop_white_tray", "open_drawer", "open the drawer", 2, ("image_0",),
+     "train"),
+    ("bridge_data_v2", "toykitchen2", "open_drawer", "open the drawer", 9, ("image_0",), "val"),
+    ("bridge_data_v2", "datacol1_toykitchen6", "put_carrot_on_plate", "", 5, ("image_0",), "val"),
+    ("bridge_data_v2", "toysink3_bww", "put_spoon_in_pot", "put the spoon in the pot", 6,
+     ("image_0",), "train"),
+)
+
+
+def make_episode(episode_id: int, collection: str, scene: str, task: str, instruction: str,
+                 length: int, cameras=("image_0",), split: str = "train",
+                 image_size: int = IMAGE_SIZE) -> Episode:
+  """A synthetic episode with in-bounds actions and smooth (JPEG-friendly) frames."""
+  rng = np.random.default_rng(episode_id)
+  states = rng.uniform(-0.5, 0.5, (length, 7)).astype(np.float32)
+  states[:, 0] = episode_id
+  states[:, 1] = np.arange(length)
+  actions = rng.uniform(-0.04, 0.04, (length, 7)).astype(np.float32)
+  actions[:, 3:6] = rng.uniform(-0.2, 0.2, (length, 3))
+  actions[:, 6] = rng.integers(0, 2, length)
+  ramp = np.linspace(40, 200, image_size, dtype=np.float32)
+  images = {}
+  for camera_number, camera in enumerate(cameras):
+    frames = np.empty((length, image_size, image_size, 3), np.uint8)
+    for step in range(length):
+      shift = 10 * step + 30 * camera_number + 7 * episode_id
+      frames[step, :, :, 0] = np.clip(ramp[None, :] + shift % 50, 0, 255)
+      frames[step, :, :, 1] = np.clip(ramp[:, None], 0, 255)
+      frames[step, :, :, 2] = 100 + shift % 100
+    images[camera] = frames
+  # A multi-segment collection ("bridge_data_v1/berkeley") goes into the path root.
+  *outer, collection = collection.split("/")
+  root = "/".join(["/sim/bridge_data/numpy_256", *outer])
+  file_path = make_file_path(collection, scene, task, f"{episode_id:02d}", split, root=root)
+  return Episode(images=images, states=states, actions=actions, language_instruction=instruction,
+                 file_path=file_path, episode_id=episode_id)

@@ -1,0 +1,280 @@
+"""The CQL (PTR) and BC agents: structure, determinism, compilation, learning."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ptr_jax.agents import bc, common, cql, losses
+from ptr_jax.types import Batch
+from tests.conftest import jitted_update, random_batch, tiny_bc_config, tiny_cql_config
+
+
+def _tree_equal(a, b):
+  return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def _max_abs(tree):
+  return max(float(jnp.abs(x).max()) for x in jax.tree.leaves(tree))
+
+
+@pytest.fixture(scope="module")
+def cql_setup(batch):
+  config = tiny_cql_config()
+  state = cql.create(config, jax.random.key(0), batch)
+  return config, state
+
+
+def test_create_shapes_and_targets(cql_setup):
+  config, state = cql_setup
+  assert set(state.params) == {"critic", "policy", "temperature"}
+  assert set(state.opt_states) == set(state.params)
+  assert _tree_equal(state.target_params["critic"], state.params["critic"])
+  np.testing.assert_allclose(float(jnp.exp(state.params["temperature"])), config.init_temperature)
+
+
+def test_each_loss_reaches_only_its_subtree(cql_setup, batch):
+  config, state = cql_setup
+  _, prepared = cql._prepare(state, batch, config)
+  reach = {"critic": {"critic"}, "actor": {"policy"}, "temperature": {"temperature"}}
+  for term, subtrees in reach.items():
+    grads = jax.grad(lambda p: cql.loss_terms(p, state, batch, prepared, config=config)[0][term])(
+        state.params)
+    for name, grad in grads.items():
+      assert (_max_abs(grad) > 0) == (name in subtrees), (term, name)
+
+
+def test_lagrange_loss_reaches_only_alpha(batch):
+  config = tiny_cql_config(**{"cql.lagrange": True})
+  state = cql.create(config, jax.random.key(0), batch)
+  _, prepared = cql._prepare(state, batch, config)
+  grads = jax.grad(lambda p: cql.loss_terms(p, state, batch, prepared, config=config)[0]
+                   ["lagrange"])(state.params)
+  assert {name for name, g in grads.items() if _max_abs(g) > 0} == {"lagrange"}
+  state, metrics = jitted_update(cql, config)(state, batch)
+  assert np.isfinite(float(metrics["alpha"]))
+
+
+def test_critic_loss_matches_numpy_reference(batch):
+  """Recompute the critic loss of one step from the network outputs and numpy formulas."""
+  config = tiny_cql_config(**{"augment.enabled": False})
+  state = cql.create(config, jax.random.key(1), batch)
+  _, prepared = cql._prepare(state, batch, config)
+  terms, (metrics, _) = cql.loss_terms(state.params, state, batch, prepared, config=config)
+  images = jnp.asarray(batch.images, jnp.float32) / 255.0
+  np.testing.assert_allclose(np.asarray(prepared.images), np.asarray(images))
+  critic = common.make_critic(config, train=True)
+  variables = {"params": state.params["critic"]}
+  q = lambda acts: np.asarray(critic.apply(variables, images, batch.tasks, acts), np.float64)
+  n, (size, dims) = config.cql.num_sampled_actions, batch.actions.shape
+  # Re-draw the same samples from the same keys.
+  uniform = np.asarray(jax.random.uniform(prepared.uniform_key, (n, size, dims), minval=-1.0,
+                                          maxval=1.0))
+  policy = common.make_policy(config, 7, train=True)
+  mean, log_std = policy.apply({"params": state.params["policy"]}, images, batch.states,
+                               batch.tasks)
+  pi_actions, pi_log_probs = jax.tree.map(np.asarray, cql.TanhGaussian.sample(
+      mean, log_std, prepared.policy_sample_key, n))
+  q_data = q(batch.actions)
+  ood = np.stack([q(a) for a in uniform] + [q(a) for a in pi_actions], axis=1)  # (Q, 2n, B)
+  ood[:, :n] -= dims * np.log(0.5)
+  ood[:, n:] -= pi_log_probs[None]
+  top = ood.max(axis=1)
+  lse = top + np.log(np.exp(ood - top[:, None]).sum(axis=1))
+  gap = (lse - q_data).mean(axis=1)
+  target = np.asarray(prepared.target_q, np.float64)
+  expected = (((q_data - target) ** 2).mean(axis=1) + config.cql.alpha * gap).sum()
+  np.testing.assert_allclose(float(terms["critic"]), expected, rtol=2e-4)
+  np.testing.assert_allclose(float(metrics["cql_gap"]), gap.mean(), rtol=2e-4, atol=1e-5)
+
+
+def test_bellman_target_uses_max_over_sampled_next_actions(batch):
+  config = tiny_cql_config(**{"augment.enabled": False})
+  state = cql.create(config, jax.random.key(2), batch)
+  _, prepared = cql._prepare(state, batch, config)
+  next_images = jnp.asarray(batch.next_images, jnp.float32) / 255.0
+  critic = common.make_critic(config, train=False)
+  # Recompute with the key that _prepare used: the 4th split of the state's rng.
+  backup_key = jax.random.split(state.rng, 6)[3]
+  policy = common.make_policy(config, 7, train=False)
+  mean, log_std = policy.apply({"params": state.params["policy"]}, next_images, batch.next_states,
+                               batch.tasks)
+  actions, _ = cql.TanhGaussian.sample(mean, log_std, backup_key, config.cql.num_backup_actions)
+  q = np.stack([np.asarray(critic.apply({"params": state.target_params["critic"]}, next_images,
+                                        batch.tasks, a)) for a in actions], axis=1)  # (Q, S, B)
+  value = q.min(axis=0).max(axis=0)
+  expected = batch.rewards + config.discount * batch.masks * value
+  np.testing.assert_allclose(np.asarray(prepared.target_q), expected, rtol=1e-4, atol=1e-5)
+
+
+def test_zero_alpha_draws_no_cql_samples(batch):
+  config = tiny_cql_config(**{"cql.alpha": 0.0})
+  state = cql.create(config, jax.random.key(0), batch)
+  _, metrics = jitted_update(cql, config)(state, batch)
+  assert "q_uniform" not in metrics and float(metrics["cql_gap"]) == 0.0
+
+
+def test_polyak_update():
+  target = {"w": jnp.array([0.0, 1.0])}
+  online = {"w": jnp.array([1.0, 3.0])}
+  np.testing.assert_allclose(np.asarray(common.polyak(target, online, 0.25)["w"]), [0.25, 1.5])
+
+
+def test_update_moves_targets_by_polyak_rate(cql_setup, batch):
+  config, state = cql_setup
+  update = jitted_update(cql, config)
+  new_state, _ = update(state, batch)
+  rate = config.target_update_rate
+  expected = common.polyak(state.target_params["critic"], new_state.params["critic"], rate)
+  for got, want in zip(jax.tree.leaves(new_state.target_params["critic"]), jax.tree.leaves(expected)):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-7)
+  assert not _tree_equal(new_state.params["critic"], state.params["critic"])
+  assert int(new_state.step) == 1
+
+
+def test_step_compiles_once_and_donates(batch):
+  config = tiny_cql_config()
+  traces = []
+
+  def counted(state, batch):
+    traces.append(1)
+    return cql.update(state, batch, config=config)
+
+  update = jax.jit(counted, donate_argnums=0)
+  state = cql.create(config, jax.random.key(0), batch)
+  for seed in range(3):
+    state, metrics = update(state, random_batch(seed))
+  jax.block_until_ready(metrics)
+  assert len(traces) == 1
+
+
+def test_same_seed_same_result_and_no_nans(batch):
+  config = tiny_cql_config()
+  update = jitted_update(cql, config)
+
+  def run(seed):
+    state = cql.create(config, jax.random.key(seed), batch)
+    history = []
+    for step in range(12):
+      state, metrics = update(state, random_batch(step))
+      history.append({k: float(v) for k, v in metrics.items()})
+    return state, history
+
+  state_a, history_a = run(0)
+  state_b, history_b = run(0)
+  assert history_a == history_b and _tree_equal(state_a.params, state_b.params)
+  assert all(np.isfinite(v) for h in history_a for v in h.values())
+  assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state_a.params))
+  state_c, _ = run(1)
+  assert not _tree_equal(state_a.params, state_c.params)
+
+
+def test_bf16_compute_keeps_fp32_params(batch):
+  config = tiny_cql_config(compute_dtype="bfloat16")
+  state = cql.create(config, jax.random.key(0), batch)
+  state, metrics = jitted_update(cql, config)(state, batch)
+  assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(state.params))
+  assert np.isfinite(float(metrics["critic_loss"]))
+
+
+def test_shared_encoder_and_batchnorm_variants_train(batch):
+  config = tiny_cql_config(**{"critic.share_encoder": True, "encoder.norm": "batch",
+                              "cql.sample_next_actions": True,
+                              "cql.backup": "entropy"})
+  state = cql.create(config, jax.random.key(0), batch)
+  new_state, metrics = jitted_update(cql, config)(state, batch)
+  assert np.isfinite(float(metrics["critic_loss"]))
+  assert not _tree_equal(new_state.batch_stats["critic"], state.batch_stats["critic"])
+  assert not _tree_equal(new_state.batch_stats["policy"], state.batch_stats["policy"])
+
+
+def _toy_bandit(batch_size=16, image_size=8):
+  """One state, one-step episodes: the data holds a good action (reward 1) and a bad one (0)."""
+  good, bad = np.full(7, 0.5, np.float32), np.full(7, -0.5, np.float32)
+  actions = np.stack([good if i % 2 == 0 else bad for i in range(batch_size)])
+  rewards = (np.arange(batch_size) % 2 == 0).astype(np.float32)
+  images = np.full((batch_size, image_size, image_size, 3), 128, np.uint8)
+  return Batch(images=images, states=np.zeros((batch_size, 7), np.float32), actions=actions,
+               rewards=rewards, masks=np.zeros(batch_size, np.float32), next_images=images,
+               next_states=np.zeros((batch_size, 7), np.float32),
+               tasks=np.eye(3, dtype=np.float32)[np.zeros(batch_size, int)]), good, bad
+
+
+def test_cql_learns_toy_bandit():
+  """CQL must rank the data actions above out-of-distribution ones, the rewarded one first, and
+  its greedy policy must pick the rewarded action."""
+  batch, good, bad = _toy_bandit()
+  config = tiny_cql_config(**{"cql.alpha": 1.0, "augment.enabled": False, "init_temperature": 0.1,
+                              "optim.policy_lr": 1e-3, "optim.critic_lr": 1e-3,
+                              "optim.temperature_lr": 3e-3})
+  state = cql.create(config, jax.random.key(0), batch)
+  update = jitted_update(cql, config, donate=True)
+  for _ in range(500):
+    state, metrics = update(state, batch)
+  assert np.isfinite(float(metrics["critic_loss"]))
+  rows = lambda x, n: np.repeat(x[:1], n, axis=0)
+  probe = lambda actions: np.asarray(cql.q_values(
+      state, rows(batch.images, len(actions)), rows(batch.states, len(actions)),
+      rows(batch.tasks, len(actions)), jnp.asarray(actions), config=config)).min(axis=0)
+  ood = np.random.default_rng(0).uniform(-1, 1, (64, 7)).astype(np.float32)
+  q_good, q_bad = probe(good[None])[0], probe(bad[None])[0]
+  assert q_good > q_bad > np.percentile(probe(ood), 90)
+  greedy = np.asarray(cql.sample_actions(state, batch.images[:1], batch.states[:1],
+                                         batch.tasks[:1], config=config))[0]
+  assert np.linalg.norm(greedy - good) < 0.5 * np.linalg.norm(greedy - bad)
+
+
+@pytest.mark.parametrize("kind", ["deterministic", "autoregressive"])
+def test_bc_overfits_a_tiny_dataset(kind):
+  rng = np.random.default_rng(0)
+  batch = random_batch(0, batch_size=4)
+  batch = batch._replace(actions=rng.uniform(-0.8, 0.8, (4, 7)).astype(np.float32))
+  config = tiny_bc_config(kind)
+  config.policy.dropout_rate = 0.0
+  config.augment.enabled = False
+  config.optim.policy_lr = 3e-3
+  state = bc.create(config, jax.random.key(0), batch)
+  update = jitted_update(bc, config, donate=True)
+  for _ in range(250):
+    state, metrics = update(state, batch)
+  predicted = np.asarray(bc.sample_actions(state, batch.images, batch.states, batch.tasks,
+                                           config=config))
+  tolerance = 0.05 if kind == "deterministic" else 2.0 / config.policy.num_bins + 1e-3
+  assert np.abs(predicted - batch.actions).max() < tolerance
+
+
+def test_awbc_weights_come_from_the_frozen_critic_and_it_stays_frozen(batch):
+  cql_config = tiny_cql_config()
+  frozen = cql.create(cql_config, jax.random.key(5), batch)
+  config = tiny_bc_config("deterministic")
+  config.awbc.enabled = True
+  config.awbc.agent = cql_config
+  with pytest.raises(ValueError, match="frozen_agent"):
+    bc.create(config, jax.random.key(0), batch)
+  state = bc.create(config, jax.random.key(0), batch, frozen_agent=frozen)
+  new_state, metrics = jitted_update(bc, config)(state, batch)
+  assert 0.0 < float(metrics["weight_mean"]) <= 1.0
+  assert float(metrics["weight_mean"]) < 1.0  # a random critic prefers some sampled actions
+  assert _tree_equal(new_state.frozen, state.frozen)
+  assert not _tree_equal(new_state.params, state.params)
+
+
+def test_sample_actions_are_bounded_and_need_a_key_to_be_stochastic(cql_setup, batch):
+  config, state = cql_setup
+  actions = cql.sample_actions(state, batch.images, batch.states, batch.tasks, config=config)
+  assert actions.shape == (8, 7) and float(jnp.abs(actions).max()) <= 1.0
+  with pytest.raises(ValueError, match="rng"):
+    cql.sample_actions(state, batch.images, batch.states, batch.tasks, config=config,
+                       deterministic=False)
+  noisy = cql.sample_actions(state, batch.images, batch.states, batch.tasks, jax.random.key(0),
+                             config=config, deterministic=False)
+  assert not np.allclose(noisy, actions)
+
+
+def test_create_rejects_mismatched_config(batch):
+  with pytest.raises(ValueError, match="action_dim"):
+    cql.create(tiny_cql_config(action_dim=6), jax.random.key(0), batch)
+  with pytest.raises(ValueError, match="gaussian"):
+    cql.create(tiny_cql_config(**{"policy.kind": "deterministic"}), jax.random.key(0), batch)
+  with pytest.raises(ValueError, match="kind"):
+    bc.create(tiny_cql_config(), jax.random.key(0), batch)
