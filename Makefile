@@ -4,22 +4,30 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test quickstart venv clean
+.PHONY: test quickstart venv clean system-deps
 
 venv: $(STAMP)
 
-$(STAMP): setup.cfg constraints.txt pyproject.toml
+# Headless rendering (MuJoCo through EGL, Mesa's software driver on CPU machines).
+system-deps:
+	@if ! ldconfig -p | grep -q libEGL_mesa; then \
+	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	    apt-get update -qq && apt-get install -y -qq libegl1 libopengl0 libegl-mesa0 libgl1-mesa-dri; \
+	  else echo "install libegl1 libopengl0 libegl-mesa0 libgl1-mesa-dri for headless rendering"; exit 1; fi; \
+	fi
+
+$(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 	@test -x "$(PYTHON)" || (echo "Python 3.12 not found at $(PYTHON); set PYTHON=/path/to/python3.12" && exit 1)
 	$(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
 	$(VPY) -m pip install -q -c constraints.txt -e ".[tf,test]"
 	touch $(STAMP)
 
-test: $(STAMP)
-	JAX_PLATFORMS=cpu $(VPY) -m pytest
+test: $(STAMP) system-deps
+	MUJOCO_GL=egl JAX_PLATFORMS=cpu $(VPY) -m pytest
 
-quickstart: $(STAMP)
-	JAX_PLATFORMS=cpu $(VPY) -m launch.quickstart --workdir=runs/quickstart
+quickstart: $(STAMP) system-deps
+	MUJOCO_GL=egl JAX_PLATFORMS=cpu $(VPY) -m launch.quickstart --workdir=runs/quickstart
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -28,8 +28,10 @@ def rgb_to_hsv(rgb):
   value = rgb.max(-1)
   chroma = value - rgb.min(-1)
   safe_chroma = jnp.where(chroma > 0, chroma, 1.0)
-  hue = jnp.where(value == r, ((g - b) / safe_chroma) % 6.0,
-                  jnp.where(value == g, (b - r) / safe_chroma + 2.0, (r - g) / safe_chroma + 4.0))
+  # Branch on channel order, not on `value == r`: XLA may compute max(rgb) and a channel in
+  # different fusions, and a 1-ulp difference would send a red pixel down the blue formula.
+  hue = jnp.where((r >= g) & (r >= b), ((g - b) / safe_chroma) % 6.0,
+                  jnp.where(g >= b, (b - r) / safe_chroma + 2.0, (r - g) / safe_chroma + 4.0))
   hue = jnp.where(chroma > 0, hue / 6.0, 0.0)
   saturation = jnp.where(value > 0, chroma / jnp.where(value > 0, value, 1.0), 0.0)
   return jnp.stack([hue, saturation, value], -1)

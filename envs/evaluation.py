@@ -1,0 +1,233 @@
+"""Batched evaluation of a policy on a suite task: success rate with a Wilson 95% interval,
+per-episode returns, rollout GIFs, and a contact sheet of the visual domains.
+
+Initial states are fixed per (task, seed) and drawn from a random stream that no demonstration
+uses (`eval_initial_states`), so evaluation never starts where a demonstration did.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from typing import Callable
+
+import imageio
+import numpy as np
+from PIL import Image, ImageDraw
+
+from envs import demonstrator as demonstrator_lib
+from envs import scene as scene_lib
+from envs import suites as suites_lib
+from envs import tasks as tasks_lib
+from envs import vector_env
+from ptr_jax.types import ActionBounds
+
+PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+_SEED_STREAM_EVAL = 2
+_SEED_STREAM_EVAL_DEMO = 3
+DEFAULT_BATCH = {"mujoco": 16, "mjx": 64}
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+  """Wilson score interval for a binomial proportion (95% for the default z)."""
+  if trials <= 0:
+    raise ValueError(f"wilson_interval needs trials > 0, got {trials}")
+  if not 0 <= successes <= trials:
+    raise ValueError(f"successes must be in [0, {trials}], got {successes}")
+  p = successes / trials
+  denominator = 1 + z * z / trials
+  center = (p + z * z / (2 * trials)) / denominator
+  half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
+  return max(0.0, center - half), min(1.0, center + half)
+
+
+@dataclasses.dataclass
+class EvalResult:
+  """successes: (E,) bool, solved at any step; returns: (E,) float, sum of per-step rewards
+  (1 while solved); first_success_step: (E,) int, -1 when never solved."""
+
+  suite: str
+  task: str
+  backend: str
+  successes: np.ndarray
+  returns: np.ndarray
+  first_success_step: np.ndarray
+  video_paths: list[str]
+
+  @property
+  def num_episodes(self) -> int:
+    return int(self.successes.size)
+
+  @property
+  def success_rate(self) -> float:
+    return float(self.successes.mean())
+
+  @property
+  def interval(self) -> tuple[float, float]:
+    """Wilson 95% interval of the success rate."""
+    return wilson_interval(int(self.successes.sum()), self.num_episodes)
+
+  def to_dict(self) -> dict:
+    low, high = self.interval
+    return {"suite": self.suite, "task": self.task, "backend": self.backend,
+            "num_episodes": self.num_episodes, "success_rate": self.success_rate,
+            "ci95_low": low, "ci95_high": high, "mean_return": float(self.returns.mean()),
+            "video_paths": list(self.video_paths)}
+
+
+def eval_initial_states(setup: tasks_lib.TaskSetup, num_episodes: int,
+                        seed: int) -> list[tasks_lib.InitialState]:
+  """The fixed evaluation initial states of a setup (same for every policy and back end)."""
+  rng = np.random.default_rng(
+      [seed, _SEED_STREAM_EVAL, tasks_lib.stable_seed(setup.task.instruction, setup.domain)])
+  return [tasks_lib.sample_initial_state(setup, rng) for _ in range(num_episodes)]
+
+
+def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, batch_size,
+              num_videos, on_reset=None):
+  """Runs episodes in batches of `batch_size` (the last batch padded so MJX compiles once).
+  act(observation, solved (N,)) -> raw actions (N, 7). Returns successes, returns, first
+  success steps, and frames (T, H, W, 3) of the first `num_videos` episodes."""
+  total = len(initial_states)
+  batch_size = min(batch_size, total)
+  successes = np.zeros(total, bool)
+  returns = np.zeros(total)
+  first_success = np.full(total, -1)
+  videos = []
+  env = vector_env.VectorEnv(setup, batch_size, backend=backend, image_size=image_size)
+  try:
+    for start in range(0, total, batch_size):
+      chunk = list(initial_states[start:start + batch_size])
+      real = len(chunk)
+      chunk += [chunk[-1]] * (batch_size - real)
+      if on_reset is not None:
+        on_reset(start, batch_size)
+      observation = env.reset(chunk)
+      keep = max(0, min(real, num_videos - start))   # episodes of this batch that get a video
+      frames = [observation.images[:keep]] if keep else []
+      solved = np.zeros(batch_size, bool)
+      for step in range(max_steps):
+        observation, rewards, now = env.step(act(observation, solved))
+        window = slice(start, start + real)
+        first_success[window] = np.where(now[:real] & ~solved[:real], step + 1,
+                                         first_success[window])
+        solved |= now
+        returns[window] += rewards[:real]
+        if keep:
+          frames.append(observation.images[:keep])
+      successes[start:start + real] = solved[:real]
+      videos += [np.stack([f[i] for f in frames]) for i in range(keep)]
+  finally:
+    env.close()
+  return successes, returns, first_success, videos
+
+
+def _save_videos(videos, video_dir, stem) -> list[str]:
+  os.makedirs(video_dir, exist_ok=True)
+  paths = []
+  for i, frames in enumerate(videos):
+    path = os.path.join(video_dir, f"{stem}_{i:03d}.gif")
+    imageio.mimsave(path, list(frames), duration=1000 / 5.0, loop=0)   # 5 Hz, in milliseconds
+    paths.append(path)
+  return paths
+
+
+def _stem(task: str, backend: str) -> str:
+  return task.replace(" ", "_") + "_" + backend
+
+
+def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
+             num_episodes: int, seed: int, backend: str = "mujoco", image_size: int = 64,
+             video_dir: str | None = None, num_videos: int = 4, batch_size: int | None = None,
+             max_steps: int | None = None,
+             action_bounds: ActionBounds = ActionBounds()) -> EvalResult:
+  """Rolls out `policy_fn` on the fixed initial states of `task` in `suite`.
+
+  policy_fn(images (N, H, W, 3) uint8, states (N, 7) float32) -> actions (N, 7) in [-1, 1]
+  (normalised with `action_bounds`; out-of-range values are clipped). batch_size: environments
+  run at once (default 16 for "mujoco", 64 for "mjx"). max_steps: default `suite.max_steps(task)`.
+  video_dir: when set, GIFs of the first `num_videos` episodes are written there.
+  """
+  suite = suites_lib.get_suite(suite) if isinstance(suite, str) else suite
+  if num_episodes < 1:
+    raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+  setup = suite.setup(task)
+  initial_states = eval_initial_states(setup, num_episodes, seed)
+
+  def act(observation, solved):
+    actions = np.asarray(policy_fn(observation.images, observation.states), np.float32)
+    if actions.shape != (observation.states.shape[0], 7):
+      raise ValueError(f"policy_fn returned shape {actions.shape}, expected "
+                       f"({observation.states.shape[0]}, 7)")
+    if not np.all(np.isfinite(actions)):
+      raise ValueError("policy_fn returned NaN or inf actions")
+    return action_bounds.unnormalize(actions)
+
+  successes, returns, first, videos = _rollouts(
+      setup, initial_states, act, backend=backend, image_size=image_size,
+      max_steps=max_steps or suite.max_steps(task),
+      batch_size=batch_size or DEFAULT_BATCH[backend],
+      num_videos=num_videos if video_dir else 0)
+  paths = _save_videos(videos, video_dir, _stem(task, backend)) if video_dir else []
+  return EvalResult(suite.name, task, backend, successes, returns, first, paths)
+
+
+def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episodes: int,
+                          seed: int, backend: str = "mujoco", batch_size: int | None = None,
+                          image_size: int | None = None, video_dir: str | None = None,
+                          num_videos: int = 4) -> EvalResult:
+  """The scripted demonstrator on the evaluation initial states (the back-end parity check).
+
+  Each episode's demonstrator noise comes from (seed, episode index), so both back ends face the
+  same initial states and the same demonstrator randomness; only their physics differ.
+  """
+  suite = suites_lib.get_suite(suite) if isinstance(suite, str) else suite
+  setup = suite.setup(task)
+  initial_states = eval_initial_states(setup, num_episodes, seed)
+  demos = []
+
+  def on_reset(start, count):
+    demos[:] = [demonstrator_lib.PickPlaceDemonstrator(
+        setup, np.random.default_rng([seed, _SEED_STREAM_EVAL_DEMO, start + i]))
+        for i in range(count)]
+
+  def act(observation, solved):
+    return np.stack([demo.act(observation.states[i], observation.object_poses[i], solved[i])
+                     for i, demo in enumerate(demos)])
+
+  successes, returns, first, videos = _rollouts(
+      setup, initial_states, act, backend=backend,
+      image_size=image_size or (64 if video_dir else None),
+      max_steps=suite.max_steps(task), batch_size=batch_size or DEFAULT_BATCH[backend],
+      num_videos=num_videos if video_dir else 0, on_reset=on_reset)
+  paths = _save_videos(videos, video_dir, _stem(task, backend) + "_demo") if video_dir else []
+  return EvalResult(suite.name, task, backend, successes, returns, first, paths)
+
+
+def domain_contact_sheet(path: str, *, image_size: int = 128, seed: int = 0,
+                         task: tasks_lib.Task = tasks_lib.bin_sort("red cube", "green ball"),
+                         distractors: tuple[str, ...] = ("purple dumbbell",)) -> str:
+  """A PNG with one labelled start frame per visual domain (held-out domains marked)."""
+  tiles = []
+  for domain in scene_lib.DOMAINS:
+    setup = tasks_lib.TaskSetup(task, domain, distractors)
+    env = vector_env.VectorEnv(setup, 1, image_size=image_size)
+    try:
+      state = tasks_lib.sample_initial_state(setup, np.random.default_rng(seed))
+      tile = Image.fromarray(env.reset([state]).images[0])
+    finally:
+      env.close()
+    label = domain + (" (held out)" if domain in scene_lib.HELD_OUT_DOMAINS else "")
+    canvas = Image.new("RGB", (image_size, image_size + 14), "white")
+    canvas.paste(tile, (0, 14))
+    ImageDraw.Draw(canvas).text((2, 1), label, fill="black")
+    tiles.append(canvas)
+  columns = min(4, len(tiles))
+  rows = math.ceil(len(tiles) / columns)
+  sheet = Image.new("RGB", (columns * image_size, rows * (image_size + 14)), "white")
+  for i, tile in enumerate(tiles):
+    sheet.paste(tile, ((i % columns) * image_size, (i // columns) * (image_size + 14)))
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  sheet.save(path)
+  return path

@@ -1,0 +1,190 @@
+"""Tasks, their success checks, and the initial states episodes start from.
+
+A `Task` is what is asked ("put the red cube in the left bin"); a `TaskSetup` is a task placed in
+a scene (domain + the objects and containers present). Success checks look only at object
+positions, so they can be tested on hand-built states and shared by both physics back ends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import numpy as np
+
+from envs import robot
+from envs import scene as scene_lib
+
+# Where objects start: a band of the table between the arm base and the far edge, clear of the
+# two container slots (the outer faces of their walls are at |y| >= 0.103 m in every domain).
+SPAWN_X = (0.16, 0.46)
+SPAWN_Y_EDGE = 0.10
+SPAWN_GAP = 0.015            # free space kept between two objects' footprints [m]
+EEF_START_JITTER = 0.03      # the arm starts within this many metres of the home pose (per axis)
+INSIDE_MARGIN = 0.004        # an object's centre must be this far inside the walls [m]
+RIM_CLEARANCE = 0.02         # ... and at most this far above the rim [m]
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+  """Move `objects[i]` into `containers[i]` for every i (one pair = pick-and-place, two =
+  bin-sort). The instruction string is the task's name everywhere (datasets, configs, eval)."""
+
+  objects: tuple[str, ...]
+  containers: tuple[str, ...]
+
+  def __post_init__(self):
+    if not self.objects or len(self.objects) != len(self.containers):
+      raise ValueError(f"Task needs one container per object, got {self.objects} / "
+                       f"{self.containers}")
+    for name in self.objects:
+      if name not in scene_lib.OBJECTS:
+        raise ValueError(f"unknown object {name!r}; known: {sorted(scene_lib.OBJECTS)}")
+    for name in self.containers:
+      if name not in scene_lib.CONTAINERS:
+        raise ValueError(f"unknown container {name!r}; known: {sorted(scene_lib.CONTAINERS)}")
+
+  @property
+  def instruction(self) -> str:
+    clauses = [f"the {o} in the {c}" for o, c in zip(self.objects, self.containers)]
+    return "put " + " and ".join(clauses)
+
+  @property
+  def kind(self) -> str:
+    return "pick_place" if len(self.objects) == 1 else "bin_sort"
+
+  def __str__(self) -> str:
+    return self.instruction
+
+
+def pick_place(obj: str, container: str) -> Task:
+  return Task((obj,), (container,))
+
+
+def bin_sort(left_object: str, right_object: str) -> Task:
+  return Task((left_object, right_object), ("left bin", "right bin"))
+
+
+def parse_task(instruction: str) -> Task:
+  """Inverse of `Task.instruction` ("put the X in the Y[ and the Z in the W]")."""
+  if not instruction.startswith("put the "):
+    raise ValueError(f"not a task instruction: {instruction!r}")
+  objects, containers = [], []
+  for clause in instruction[len("put "):].split(" and "):
+    try:
+      obj, container = clause.removeprefix("the ").split(" in the ")
+    except ValueError as error:
+      raise ValueError(f"cannot parse clause {clause!r} of {instruction!r}") from error
+    objects.append(obj)
+    containers.append(container)
+  return Task(tuple(objects), tuple(containers))
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSetup:
+  """A task in a scene. `distractors` are extra graspable objects present in the scene."""
+
+  task: Task
+  domain: str
+  distractors: tuple[str, ...] = ()
+
+  def __post_init__(self):
+    overlap = set(self.task.objects) & set(self.distractors)
+    if overlap:
+      raise ValueError(f"distractors {sorted(overlap)} are also task objects of {self.task}")
+    self.scene  # validates domain / objects / containers
+
+  @property
+  def scene(self) -> scene_lib.SceneSpec:
+    extra = [c for c in self.task.containers if c not in ("left bin", "right bin")]
+    if len(extra) > 1:
+      raise ValueError(f"at most one non-bin container per task, got {extra}")
+    containers = ["left bin", "right bin"]
+    if extra:
+      # A new container takes the slot of the bin the task does not use.
+      slot = 0 if "right bin" in self.task.containers else 1
+      containers[slot] = extra[0]
+    return scene_lib.SceneSpec(self.domain, self.task.objects + self.distractors,
+                               tuple(containers))
+
+
+def stable_seed(*parts) -> int:
+  """A process-independent 32-bit seed from strings and ints (Python's hash() is salted)."""
+  digest = hashlib.sha256("/".join(str(p) for p in parts).encode()).digest()
+  return int.from_bytes(digest[:4], "little")
+
+
+@dataclasses.dataclass(frozen=True)
+class InitialState:
+  """Where an episode starts. object_poses: (K, 3) x [m], y [m], yaw [rad] per scene object;
+  eef_offset: (3,) [m] offset of the start EEF position from the home pose."""
+
+  object_poses: np.ndarray
+  eef_offset: np.ndarray
+
+
+def sample_initial_state(setup: TaskSetup, rng: np.random.Generator) -> InitialState:
+  """Objects placed without overlap in the spawn band, random yaw, jittered arm start."""
+  names = setup.scene.objects
+  poses = np.zeros((len(names), 3))
+  for attempt in range(1000):
+    for i, name in enumerate(names):
+      radius = scene_lib.OBJECTS[name].radius
+      y_edge = SPAWN_Y_EDGE - radius
+      poses[i] = (rng.uniform(SPAWN_X[0] + radius * 0.5, SPAWN_X[1] - radius * 0.5),
+                  rng.uniform(-y_edge, y_edge), rng.uniform(-np.pi, np.pi))
+    if _separated(names, poses):
+      break
+  else:
+    raise RuntimeError(f"could not place objects {names} without overlap")
+  offset = rng.uniform(-EEF_START_JITTER, EEF_START_JITTER, size=3)
+  return InitialState(poses, offset)
+
+
+def _separated(names, poses) -> bool:
+  for i in range(len(names)):
+    for j in range(i):
+      gap = scene_lib.OBJECTS[names[i]].radius + scene_lib.OBJECTS[names[j]].radius + SPAWN_GAP
+      if np.hypot(*(poses[i, :2] - poses[j, :2])) < gap:
+        return False
+  return True
+
+
+def initial_qpos(scene_model: scene_lib.SceneModel, state: InitialState) -> np.ndarray:
+  """(nq,) qpos for an initial state: arm at home + offset, fingers open, objects at rest."""
+  qpos = scene_model.home_qpos.copy()
+  start = scene_lib.HOME_EEF_POS + state.eef_offset
+  qpos[scene_model.arm_qpos] = robot.solve_ik(
+      scene_model.home_qpos[scene_model.arm_qpos], start, np.eye(3),
+      robot.IKConfig(iterations=60, damping=0.01))
+  for i, name in enumerate(scene_model.spec.objects):
+    x, y, yaw = state.object_poses[i]
+    address = scene_model.object_qpos[i]
+    qpos[address:address + 3] = (x, y, scene_lib.OBJECTS[name].rest_height + 0.001)
+    qpos[address + 3:address + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+  return qpos
+
+
+def inside_container(position: np.ndarray, setup_scene: scene_lib.SceneSpec,
+                     container: str) -> np.ndarray:
+  """Whether object centres (..., 3) [m] lie inside a container of the scene (below its rim)."""
+  spec = scene_lib.CONTAINERS[container]
+  center = setup_scene.container_center(container)
+  delta = np.asarray(position)[..., :2] - center
+  limit = spec.inner_half - INSIDE_MARGIN
+  if spec.walls == 4:
+    within = np.all(np.abs(delta) < limit, axis=-1)
+  else:
+    within = np.hypot(delta[..., 0], delta[..., 1]) < limit
+  height = np.asarray(position)[..., 2]
+  return within & (height < spec.height + RIM_CLEARANCE) & (height > -0.01)
+
+
+def task_success(setup: TaskSetup, object_positions: np.ndarray) -> np.ndarray:
+  """Success of the task given the scene objects' positions (..., K, 3) [m]: every task object
+  is inside its container at the same time. Returns a bool array of shape (...)."""
+  positions = np.asarray(object_positions)
+  success = np.ones(positions.shape[:-2], bool)
+  for i, container in enumerate(setup.task.containers):
+    success &= inside_container(positions[..., i, :], setup.scene, container)
+  return success

@@ -1,0 +1,66 @@
+"""Scripted demonstrators: success rates on a small sample, bridge-like episode endings."""
+
+import numpy as np
+
+from envs import generation, scene, suites, tasks, vector_env
+
+
+def _sample_setups(count):
+  """Single pick-and-place setups cycling over objects, bins and every domain (held out too)."""
+  objects, domains = list(scene.OBJECTS), list(scene.DOMAINS)
+  setups = []
+  for k in range(count):
+    obj = objects[k % len(objects)]
+    distractor = objects[(k * 3 + 1) % len(objects)]
+    if distractor == obj:
+      distractor = objects[(k + 5) % len(objects)]
+    setups.append(tasks.TaskSetup(tasks.pick_place(obj, ("left bin", "right bin")[k % 2]),
+                                  domains[k % len(domains)], (distractor,)))
+  return setups
+
+
+def test_pick_place_demonstrator_success_rate():
+  successes, lengths, post_steps = [], [], []
+  for k, setup in enumerate(_sample_setups(14)):
+    env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
+    rng = np.random.default_rng(100 + k)
+    recording = generation.record(env, tasks.sample_initial_state(setup, rng), rng,
+                                  suites.PICK_PLACE_MAX_STEPS)
+    env.close()
+    successes.append(recording.success)
+    if recording.success:
+      lengths.append(len(recording.actions))
+  # 99/100 on a larger sample (see the report); a small sample must still be nearly perfect.
+  assert np.mean(successes) >= 13 / 14, successes
+  assert 28 <= np.median(lengths) <= 40, lengths
+
+
+def test_demonstration_ends_a_few_steps_after_success():
+  setup = _sample_setups(1)[0]
+  env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
+  rng = np.random.default_rng(7)
+  state = tasks.sample_initial_state(setup, rng)
+  recording = generation.record(env, state, rng, suites.PICK_PLACE_MAX_STEPS)
+  assert recording.success
+  # Replay the actions: the task must first be solved 2-4 steps before the end.
+  env.reset([state])
+  solved_at = None
+  for t, action in enumerate(recording.actions):
+    _, _, success = env.step(action[None].astype(np.float64))
+    if success[0] and solved_at is None:
+      solved_at = t + 1
+  env.close()
+  assert solved_at is not None and 2 <= len(recording.actions) - solved_at + 1 <= 4
+
+
+def test_bin_sort_demonstrator_fits_in_80_steps():
+  setup = suites.get_suite("bin_sort").target.setups[0]
+  env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
+  done = 0
+  for k in range(3):
+    rng = np.random.default_rng(k)
+    recording = generation.record(env, tasks.sample_initial_state(setup, rng), rng,
+                                  suites.BIN_SORT_MAX_STEPS)
+    done += recording.success
+  env.close()
+  assert done >= 2

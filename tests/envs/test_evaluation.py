@@ -1,0 +1,60 @@
+"""The evaluation interface the trainer calls: shapes, results, videos, errors, contact sheet."""
+
+import os
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import envs
+
+SUITE = "heldout_domain_known_task"
+
+
+def test_evaluate_a_policy_and_write_videos(tmp_path):
+  task = envs.suites.get_suite(SUITE).target_tasks[0]
+  seen = []
+
+  def still_policy(images, states):
+    seen.append((images.shape, images.dtype, states.shape, states.dtype))
+    actions = np.zeros((states.shape[0], 7), np.float32)
+    actions[:, 6] = 1.0   # normalised: gripper fully open, no motion
+    return actions
+
+  result = envs.evaluate(still_policy, suite=SUITE, task=task, num_episodes=3, seed=0,
+                         batch_size=2, max_steps=4, video_dir=str(tmp_path), num_videos=2)
+  assert seen[0] == ((2, 64, 64, 3), np.uint8, (2, 7), np.float32)
+  assert len(seen) == 2 * 4          # two batches (the last one padded) of four steps
+  assert result.num_episodes == 3 and result.success_rate == 0.0
+  np.testing.assert_array_equal(result.returns, 0.0)
+  np.testing.assert_array_equal(result.first_success_step, -1)
+  low, high = result.interval
+  assert low == 0.0 and 0.4 < high < 0.75
+  assert len(result.video_paths) == 2 and all(os.path.getsize(p) > 0 for p in result.video_paths)
+  assert result.to_dict()["ci95_high"] == high
+
+
+def test_demonstrator_solves_the_evaluation_task():
+  task = envs.suites.get_suite(SUITE).target_tasks[0]
+  result = envs.evaluate_demonstrator(suite=SUITE, task=task, num_episodes=2, seed=0)
+  np.testing.assert_array_equal(result.successes, True)
+  assert np.all(result.returns > 0) and np.all(result.first_success_step > 10)
+
+
+def test_bad_policies_and_tasks_raise():
+  task = envs.suites.get_suite(SUITE).target_tasks[0]
+  with pytest.raises(ValueError, match="shape"):
+    envs.evaluate(lambda images, states: np.zeros((1, 6)), suite=SUITE, task=task,
+                  num_episodes=1, seed=0, max_steps=1)
+  with pytest.raises(ValueError, match="NaN"):
+    envs.evaluate(lambda images, states: np.full((1, 7), np.nan), suite=SUITE, task=task,
+                  num_episodes=1, seed=0, max_steps=1)
+  with pytest.raises(ValueError, match="not in suite"):
+    envs.evaluate(lambda images, states: np.zeros((1, 7)), suite=SUITE,
+                  task="put the red mug in the sink", num_episodes=1, seed=0)
+
+
+def test_domain_contact_sheet(tmp_path):
+  path = envs.domain_contact_sheet(str(tmp_path / "domains.png"), image_size=32)
+  with Image.open(path) as sheet:
+    assert sheet.size == (4 * 32, 2 * (32 + 14))

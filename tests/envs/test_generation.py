@@ -1,0 +1,99 @@
+"""Dataset generation: bridge-like episodes, determinism across worker counts, the npz round trip,
+the TF-free in-memory dataset, the bridge RLDS layout, and the launcher."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from envs import generation, suites
+from ptr_jax.data import InMemoryDataset, metadata
+from ptr_jax.types import ActionBounds
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _jobs():
+  spec = suites.get_suite("bin_sort").prior
+  return [generation.EpisodeJob(spec.name, i, setup, spec.max_steps)
+          for i, (setup, _) in enumerate(spec.sized_setups("smoke")[:3])]
+
+
+@pytest.fixture(scope="module")
+def episodes():
+  generated, stats = generation.generate(_jobs(), seed=5, image_size=32, workers=1,
+                                         progress=False)
+  assert stats.episodes == 3 and stats.episodes_per_second_per_core > 0
+  return generated
+
+
+def test_episodes_look_like_bridge(episodes):
+  bounds = ActionBounds()
+  for i, episode in enumerate(episodes):
+    frames = episode.images["image_0"]
+    assert frames.dtype == np.uint8 and frames.shape == (len(episode), 32, 32, 3)
+    assert episode.states.dtype == np.float32 and episode.states.shape == (len(episode), 7)
+    assert episode.actions.dtype == np.float32 and episode.actions.shape == (len(episode), 7)
+    assert np.all(episode.actions >= np.array(bounds.low) - 1e-6)
+    assert np.all(episode.actions <= np.array(bounds.high) + 1e-6)
+    assert 20 <= len(episode) <= suites.PICK_PLACE_MAX_STEPS
+    assert episode.episode_id == i
+    source = metadata.parse_file_path(episode.file_path)
+    assert source.scene_folder.startswith("simkitchen") and source.split == "train"
+    assert episode.language_instruction.startswith("put the ")
+    # The state's xyz follows the actions (a_t ~ s_t+1 - s_t) as in teleoperated bridge data.
+    moved = np.diff(episode.states[:, :3], axis=0)
+    assert np.corrcoef(moved.ravel(), episode.actions[:-1, :3].ravel())[0, 1] > 0.9
+
+
+def test_generation_is_deterministic_across_worker_counts(episodes):
+  parallel, _ = generation.generate(_jobs(), seed=5, image_size=32, workers=2, progress=False)
+  for a, b in zip(episodes, parallel):
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(a.images["image_0"], b.images["image_0"])
+    assert a.file_path == b.file_path
+  other_seed, _ = generation.generate(_jobs()[:1], seed=6, image_size=32, progress=False)
+  assert not np.array_equal(other_seed[0].states[:5], episodes[0].states[:5])
+
+
+def test_npz_round_trip_and_in_memory_dataset(episodes, tmp_path):
+  path = str(tmp_path / "smoke.npz")
+  generation.save_episodes(path, episodes)
+  loaded = generation.load_episodes(path)
+  assert [e.file_path for e in loaded] == [e.file_path for e in episodes]
+  for a, b in zip(episodes, loaded):
+    np.testing.assert_array_equal(a.images["image_0"], b.images["image_0"])
+    np.testing.assert_array_equal(a.actions, b.actions)
+  dataset = InMemoryDataset.from_episodes(loaded)
+  assert dataset.images.shape[0] == sum(len(e) for e in episodes)
+  assert all(e.language_instruction in dataset.vocab for e in episodes)
+
+
+def test_rlds_dataset_matches_the_bridge_layout(episodes, tmp_path):
+  pytest.importorskip("tensorflow_datasets")
+  from ptr_jax.data import index as index_lib
+  from ptr_jax.data import write_rlds_dataset
+
+  write_rlds_dataset(episodes, str(tmp_path), "ptr_sim_test")
+  index = index_lib.load_index(str(tmp_path), "ptr_sim_test", require_valid=False)
+  assert index.report.ok, index.report.format_problems()
+  assert index.report.episodes == len(episodes)
+  assert set(index.report.scenes) == {metadata.parse_file_path(e.file_path).scene_folder
+                                      for e in episodes}
+
+
+def test_launcher_writes_a_smoke_suite(tmp_path):
+  command = [sys.executable, "-m", "launch.generate_data", "--suite=heldout_domain_new_tasks",
+             "--size=smoke", f"--out_dir={tmp_path}", "--format=npz", "--datasets=target",
+             "--image_size=16"]
+  output = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+  assert output.returncode == 0, output.stderr[-2000:]
+  line = json.loads([l for l in output.stdout.splitlines() if l.startswith("{")][-1])
+  assert line["episodes"] == 2 and line["episodes_per_second_per_core"] > 0
+  episodes = generation.load_episodes(line["path"])
+  assert {e.language_instruction for e in episodes} <= set(
+      suites.get_suite("heldout_domain_new_tasks").target_tasks)

@@ -1,0 +1,134 @@
+"""The WidowX 250 model: joints and ranges as specified, MJX-friendly collisions, FK and IK."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from envs import robot, scene, tasks, vector_env
+
+SPEC = scene.SceneSpec("simkitchen1", ("red cube", "purple dumbbell"))
+
+# wx250s numbers from the simulator issue.
+EXPECTED_RANGES = {
+    "waist": (-3.1416, 3.1416), "shoulder": (-1.885, 1.990), "elbow": (-2.147, 1.606),
+    "forearm_roll": (-3.1416, 3.1416), "wrist_angle": (-1.745, 2.147),
+    "wrist_rotate": (-3.1416, 3.1416), "left_finger": (0.015, 0.037),
+    "right_finger": (0.015, 0.037)}
+
+
+@pytest.fixture(scope="module")
+def scene_model():
+  return scene.load_scene(SPEC)
+
+
+def test_joints_and_ranges_match_the_wx250s(scene_model):
+  model = scene_model.model
+  for name, (low, high) in EXPECTED_RANGES.items():
+    np.testing.assert_allclose(model.joint(name).range, (low, high), atol=1e-6, err_msg=name)
+  assert model.joint("left_finger").type == mujoco.mjtJoint.mjJNT_SLIDE
+  assert all(model.actuator(j).biastype == mujoco.mjtBias.mjBIAS_AFFINE
+             for j in robot.ARM_JOINTS + ("gripper",))   # position actuators
+  body_pos = lambda name: model.body(name).pos
+  np.testing.assert_allclose(body_pos("shoulder_link")[2] + body_pos("upper_arm_link")[2],
+                             0.1107, atol=1e-4)
+  np.testing.assert_allclose(body_pos("upper_forearm_link"), (0.04975, 0, 0.25))
+  np.testing.assert_allclose(body_pos("lower_forearm_link"), (0.175, 0, 0))
+  np.testing.assert_allclose(body_pos("wrist_link"), (0.075, 0, 0))
+  np.testing.assert_allclose(body_pos("gripper_link"), (0.065, 0, 0))
+  np.testing.assert_allclose(body_pos("left_finger"), (0.066, 0, 0))
+
+
+def test_collisions_are_mjx_friendly(scene_model):
+  model = scene_model.model
+  allowed = {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE),
+             int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_PLANE)}
+  colliding = [(model.geom_contype[g] | model.geom_conaffinity[g]) > 0 for g in range(model.ngeom)]
+  assert sum(colliding) > 10
+  for g in range(model.ngeom):
+    if colliding[g]:
+      assert int(model.geom_type[g]) in allowed, model.geom(g).name
+  assert model.nmesh == 0
+  assert model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+  assert model.numeric("max_contact_points").data[0] > 0
+
+
+def test_forward_kinematics_matches_mujoco(scene_model):
+  model, data = scene_model.model, mujoco.MjData(scene_model.model)
+  rng = np.random.default_rng(0)
+  for _ in range(5):
+    joints = rng.uniform(robot.ARM_JOINT_RANGES[:, 0], robot.ARM_JOINT_RANGES[:, 1]) * 0.5
+    data.qpos[scene_model.arm_qpos] = joints
+    mujoco.mj_kinematics(model, data)
+    _, _, pos, rot = robot.forward_kinematics(joints)
+    np.testing.assert_allclose(pos, data.site_xpos[scene_model.eef_site], atol=1e-9)
+    np.testing.assert_allclose(rot.ravel(), data.site_xmat[scene_model.eef_site], atol=1e-9)
+
+
+def test_home_pose_points_down():
+  pos, rpy = robot.eef_pose(scene.home_joints())
+  np.testing.assert_allclose(pos, scene.HOME_EEF_POS, atol=1e-4)
+  np.testing.assert_allclose(rpy, 0.0, atol=1e-4)
+
+
+def test_ik_reaches_targets_across_the_workspace():
+  rng = np.random.default_rng(1)
+  joints = scene.home_joints()
+  for _ in range(10):
+    target = rng.uniform((0.18, -0.25, 0.02), (0.42, 0.25, 0.25))
+    rpy = np.array([0.0, 0.0, rng.uniform(-1.5, 1.5)])
+    solution = robot.solve_ik(joints, target, robot.euler_to_matrix(rpy),
+                              robot.IKConfig(iterations=60))
+    pos, reached = robot.eef_pose(solution)
+    assert np.linalg.norm(pos - target) < 2e-3, (target, pos)
+    assert abs(reached[2] - rpy[2]) < 1e-2
+    low, high = robot.ARM_JOINT_RANGES.T
+    assert np.all(solution >= low - 1e-9) and np.all(solution <= high + 1e-9)
+
+
+def test_controller_tracks_delta_actions_in_physics():
+  setup = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1")
+  env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
+  state = tasks.InitialState(np.array([[0.35, 0.0, 0.0]]), np.zeros(3))
+  observation = env.reset([state])
+  start = observation.states[0, :3].copy()
+  action = np.array([[0.03, -0.02, -0.04, 0.0, 0.0, 0.2, 1.0]])
+  for _ in range(3):
+    observation, _, _ = env.step(action)
+  # A 5 Hz position-controlled arm trails its commanded deltas a little (< 20%).
+  moved = observation.states[0, :3] - start
+  np.testing.assert_allclose(moved, 3 * action[0, :3], rtol=0.2)
+  assert np.all(np.abs(moved) > np.abs(2 * action[0, :3]))
+  assert 0.45 < observation.states[0, 5] < 0.62
+  env.close()
+
+
+def test_render_shapes_and_domains_differ():
+  frames = []
+  for domain in scene.DOMAINS:
+    setup = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), domain)
+    env = vector_env.VectorEnv(setup, 1, image_size=32, threads=1)
+    state = tasks.InitialState(np.array([[0.3, 0.0, 0.0]]), np.zeros(3))
+    images = env.reset([state]).images
+    env.close()
+    assert images.shape == (1, 32, 32, 3) and images.dtype == np.uint8
+    assert images.std() > 10
+    frames.append(images[0].astype(float))
+  assert len(scene.DOMAINS) >= 6 and len(scene.HELD_OUT_DOMAINS) >= 1
+  assert set(scene.HELD_OUT_DOMAINS).isdisjoint(scene.TRAIN_DOMAINS)
+  for i in range(len(frames)):
+    for j in range(i):
+      assert np.abs(frames[i] - frames[j]).mean() > 5, (i, j)
+
+
+def test_bad_inputs_raise():
+  with pytest.raises(ValueError, match="unknown domain"):
+    scene.SceneSpec("nowhere", ("red cube",))
+  with pytest.raises(ValueError, match="unknown object"):
+    scene.SceneSpec("simkitchen1", ("red mug",))
+  setup = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1")
+  with pytest.raises(ValueError, match="backend"):
+    vector_env.VectorEnv(setup, 1, backend="bullet")
+  env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
+  with pytest.raises(ValueError, match="shape"):
+    env.step(np.zeros((2, 7)))
+  env.close()

@@ -1,0 +1,111 @@
+"""Success checks on hand-built states, task names, suites, initial states, Wilson intervals."""
+
+import numpy as np
+import pytest
+
+from envs import evaluation, generation, scene, suites, tasks
+
+PICK = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1", ("green ball",))
+SORT = tasks.TaskSetup(tasks.bin_sort("red cube", "blue capsule"), "simkitchen1")
+
+
+def positions(*xyz):
+  return np.array(xyz, float)
+
+
+def test_pick_place_success_on_hand_built_states():
+  left = PICK.scene.container_center("left bin")
+  right = PICK.scene.container_center("right bin")
+  far = (0.3, 0.0, 0.02)
+  assert tasks.task_success(PICK, positions((*left, 0.02), far))
+  assert not tasks.task_success(PICK, positions((*right, 0.02), far))     # wrong bin
+  assert not tasks.task_success(PICK, positions(far, (*left, 0.02)))      # the distractor is in
+  assert not tasks.task_success(PICK, positions((*left, 0.2), far))       # held above the rim
+  assert not tasks.task_success(PICK, positions((left[0] + 0.078, left[1], 0.02), far))  # on wall
+  batch = np.stack([positions((*left, 0.02), far), positions(far, far)])
+  np.testing.assert_array_equal(tasks.task_success(PICK, batch), [True, False])
+
+
+def test_bin_sort_needs_both_objects_sorted():
+  left = SORT.scene.container_center("left bin")
+  right = SORT.scene.container_center("right bin")
+  table = (0.3, 0.0, 0.02)
+  assert tasks.task_success(SORT, positions((*left, 0.02), (*right, 0.02)))
+  assert not tasks.task_success(SORT, positions((*left, 0.02), table))
+  assert not tasks.task_success(SORT, positions((*right, 0.02), (*left, 0.02)))  # swapped
+
+
+def test_polygon_containers_take_the_free_slot():
+  setup = suites.get_suite("retarget").target.setups[0]
+  assert setup.scene.containers == ("left bin", "pot")
+  pot = setup.scene.container_center("pot")
+  assert tasks.task_success(setup, positions((*pot, 0.03), (0.3, 0, 0.02)))
+  assert not tasks.task_success(setup, positions((pot[0] + 0.07, pot[1], 0.03), (0.3, 0, 0.02)))
+  basket = tasks.TaskSetup(tasks.pick_place("red cube", "basket"), "simkitchen2")
+  assert basket.scene.containers == ("left bin", "basket")
+  center = basket.scene.container_center("basket")
+  assert tasks.task_success(basket, positions((*center, 0.02)))
+  assert not tasks.task_success(basket, positions((*basket.scene.container_center("left bin"),
+                                                   0.02)))
+
+
+def test_instruction_round_trip_and_errors():
+  for suite in suites.SUITES.values():
+    for task in suite.prior_tasks + suite.target_tasks:
+      assert tasks.parse_task(task).instruction == task
+  assert SORT.task.instruction == ("put the red cube in the left bin and the blue capsule in the "
+                                   "right bin")
+  with pytest.raises(ValueError, match="unknown object"):
+    tasks.pick_place("red mug", "left bin")
+  with pytest.raises(ValueError, match="also task objects"):
+    tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1", ("red cube",))
+  with pytest.raises(ValueError, match="unknown suite"):
+    suites.get_suite("nope")
+
+
+def test_suites_never_overlap_and_follow_the_paper():
+  for suite in suites.SUITES.values():
+    prior_pairs = {(s.task.instruction, s.domain) for s in suite.prior.setups}
+    target_pairs = {(s.task.instruction, s.domain) for s in suite.target.setups}
+    assert not prior_pairs & target_pairs, suite.name
+    assert set(suite.prior_domains) <= set(scene.TRAIN_DOMAINS)
+    assert len(suite.prior_domains) >= 6
+  bin_sort = suites.get_suite("bin_sort")
+  a, b = suites.BIN_SORT_OBJECTS
+  assert bin_sort.target_demos_per_task == 5 and bin_sort.max_steps(bin_sort.target_tasks[0]) == 80
+  for setup in bin_sort.prior.setups:   # the two objects are never seen together
+    assert not {a, b} <= set(setup.scene.objects)
+  retarget = suites.get_suite("retarget")
+  assert retarget.target_demos_per_task == 20
+  assert all("pot" not in s.scene.containers for s in retarget.prior.setups)
+  known = suites.get_suite("heldout_domain_known_task")
+  assert known.target_demos_per_task == 15
+  assert set(known.target_tasks) <= set(known.prior_tasks)
+  assert set(known.target_domains) <= set(scene.HELD_OUT_DOMAINS)
+  new = suites.get_suite("heldout_domain_new_tasks")
+  assert len(new.target_tasks) == 4 and new.target_demos_per_task == 10
+  assert not set(new.target_tasks) & set(new.prior_tasks)
+  assert all(not set(suites.NEW_OBJECTS) & set(s.scene.objects) for s in new.prior.setups)
+
+
+def test_initial_states_are_fixed_separated_and_unused_by_demos():
+  first = evaluation.eval_initial_states(SORT, 20, seed=3)
+  again = evaluation.eval_initial_states(SORT, 20, seed=3)
+  other = evaluation.eval_initial_states(SORT, 20, seed=4)
+  assert all(np.array_equal(x.object_poses, y.object_poses) for x, y in zip(first, again))
+  assert not np.array_equal(first[0].object_poses, other[0].object_poses)
+  demo_starts = [tasks.sample_initial_state(SORT, generation.demo_rng(3, "ptr_sim_prior", i))
+                 for i in range(20)]
+  for state in first:
+    assert min(np.abs(state.object_poses - d.object_poses).max() for d in demo_starts) > 1e-6
+    gap = np.hypot(*(state.object_poses[0, :2] - state.object_poses[1, :2]))
+    assert gap > scene.OBJECTS["red cube"].radius + scene.OBJECTS["blue capsule"].radius
+
+
+def test_wilson_interval_known_values():
+  low, high = evaluation.wilson_interval(8, 10)
+  assert abs(low - 0.4902) < 1e-3 and abs(high - 0.9433) < 1e-3
+  assert evaluation.wilson_interval(0, 10)[0] == 0.0
+  assert evaluation.wilson_interval(10, 10)[1] == pytest.approx(1.0)
+  with pytest.raises(ValueError):
+    evaluation.wilson_interval(3, 0)
