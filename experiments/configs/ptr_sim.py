@@ -1,0 +1,167 @@
+r"""PTR and its baselines on the simulated WidowX suites (paper Table 7: simulated bin-sort).
+
+Arg: "<method>[,<suite>][,smoke]" for one method, or "table[,<suite>][,smoke]" for the whole
+table (every method x `seeds`, for launch.reproduce). method: one of `methods.METHODS` (default
+ptr); suite: bin_sort (default), retarget, heldout_domain_known_task, heldout_domain_new_tasks.
+
+Data (TF-free npz files; the held-out target demos for checkpoint selection use another seed):
+
+  python -m launch.generate_data --suite=bin_sort --size=full --out_dir=runs/sim_data
+  python -m launch.generate_data --suite=bin_sort --size=full --datasets=target --seed=1 \
+      --out_dir=runs/sim_data/heldout
+
+One method-seed:
+
+  python -m launch.pretrain --config=experiments/configs/ptr_sim.py:ptr --workdir=runs/ptr_s0
+  python -m launch.finetune --config=experiments/configs/ptr_sim.py:ptr --workdir=runs/ptr_s0
+  python -m launch.select_checkpoint --config=experiments/configs/ptr_sim.py:ptr \
+      --workdir=runs/ptr_s0
+  python -m launch.evaluate --config=experiments/configs/ptr_sim.py:ptr --workdir=runs/ptr_s0
+
+with overrides such as --config.seed=1 or --config.finetune.tau=0.7. AW-BC needs a fine-tuned
+PTR run: --config=...:awbc --config.awbc_workdir=runs/ptr_s0/finetune. The whole table:
+
+  python -m launch.reproduce --config=experiments/configs/ptr_sim.py:table --workdir=runs/table
+      [--config.seeds=(0,1,2) --config.methods=(ptr,bc_finetune) --config.data_dir=... \
+       --config.num_episodes=100 --config.runs.ptr.finetune.tau=0.8]
+
+The `smoke` variant (generate with --size=smoke) is a CPU-sized run: tiny networks, 16 steps per
+phase, batch 8, a few evaluation episodes. `quickstart` (what `make quickstart` runs through
+launch.quickstart: "table,quickstart") uses the smoke data with small networks and a few hundred
+steps.
+
+Simulation hyperparameters (DESIGN section 2): alpha = 1, gamma = 0.98 (60-80-step episodes),
+64x64 images, batch 64, tau = 0.9, rewards 11 * r - 1 on the last 3 steps.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from experiments.configs import methods
+from ptr_jax.agents import configs as agent_configs
+
+# suite -> (prior dataset, target dataset), as `envs.suites` names them.
+SUITE_DATASETS = {
+    "bin_sort": ("ptr_sim_prior_bin_sort", "ptr_sim_bin_sort_target"),
+    "retarget": ("ptr_sim_prior_all", "ptr_sim_retarget_target"),
+    "heldout_domain_known_task": ("ptr_sim_prior_all", "ptr_sim_heldout_known_target"),
+    "heldout_domain_new_tasks": ("ptr_sim_prior_known_objects", "ptr_sim_heldout_new_target"),
+}
+TARGET_TASKS_PER_SUITE = {"heldout_domain_new_tasks": 4}
+ARCHITECTURE = "resnet18"
+# Paper Table 7 (simulated bin-sort): success rate in %, 95% interval half-width.
+PAPER_BIN_SORT = {"bc_joint": (7.00, 0.00), "cql_joint": (8.00, 1.00),
+                  "bc_finetune": (4.88, 4.07), "ptr": (17.41, 1.77)}
+
+
+def cql_agent(smoke: bool) -> ml_collections.ConfigDict:
+  agent = agent_configs.cql_config(ARCHITECTURE)
+  agent.cql.alpha = 1.0
+  agent.discount = 0.98
+  if smoke:
+    agent.encoder.architecture = "small_conv"
+    agent.encoder.num_filters = 4
+    agent.encoder.embed_dim = 16
+    agent.critic.hidden_dims = (32, 32)
+    agent.policy.hidden_dims = (32, 32)
+  return agent
+
+
+def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data",
+                  num_episodes=None, quickstart: bool = False) -> ml_collections.ConfigDict:
+  """One method's experiment config. data_dir / num_episodes may be FieldReferences that a
+  table config shares between its methods. quickstart: smoke-sized data, small networks and a
+  few hundred steps (the `make quickstart` scale: minutes on 2 CPU cores)."""
+  agent = cql_agent(smoke)
+  if quickstart:
+    agent.encoder.num_filters = 16
+    agent.encoder.embed_dim = 64
+    agent.critic.hidden_dims = (128, 128)
+    agent.policy.hidden_dims = (128, 128)
+    config = methods.experiment_config(
+        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=300,
+        finetune_steps=200, batch_size=32, tau=0.9, log_every=50, pretrain_checkpoint_every=300,
+        finetune_checkpoint_every=50)
+  elif smoke:
+    config = methods.experiment_config(
+        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=16, finetune_steps=16,
+        batch_size=8, tau=0.9, log_every=4, pretrain_checkpoint_every=8,
+        finetune_checkpoint_every=8)
+  else:
+    config = methods.experiment_config(
+        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=20_000,
+        finetune_steps=10_000, batch_size=64, tau=0.9, log_every=200,
+        pretrain_checkpoint_every=5_000, finetune_checkpoint_every=1_000)
+  if smoke and config.agent.kind == "bc":
+    config.agent.policy.hidden_dims = agent.policy.hidden_dims
+    config.agent.policy.num_bins = 11
+
+  config.suite = suite
+  prior_name, target_name = SUITE_DATASETS[suite]
+  suffix = "_smoke" if smoke else ""
+  config.data = ml_collections.ConfigDict(dict(
+      format="npz",
+      prior_path=ml_collections.config_dict.placeholder(str),  # unset for target-only methods
+      target_path=data_dir + f"/{target_name}{suffix}.npz",
+      heldout_path=data_dir + f"/heldout/{target_name}{suffix}.npz",
+      heldout_fraction=0.0,   # held-out share of the target demos; used only without heldout_path
+      split_seed=0,
+      image_size=64,
+      camera="image_0",
+      reward_steps=3,
+      reward_scale=11.0,
+      reward_shift=-1.0,
+      num_placeholders=TARGET_TASKS_PER_SUITE.get(suite, 1),
+      target_aliases={},      # target task -> existing task, to re-target an id instead
+  ))
+  if methods.uses_prior_data(method):
+    config.data.prior_path = data_dir + f"/{prior_name}{suffix}.npz"
+  config.eval = ml_collections.ConfigDict(dict(
+      tasks=(),               # () = the suite's target tasks
+      num_episodes=num_episodes if num_episodes is not None else (4 if smoke else 100),
+      seed=0,                 # initial states come from a stream no demonstration uses
+      backend="mujoco",       # mujoco (CPU reference) | mjx (batched on the accelerator)
+      num_videos=1 if smoke else 4,
+      max_steps=0,            # 0 = the suite's limit (80 for bin-sort)
+      every_checkpoint=False,  # also evaluate every scored checkpoint: selection vs success
+  ))
+  config.log = methods.log_config()
+  return config
+
+
+def table_config(suite: str, smoke: bool, quickstart: bool = False) -> ml_collections.ConfigDict:
+  """Every method of the table as `runs.<method>`, sharing data_dir and num_episodes.
+  quickstart: PTR and BC finetune at the `make quickstart` scale (smoke-sized data)."""
+  smoke = smoke or quickstart
+  table = ml_collections.ConfigDict()
+  table.suite = suite
+  table.methods = ("ptr", "bc_finetune") if quickstart else ()  # () = every method
+  table.seeds = (0,) if smoke else (0, 1, 2)
+  table.data_dir = ml_collections.FieldReference("runs/sim_data")
+  table.num_episodes = ml_collections.FieldReference(
+      20 if quickstart else 4 if smoke else 100)
+  table.runs = ml_collections.ConfigDict({
+      method: method_config(method, suite, smoke, table.get_ref("data_dir"),
+                            table.get_ref("num_episodes"), quickstart=quickstart)
+      for method in methods.METHODS})
+  table.paper = PAPER_BIN_SORT if suite == "bin_sort" else {}
+  table.scale = ("small-scale quickstart (2 CPU cores, smoke-sized data, small networks, "
+                 "hundreds of steps; the GPU-scale table is in the README)" if quickstart
+                 else "smoke (CPU, tiny networks)" if smoke else "full")
+  return table
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+  tokens = [token.strip() for token in (arg or "").split(",") if token.strip()]
+  is_table = "table" in tokens
+  method, variants = methods.parse_arg(",".join(t for t in tokens if t != "table"),
+                                       variants=("smoke", "quickstart", *SUITE_DATASETS))
+  suites = sorted(variants & set(SUITE_DATASETS))
+  if len(suites) > 1:
+    raise ValueError(f"config arg {arg!r} names several suites: {suites}")
+  suite, smoke = (suites[0] if suites else "bin_sort"), "smoke" in variants
+  if is_table:
+    return table_config(suite, smoke, quickstart="quickstart" in variants)
+  return method_config(method, suite, smoke or "quickstart" in variants,
+                       quickstart="quickstart" in variants)

@@ -1,0 +1,34 @@
+r"""Phase 1: pre-train from scratch (PTR's multi-task CQL, or any baseline's single phase).
+
+  python -m launch.pretrain --config=experiments/configs/ptr_sim.py:ptr --workdir=runs/ptr_s0 \
+      [--config.seed=1 --config.pretrain.num_steps=5000 ...]
+
+Writes <workdir>/pretrain/: orbax checkpoints, metrics.jsonl and TensorBoard events. Re-running
+the same command resumes from the latest checkpoint.
+"""
+
+import json
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from ptr_jax import train
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
+    lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Experiment directory (one per method and seed).",
+                               required=True)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  train.hide_gpus_from_tensorflow()
+  result = train.run(_CONFIG.value, _WORKDIR.value, "pretrain")
+  print(json.dumps({"phase": "pretrain", "step": result.step, "workdir": result.workdir}))
+
+
+if __name__ == "__main__":
+  flags.mark_flags_as_required(["config"])
+  app.run(main)

@@ -1,0 +1,37 @@
+r"""Scores every checkpoint of a run on held-out target trajectories and selects one.
+
+  python -m launch.select_checkpoint --config=experiments/configs/ptr_sim.py:ptr \
+      --workdir=runs/ptr_s0
+
+The score is the mean Spearman rank correlation of min_i Q_i(s_t, a_t) with t over the held-out
+target episodes (`ptr_jax.selection`). Reads <workdir>/finetune (else <workdir>/pretrain) and
+writes selection.json and q_curves.png there; prints the selected step and its score. BC runs
+have no critic: their last checkpoint is selected.
+"""
+
+import json
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from ptr_jax import selection, train
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
+    lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Experiment directory of the run to select from.",
+                               required=True)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  train.hide_gpus_from_tensorflow()
+  record = selection.run(_CONFIG.value, _WORKDIR.value)
+  print(json.dumps({"selected_step": record["selected_step"],
+                    "selected_score": record["selected_score"]}))
+
+
+if __name__ == "__main__":
+  flags.mark_flags_as_required(["config"])
+  app.run(main)

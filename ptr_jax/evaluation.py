@@ -1,0 +1,93 @@
+"""Simulated evaluation of a trained run: its selected checkpoint's policy on the suite's tasks.
+
+    record = evaluation.run(config, workdir)   # after launch.select_checkpoint
+
+The checkpoint is the one `selection.json` names (the last one when no selection was made);
+each task of `config.eval.tasks` (default: the suite's target tasks) is rolled out on
+`config.eval.num_episodes` fixed initial states with `envs.evaluate`, with the deterministic
+policy (tanh(mean) for PTR), as the paper evaluates. Writes <phase dir>/eval.json and rollout
+GIFs under <phase dir>/videos. `envs` (MuJoCo) is imported only here, when called.
+config.eval.every_checkpoint also evaluates every scored checkpoint, to measure how well the
+selection score predicts success.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from ptr_jax import checkpoints, selection
+
+EVAL_FILE = "eval.json"
+
+
+def selected_step(phase_dir: str) -> tuple[int, float | None]:
+  """(step, selection score) from <phase_dir>/selection.json, else (latest step, None)."""
+  path = os.path.join(phase_dir, selection.SELECTION_FILE)
+  if os.path.exists(path):
+    with open(path, encoding="utf-8") as file:
+      record = json.load(file)
+    return int(record["selected_step"]), record["selected_score"]
+  step = checkpoints.latest_step(phase_dir)
+  if step is None:
+    raise FileNotFoundError(f"no checkpoint in {checkpoints.checkpoint_dir(phase_dir)}")
+  return step, None
+
+
+def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool) -> dict:
+  """{"tasks": [EvalResult.to_dict() per task], "success_rate": mean over tasks} of one
+  checkpoint's deterministic policy."""
+  import envs  # pylint: disable=import-outside-toplevel  (MuJoCo, only when evaluating)
+  policy = checkpoints.load_policy(phase_dir, step=step)
+  eval_config = config.eval
+  suite = envs.suites.get_suite(config.suite)
+  results = []
+  for task in list(eval_config.tasks) or list(suite.target_tasks):
+    result = envs.evaluate(
+        lambda images, states, task=task: policy.normalized_actions(images, states, task),
+        suite=suite, task=task, num_episodes=eval_config.num_episodes, seed=eval_config.seed,
+        backend=eval_config.backend, image_size=policy.image_size,
+        video_dir=os.path.join(phase_dir, "videos") if videos and eval_config.num_videos else None,
+        num_videos=eval_config.num_videos, max_steps=eval_config.max_steps or None,
+        action_bounds=policy.action_bounds)
+    results.append(result.to_dict())
+  return {"tasks": results,
+          "success_rate": sum(result["success_rate"] for result in results) / len(results)}
+
+
+def run(config, workdir: str) -> dict:
+  """Evaluates the experiment in `workdir` (its finetune phase if present, else pretrain) and
+  returns the eval.json record: per task the success rate with its Wilson 95% interval.
+
+  With config.eval.every_checkpoint, every scored checkpoint is evaluated too and the record's
+  "selection_vs_success" holds their scores, success rates and Spearman's rho between the two:
+  how well the selection metric predicts simulated success.
+  """
+  from ptr_jax import train  # pylint: disable=import-outside-toplevel
+
+  phase_dir = train.phase_workdir(workdir, "finetune")
+  if not checkpoints.all_steps(phase_dir):
+    phase_dir = train.phase_workdir(workdir, "pretrain")
+  step, score = selected_step(phase_dir)
+  start = time.perf_counter()
+  record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
+            "step": step, "selection_score": score,
+            **evaluate_checkpoint(config, phase_dir, step, videos=True)}
+  if config.eval.every_checkpoint:
+    with open(os.path.join(phase_dir, selection.SELECTION_FILE), encoding="utf-8") as file:
+      scored = {entry["step"]: entry["score"] for entry in json.load(file)["checkpoints"]}
+    if len(scored) < 2:
+      raise ValueError(f"eval.every_checkpoint needs at least 2 scored checkpoints in "
+                       f"{phase_dir}, found {len(scored)} (run launch.select_checkpoint first)")
+    steps = sorted(scored)
+    rates = [record["success_rate"] if other == step else
+             evaluate_checkpoint(config, phase_dir, other, videos=False)["success_rate"]
+             for other in steps]
+    record["selection_vs_success"] = {
+        "steps": steps, "scores": [scored[other] for other in steps], "success_rates": rates,
+        "spearman": selection.spearman([scored[other] for other in steps], rates)}
+  record["eval_seconds"] = time.perf_counter() - start
+  with open(os.path.join(phase_dir, EVAL_FILE), "w", encoding="utf-8") as file:
+    json.dump(record, file, indent=1)
+  return record

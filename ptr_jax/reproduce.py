@@ -1,0 +1,205 @@
+"""Reproduce a results table: every method x seed through pre-training, fine-tuning, checkpoint
+selection and simulated evaluation, then one markdown report with a bar chart.
+
+    report = reproduce.run_table(table_config, workdir)   # table_config: ptr_sim.py:table
+
+Layout: <workdir>/<method>/seed_<seed>/ is one experiment workdir (pretrain/, finetune/, with
+selection.json and eval.json inside); <workdir>/report.md and report.png aggregate them. A
+finished method-seed (its run.json exists) is not run again, and an interrupted one resumes from
+its checkpoints, so re-running the command completes the table. AW-BC seeds use the PTR run of
+the same seed as their frozen critic, so PTR runs first.
+
+Per method the report gives the mean success rate over seeds with a 95% t-interval over seeds
+(the paper's "95% CI"), the pooled Wilson interval over all episodes, the selection score of the
+chosen checkpoints, Spearman's rho between selection score and success over checkpoints (when
+the runs set eval.every_checkpoint), and the wall time of a method-seed.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import shutil
+import time
+from typing import Sequence
+
+import jax
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from scipy import stats
+
+from ptr_jax import evaluation, selection, train
+
+RUN_FILE = "run.json"
+REPORT_FILE = "report.md"
+CHART_FILE = "report.png"
+
+
+def run_method_seed(config, workdir: str, *, progress: bool = True) -> dict:
+  """pretrain -> finetune (if the method has one) -> select -> evaluate in `workdir`; returns
+  the eval record plus wall_seconds, also written to <workdir>/run.json."""
+  path = os.path.join(workdir, RUN_FILE)
+  if os.path.exists(path):
+    with open(path, encoding="utf-8") as file:
+      return json.load(file)
+  start = time.perf_counter()
+  train.run(config, workdir, "pretrain", progress=progress)
+  if config.finetune.enabled:
+    train.run(config, workdir, "finetune", progress=progress)
+  selection.run(config, workdir)
+  record = evaluation.run(config, workdir)
+  record["wall_seconds"] = time.perf_counter() - start  # of this invocation (resumes add up)
+  with open(path, "w", encoding="utf-8") as file:
+    json.dump(record, file, indent=1)
+  return record
+
+
+def _ordered_methods(methods: Sequence[str]) -> list[str]:
+  """PTR first: AW-BC reads the PTR run of its seed."""
+  return sorted(methods, key=lambda method: method != "ptr")
+
+
+def aggregate(records: Sequence[dict]) -> list[dict]:
+  """One row per method (in first-seen order) from run records (method, seed, tasks with
+  success_rate and num_episodes, selection_score, wall_seconds)."""
+  from envs import wilson_interval  # pylint: disable=import-outside-toplevel
+  rows = []
+  for method in dict.fromkeys(record["method"] for record in records):
+    runs = [record for record in records if record["method"] == method]
+    rates = np.asarray([run["success_rate"] for run in runs])
+    if len(rates) > 1:
+      half_width = float(stats.t.ppf(0.975, len(rates) - 1) * rates.std(ddof=1)
+                         / np.sqrt(len(rates)))
+    else:
+      half_width = float("nan")
+    successes = sum(round(task["success_rate"] * task["num_episodes"])
+                    for run in runs for task in run["tasks"])
+    episodes = sum(task["num_episodes"] for run in runs for task in run["tasks"])
+    scores = [run["selection_score"] for run in runs if run["selection_score"] is not None]
+    predictive = [run["selection_vs_success"]["spearman"] for run in runs
+                  if "selection_vs_success" in run]
+    rows.append({
+        "method": method, "seeds": [run["seed"] for run in runs],
+        "success_rate": float(rates.mean()), "ci95_half_width": half_width,
+        "pooled_wilson_95": wilson_interval(successes, episodes), "episodes": episodes,
+        "selection_score": float(np.mean(scores)) if scores else None,
+        "selection_vs_success": float(np.mean(predictive)) if predictive else None,
+        "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs]))})
+  return rows
+
+
+def _percent(value: float) -> str:
+  return "n/a" if np.isnan(value) else f"{100 * value:.2f}"
+
+
+def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
+                 paper: dict | None = None) -> str:
+  """<workdir>/report.md (the table, the device and the date) and report.png (bar chart)."""
+  device = jax.devices()[0].device_kind
+  lines = [f"# {title}", "",
+           f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
+           "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
+           "| episodes | selection score | rho(score, success) | wall time / seed |",
+           "|---|---|---|---|---|---|---|---|"]
+
+  def number(value):
+    return "n/a" if value is None else f"{value:.3f}"
+  for row in rows:
+    low, high = row["pooled_wilson_95"]
+    lines.append(f"| {row['method']} | {len(row['seeds'])} | {_percent(row['success_rate'])} +- "
+                 f"{_percent(row['ci95_half_width'])} | [{100 * low:.1f}, {100 * high:.1f}] | "
+                 f"{row['episodes']} | {number(row['selection_score'])} | "
+                 f"{number(row['selection_vs_success'])} | {row['wall_seconds'] / 60:.1f} min |")
+  if paper:
+    lines += ["", "Paper (Table 7, simulated bin-sort, success % +- 95% CI): " + ", ".join(
+        f"{method} {mean:.2f} +- {half:.2f}" for method, (mean, half) in paper.items())]
+  lines += ["", f"![success rates]({CHART_FILE})", ""]
+  path = os.path.join(workdir, REPORT_FILE)
+  with open(path, "w", encoding="utf-8") as file:
+    file.write("\n".join(lines))
+
+  figure = Figure(figsize=(1.0 + 0.9 * len(rows), 3.2), constrained_layout=True)
+  FigureCanvasAgg(figure)
+  ax = figure.subplots()
+  positions = np.arange(len(rows))
+  errors = [0.0 if np.isnan(row["ci95_half_width"]) else 100 * row["ci95_half_width"]
+            for row in rows]
+  ax.bar(positions, [100 * row["success_rate"] for row in rows], yerr=errors, capsize=3,
+         color=["tab:red" if row["method"] == "ptr" else "tab:gray" for row in rows])
+  ax.set_xticks(positions, [row["method"] for row in rows], rotation=35, ha="right", fontsize=8)
+  ax.set_ylabel("success rate (%)")
+  ax.set_title(title, fontsize=9)
+  figure.savefig(os.path.join(workdir, CHART_FILE), dpi=110)
+  return path
+
+
+def run_table(table_config, workdir: str, *, progress: bool = True) -> list[dict]:
+  """Runs table_config.methods (empty: every entry of table_config.runs) for every seed of
+  table_config.seeds, writes the report and returns its rows."""
+  methods = _ordered_methods(list(table_config.methods or table_config.runs.keys()))
+  unknown = set(methods) - set(table_config.runs.keys())
+  if unknown:
+    raise ValueError(f"table_config.methods names unknown methods {sorted(unknown)}; known: "
+                     f"{sorted(table_config.runs.keys())}")
+  records = []
+  for method in methods:
+    for seed in table_config.seeds:
+      config = table_config.runs[method].copy_and_resolve_references()
+      config.seed = seed
+      run_dir = os.path.join(workdir, method, f"seed_{seed}")
+      if config.agent.kind == "bc" and config.agent.awbc.enabled and not config.awbc_workdir:
+        config.awbc_workdir = train.phase_workdir(os.path.join(workdir, "ptr", f"seed_{seed}"),
+                                                  "finetune")
+      records.append(run_method_seed(config, run_dir, progress=progress))
+  rows = aggregate(records)
+  write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
+               scale=table_config.scale, paper=dict(table_config.paper))
+  return rows
+
+
+def generate_suite_data(suite: str, data_dir: str, *, size: str, image_size: int = 64,
+                        seed: int = 0, heldout_seed: int = 1, workers: int = 1) -> None:
+  """Writes what the sim configs read: <data_dir>/<prior>.npz and <target>.npz (seed) and
+  <data_dir>/heldout/<target>.npz (heldout_seed), as launch.generate_data --format=npz names
+  them; files that exist are kept."""
+  from envs import generation, suites  # pylint: disable=import-outside-toplevel
+  suite_spec = suites.get_suite(suite)
+  outputs = ((suite_spec.prior, data_dir, seed), (suite_spec.target, data_dir, seed),
+             (suite_spec.target, os.path.join(data_dir, "heldout"), heldout_seed))
+  for spec, directory, dataset_seed in outputs:
+    name = spec.name if size == "full" else f"{spec.name}_{size}"
+    path = os.path.join(directory, f"{name}.npz")
+    if os.path.exists(path):
+      continue
+    episodes, _ = generation.generate(generation.dataset_jobs(spec, size), seed=dataset_seed,
+                                      image_size=image_size, workers=workers, description=name)
+    generation.save_episodes(path, episodes)
+
+
+def quickstart(table_config, workdir: str) -> str:
+  """`make quickstart`: generate the smoke-sized suite data under <workdir>/data (it sets
+  table_config.data_dir, which every run shares), run the table (PTR and BC finetune at the
+  quickstart scale), and add PTR's Q-vs-time plot and a rollout GIF to <workdir>/report.md.
+  Returns the report path."""
+  table_config.data_dir = os.path.join(workdir, "data")
+  generate_suite_data(table_config.suite, table_config.data_dir, size="smoke")
+  run_table(table_config, workdir)
+  ptr_finetune = train.phase_workdir(os.path.join(workdir, "ptr", "seed_0"), "finetune")
+  extras = ["## PTR, seed 0", ""]
+  q_plot = os.path.join(ptr_finetune, selection.PLOT_FILE)
+  if os.path.exists(q_plot):
+    shutil.copy(q_plot, os.path.join(workdir, "ptr_q_curves.png"))
+    extras += ["Q over the held-out target demonstrations for each fine-tuning checkpoint:", "",
+               "![PTR Q vs time](ptr_q_curves.png)", ""]
+  with open(os.path.join(ptr_finetune, evaluation.EVAL_FILE), encoding="utf-8") as file:
+    videos = [video for task in json.load(file)["tasks"] for video in task["video_paths"]]
+  if videos:
+    shutil.copy(videos[0], os.path.join(workdir, "ptr_rollout.gif"))
+    extras += ["A rollout of the selected PTR checkpoint:", "", "![PTR rollout](ptr_rollout.gif)",
+               ""]
+  report = os.path.join(workdir, REPORT_FILE)
+  with open(report, "a", encoding="utf-8") as file:
+    file.write("\n".join(["", *extras]))
+  return report

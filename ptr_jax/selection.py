@@ -1,0 +1,261 @@
+"""Checkpoint selection from Q-values on held-out target trajectories (paper Sec. 4.2, App. F).
+
+The paper picks a fine-tuning checkpoint by eye: on held-out demonstrations of the target task,
+a good critic's Q(s_t, a_t) rises over the trajectory towards the rewarded end (Figs. 3, 16, 18),
+while an overfit or collapsed critic gives flat or falling curves. We turn that into a number:
+
+    score(checkpoint) = mean over held-out trajectories of Spearman's rho(Q(s_t, a_t), t)
+
+with Q the minimum over the critic ensemble (the conservative value the actor and the backup
+use), no augmentation, and the demonstrated actions. Why this metric:
+  - it measures exactly the property the paper looks for, "Q increases with t", and nothing
+    else: rho = 1 for any strictly rising curve, -1 for a falling one, ~0 for flat noise;
+  - it depends on ranks only, so it is invariant to the scale and offset of Q, which drift by
+    orders of magnitude during training and across CQL alphas: scores of different
+    checkpoints, seeds and configs are comparable;
+  - ranks are robust to a few outlier steps (a spike at a grasp), unlike a fitted slope;
+  - it is bounded in [-1, 1] and averaged per trajectory, so long and short demos weigh the
+    same. A constant curve (a collapsed critic) scores 0: no evidence of progress.
+Alternatives considered: Kendall's tau (same ordering information, noisier for short
+trajectories), the normalised slope of a linear fit or Q_end - Q_start (scale-dependent and
+dominated by the terminal reward spike), and TD error on held-out data (low for a critic that
+fits the data yet ranks states wrongly). `spearman` is also what relates the score to simulated
+success across checkpoints.
+
+    scores = selection.score_checkpoints(finetune_workdir, heldout.trajectories())
+    best = selection.select_best(scores)
+    selection.plot_q_curves(scores, "q_curves.png", selected_step=best.step)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+from typing import Sequence
+
+import jax
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from ptr_jax import checkpoints
+from ptr_jax.agents import cql
+from ptr_jax.agents.common import AgentState
+from ptr_jax.data.vocab import TaskVocabulary
+from ptr_jax.types import Batch
+
+SELECTION_FILE = "selection.json"
+PLOT_FILE = "q_curves.png"
+
+
+def ranks(values: np.ndarray) -> np.ndarray:
+  """(T,) values -> (T,) float ranks 0..T-1; tied values share their mean rank."""
+  values = np.asarray(values, np.float64)
+  order = np.argsort(values, kind="stable")
+  sorted_values = values[order]
+  result = np.empty(values.shape[0], np.float64)
+  # Runs of equal values: each run [start, stop) gets the mean of its positions.
+  boundaries = np.flatnonzero(np.diff(sorted_values) != 0) + 1
+  for start, stop in zip(np.r_[0, boundaries], np.r_[boundaries, values.shape[0]]):
+    result[order[start:stop]] = 0.5 * (start + stop - 1)
+  return result
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+  """Spearman's rank correlation of two (T,) sequences; 0 when either is constant or T < 2.
+
+  Raises ValueError for sequences of different lengths or with NaN/Inf values.
+  """
+  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+  if x.shape != y.shape or x.ndim != 1:
+    raise ValueError(f"spearman: expected two (T,) sequences, got {x.shape} and {y.shape}")
+  if not (np.isfinite(x).all() and np.isfinite(y).all()):
+    raise ValueError("spearman: the sequences contain NaN or Inf")
+  if x.shape[0] < 2:
+    return 0.0
+  rank_x, rank_y = ranks(x) - (x.shape[0] - 1) / 2, ranks(y) - (y.shape[0] - 1) / 2
+  denominator = np.sqrt((rank_x ** 2).sum() * (rank_y ** 2).sum())
+  return float((rank_x * rank_y).sum() / denominator) if denominator > 0 else 0.0
+
+
+def trajectory_score(q_values: np.ndarray) -> float:
+  """Spearman's rho between a trajectory's Q-values (T,) and its time steps 0..T-1."""
+  q_values = np.asarray(q_values)
+  return spearman(q_values, np.arange(q_values.shape[0]))
+
+
+def selection_score(q_curves: Sequence[np.ndarray]) -> tuple[float, list[float]]:
+  """(mean over trajectories, per-trajectory scores) for Q curves of shape (T_i,)."""
+  if not q_curves:
+    raise ValueError("selection_score: no held-out trajectories")
+  per_trajectory = [trajectory_score(curve) for curve in q_curves]
+  return float(np.mean(per_trajectory)), per_trajectory
+
+
+@dataclasses.dataclass
+class CheckpointScore:
+  """step: the checkpoint; score: mean rho over trajectories; per_trajectory: each rho;
+  q_curves: each trajectory's Q-values (T_i,), min over the ensemble."""
+
+  step: int
+  score: float
+  per_trajectory: list[float]
+  q_curves: list[np.ndarray]
+
+  def to_json(self) -> dict:
+    return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
+            "q_curves": [curve.tolist() for curve in self.q_curves]}
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled_q_values(config_json: str):
+  config = checkpoints.config_from_json(json.loads(config_json))
+  return jax.jit(functools.partial(cql.q_values, config=config))
+
+
+def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
+             chunk_size: int = 256) -> list[np.ndarray]:
+  """min over the ensemble of Q(s_t, a_t) for every step of every trajectory: (T_i,) arrays.
+
+  All rows are scored in fixed chunks of `chunk_size` (the last one padded), so the critic
+  compiles once whatever the trajectory lengths.
+  """
+  if agent_config.kind != "cql":
+    raise ValueError(f"checkpoint selection needs a critic; a {agent_config.kind!r} agent has "
+                     "none (BC runs use their last checkpoint)")
+  if not trajectories:
+    raise ValueError("q_curves: no held-out trajectories")
+  q_fn = _compiled_q_values(agent_config.to_json_best_effort(sort_keys=True))
+  fields = [np.concatenate([getattr(trajectory, name) for trajectory in trajectories])
+            for name in ("images", "states", "tasks", "actions")]
+  total = fields[0].shape[0]
+  padded = -(-total // chunk_size) * chunk_size
+  fields = [np.concatenate([field, np.repeat(field[-1:], padded - total, axis=0)])
+            for field in fields]
+  values = []
+  for start in range(0, padded, chunk_size):
+    chunk = [jax.device_put(field[start:start + chunk_size]) for field in fields]
+    values.append(q_fn(state, *chunk).min(axis=0))
+  values = np.concatenate(jax.device_get(values))[:total]
+  lengths = [trajectory.rewards.shape[0] for trajectory in trajectories]
+  return np.split(values, np.cumsum(lengths)[:-1])
+
+
+def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
+                      steps: Sequence[int] | None = None) -> list[CheckpointScore]:
+  """The selection score of every checkpoint in `workdir` (or of `steps`), ascending steps.
+
+  trajectories: held-out target episodes, each a Batch of its T steps in time order
+  (`InMemoryDataset.trajectories()`), with one-hot tasks of the checkpoint's vocabulary size.
+  """
+  steps = list(steps) if steps is not None else checkpoints.all_steps(workdir)
+  if not steps:
+    raise FileNotFoundError(f"no checkpoint to score in {checkpoints.checkpoint_dir(workdir)}")
+  metadata = checkpoints.restore_metadata(workdir, steps[0])
+  agent_config = checkpoints.config_from_json(metadata["agent_config"])
+  vocab_size = len(metadata["vocab"]["names"])
+  if trajectories and trajectories[0].tasks.shape[-1] != vocab_size:
+    raise ValueError(f"held-out trajectories have {trajectories[0].tasks.shape[-1]}-way one-hot "
+                     f"tasks, the checkpoints a vocabulary of {vocab_size}")
+  template = checkpoints.abstract_state(agent_config, vocab_size=vocab_size,
+                                        image_size=int(metadata["image_size"]))
+  scores = []
+  for step in sorted(steps):
+    state, _, _ = checkpoints.restore(workdir, template, step=step)
+    curves = q_curves(state, trajectories, agent_config=agent_config)
+    score, per_trajectory = selection_score(curves)
+    scores.append(CheckpointScore(step, score, per_trajectory, curves))
+  return scores
+
+
+def select_best(scores: Sequence[CheckpointScore]) -> CheckpointScore:
+  """The highest score; ties go to the later checkpoint (more training on the same evidence)."""
+  if not scores:
+    raise ValueError("select_best: no checkpoint scores")
+  return max(scores, key=lambda score: (score.score, score.step))
+
+
+def plot_q_curves(scores: Sequence[CheckpointScore], path: str, *,
+                  selected_step: int | None = None, max_checkpoints: int = 11) -> str:
+  """PNG like the paper's Figs. 3/16: Q vs time step on each held-out trajectory, one panel per
+  checkpoint (at most `max_checkpoints`, evenly spaced, the selected one always included), plus
+  a last panel with the score of every checkpoint. Returns `path`."""
+  if not scores:
+    raise ValueError("plot_q_curves: no checkpoint scores")
+  shown = list(np.unique(np.linspace(0, len(scores) - 1, min(max_checkpoints, len(scores)))
+                         .round().astype(int)))
+  selected = [i for i, score in enumerate(scores) if score.step == selected_step]
+  if selected and selected[0] not in shown:
+    shown = sorted(shown[:-1] + selected)
+  columns = min(4, len(shown) + 1)
+  rows = -(-(len(shown) + 1) // columns)
+  figure = Figure(figsize=(3.2 * columns, 2.6 * rows), constrained_layout=True)
+  FigureCanvasAgg(figure)
+  axes = figure.subplots(rows, columns, squeeze=False).ravel()
+  for ax, index in zip(axes, shown):
+    score = scores[index]
+    for curve in score.q_curves:
+      ax.plot(np.arange(curve.shape[0]), curve, linewidth=1.2)
+    marker = " (selected)" if score.step == selected_step else ""
+    ax.set_title(f"step {score.step}: rho={score.score:.2f}{marker}", fontsize=9,
+                 color="tab:red" if marker else "black")
+    ax.set_xlabel("time step t", fontsize=8)
+    ax.set_ylabel("min_i Q_i(s_t, a_t)", fontsize=8)
+    ax.tick_params(labelsize=7)
+  summary = axes[len(shown)]
+  summary.plot([score.step for score in scores], [score.score for score in scores], "o-")
+  summary.axhline(0.0, color="gray", linewidth=0.8)
+  summary.set_ylim(-1.05, 1.05)
+  summary.set_title("selection score per checkpoint", fontsize=9)
+  summary.set_xlabel("step", fontsize=8)
+  summary.set_ylabel("mean Spearman rho(Q, t)", fontsize=8)
+  summary.tick_params(labelsize=7)
+  for ax in axes[len(shown) + 1:]:
+    ax.set_visible(False)
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  figure.savefig(path, dpi=110)
+  return path
+
+
+def write_selection(out_dir: str, scores: Sequence[CheckpointScore],
+                    best: CheckpointScore) -> dict:
+  """Writes <out_dir>/selection.json (every score, the selected step) and <out_dir>/q_curves.png;
+  returns the JSON record."""
+  record = {"metric": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out trajectories",
+            "selected_step": best.step, "selected_score": best.score,
+            "checkpoints": [score.to_json() for score in scores]}
+  os.makedirs(out_dir, exist_ok=True)
+  with open(os.path.join(out_dir, SELECTION_FILE), "w", encoding="utf-8") as file:
+    json.dump(record, file, indent=1)
+  plot_q_curves(scores, os.path.join(out_dir, PLOT_FILE), selected_step=best.step)
+  return record
+
+
+def run(config, workdir: str) -> dict:
+  """What `launch.select_checkpoint` calls: score every checkpoint of the experiment's last
+  phase (<workdir>/finetune if it exists, else <workdir>/pretrain) on the held-out target
+  episodes the config names, write selection.json and q_curves.png beside the checkpoints and
+  return the record. BC agents have no critic: their last checkpoint is selected, unscored."""
+  from ptr_jax import train  # pylint: disable=import-outside-toplevel
+  phase_dir = train.phase_workdir(workdir, "finetune")
+  if not checkpoints.all_steps(phase_dir):
+    phase_dir = train.phase_workdir(workdir, "pretrain")
+  steps = checkpoints.all_steps(phase_dir)
+  if not steps:
+    raise FileNotFoundError(f"no checkpoints under {workdir}/finetune or {workdir}/pretrain")
+  if config.agent.kind != "cql":
+    record = {"metric": None, "selected_step": steps[-1], "selected_score": None,
+              "checkpoints": [], "reason": f"{config.agent.kind} agents have no critic"}
+    with open(os.path.join(phase_dir, SELECTION_FILE), "w", encoding="utf-8") as file:
+      json.dump(record, file, indent=1)
+    return record
+  _, _, heldout = train.load_datasets(config.data, include_prior=False)
+  if heldout is None:
+    raise ValueError("checkpoint selection needs held-out target episodes: set "
+                     "config.data.heldout_path or config.data.heldout_fraction > 0")
+  vocab = TaskVocabulary.from_dict(checkpoints.restore_metadata(phase_dir, steps[-1])["vocab"])
+  heldout = train.with_vocabulary(heldout, vocab)
+  scores = score_checkpoints(phase_dir, heldout.trajectories(), steps=steps)
+  return write_selection(phase_dir, scores, select_best(scores))

@@ -1,0 +1,152 @@
+"""Checkpoints: exact round trips, atomicity, retention and refusal of incompatible runs."""
+
+import os
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from ptr_jax import checkpoints
+from ptr_jax.agents import cql
+from ptr_jax.data import TaskVocabulary, resize_frames
+from ptr_jax.types import ActionBounds
+from tests.conftest import IMAGE_SIZE, tiny_cql_config
+
+VOCAB = TaskVocabulary.build(["open the drawer", "put the spoon in the pot"], num_placeholders=1)
+# A numpy PCG64 state holds 128-bit integers; JSON must carry them exactly.
+DATA_STATE = {"step": 7, "prior": {"bit_generator": {"state": {"state": 2**127 + 12345,
+                                                               "inc": 2**100 + 1}}},
+              "target": None}
+
+
+def leaves_equal(left, right) -> bool:
+  def as_numpy(leaf):
+    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+      leaf = jax.random.key_data(leaf)
+    return np.asarray(leaf)
+  pairs = zip(jax.tree.leaves(left), jax.tree.leaves(right))
+  return (jax.tree.structure(left) == jax.tree.structure(right)
+          and all(np.array_equal(as_numpy(a), as_numpy(b)) for a, b in pairs))
+
+
+@pytest.fixture(scope="module")
+def config():
+  return tiny_cql_config()
+
+
+@pytest.fixture(scope="module")
+def state(config):
+  batch = checkpoints.example_batch(config, vocab_size=VOCAB.size, image_size=IMAGE_SIZE)
+  return cql.create(config, jax.random.key(0), batch)
+
+
+@pytest.fixture(scope="module")
+def metadata(config):
+  return {"agent_config": checkpoints.config_to_json(config), "vocab": VOCAB.to_dict(),
+          "action_bounds": checkpoints.action_bounds_to_json(ActionBounds()),
+          "image_size": IMAGE_SIZE, "dataset_fingerprint": {"prior": "abc"}}
+
+
+def test_round_trip_restores_every_leaf_with_and_without_template(tmp_path, state, metadata):
+  path = checkpoints.save(tmp_path, state, step=3, metadata=metadata, data_state=DATA_STATE)
+  assert os.path.isdir(path) and checkpoints.latest_step(tmp_path) == 3
+
+  restored, restored_metadata, data_state = checkpoints.restore(tmp_path, state)
+  assert leaves_equal(restored, state)
+  assert data_state == DATA_STATE
+  assert restored_metadata["step"] == 3 and restored_metadata["vocab"] == VOCAB.to_dict()
+
+  # A notebook restores with no template at all: the metadata rebuilds the structure.
+  from_metadata, _, _ = checkpoints.restore(tmp_path)
+  assert leaves_equal(from_metadata, state)
+
+  sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  sharded, _, _ = checkpoints.restore(tmp_path, state, shardings=jax.tree.map(lambda _: sharding,
+                                                                              state))
+  assert all(leaf.sharding == sharding for leaf in jax.tree.leaves(sharded))
+
+
+def test_interrupted_save_keeps_the_last_complete_checkpoint(tmp_path, state, metadata):
+  checkpoints.save(tmp_path, state, step=2, metadata=metadata, data_state=None)
+  # What a run killed while writing step 4 leaves behind: orbax's uncommitted temporary dir.
+  partial = os.path.join(checkpoints.checkpoint_dir(tmp_path), "4.orbax-checkpoint-tmp-1797")
+  shutil.copytree(os.path.join(checkpoints.checkpoint_dir(tmp_path), "2", "metadata"),
+                  os.path.join(partial, "metadata"))
+  assert checkpoints.latest_step(tmp_path) == 2
+  restored, _, data_state = checkpoints.restore(tmp_path, state)
+  assert leaves_equal(restored, state) and data_state is None
+  checkpoints.save(tmp_path, state, step=4, metadata=metadata, data_state=None)
+  assert checkpoints.all_steps(tmp_path) == [2, 4]
+
+
+def test_retention_and_argument_errors(tmp_path, state, metadata):
+  for step in (1, 2, 3):
+    checkpoints.save(tmp_path, state, step=step, metadata=metadata, data_state=None,
+                     max_to_keep=2)
+  assert checkpoints.all_steps(tmp_path) == [2, 3]
+  with pytest.raises(ValueError, match="step 3 already exists"):
+    checkpoints.save(tmp_path, state, step=3, metadata=metadata, data_state=None)
+  with pytest.raises(ValueError, match=r"metadata lacks \['vocab'\]"):
+    checkpoints.save(tmp_path, state, step=5, data_state=None,
+                     metadata={key: value for key, value in metadata.items() if key != "vocab"})
+  with pytest.raises(FileNotFoundError, match="no checkpoint at step 9"):
+    checkpoints.restore(tmp_path, state, step=9)
+  assert checkpoints.latest_step(tmp_path / "elsewhere") is None
+
+
+def test_check_compatible_names_the_mismatch(config, metadata):
+  stored = {**metadata, "step": 10}
+  bound = VOCAB.bind_placeholder("sort the bins")  # binding a reserved slot is allowed
+  checkpoints.check_compatible(stored, config, bound, action_bounds=ActionBounds(),
+                               image_size=IMAGE_SIZE, dataset_fingerprint={"prior": "abc"})
+
+  wider = tiny_cql_config(**{"critic.hidden_dims": (32, 64)})
+  with pytest.raises(ValueError, match=r"agent\.critic\.hidden_dims: \[32, 64\] here, \[32, 32\]"):
+    checkpoints.check_compatible(stored, wider, VOCAB)
+  with pytest.raises(ValueError, match=r"agent\.cql\.alpha"):
+    checkpoints.check_compatible(stored, tiny_cql_config(**{"cql.alpha": 1.0}), VOCAB)
+
+  renamed = TaskVocabulary.build(["close the drawer", "put the spoon in the pot"],
+                                 num_placeholders=1)
+  with pytest.raises(ValueError, match="task vocabulary mismatch at id 0: 'close the drawer'"):
+    checkpoints.check_compatible(stored, config, renamed)
+  with pytest.raises(ValueError, match="task vocabulary mismatch: 2 slots here, 3"):
+    checkpoints.check_compatible(stored, config, TaskVocabulary.build(["a", "b"]))
+  with pytest.raises(ValueError, match="task vocabulary mismatch with checkpoint step 10"):
+    checkpoints.check_compatible(stored, config, bound, exact_vocab=True)
+
+  with pytest.raises(ValueError, match="image_size mismatch .*: 64 here, 16"):
+    checkpoints.check_compatible(stored, config, VOCAB, image_size=64)
+  narrow = ActionBounds(low=(-0.02,) * 3 + (-0.25,) * 3 + (0.0,), high=(0.02,) * 3 + (0.25,) * 3
+                        + (1.0,))
+  with pytest.raises(ValueError, match="action_bounds mismatch"):
+    checkpoints.check_compatible(stored, config, VOCAB, action_bounds=narrow)
+  with pytest.raises(ValueError, match="dataset_fingerprint mismatch .*prior data is xyz here"):
+    checkpoints.check_compatible(stored, config, VOCAB, dataset_fingerprint={"prior": "xyz"})
+
+
+def test_config_json_round_trip_keeps_tuples(config):
+  restored = checkpoints.config_from_json(checkpoints.config_to_json(config))
+  assert restored.critic.hidden_dims == (32, 32)
+  assert isinstance(restored.encoder.stage_strides, tuple)
+  assert checkpoints.config_differences(checkpoints.config_to_json(restored),
+                                        checkpoints.config_to_json(config)) == []
+
+
+def test_load_policy_maps_raw_observations_to_raw_actions(tmp_path, config, state, metadata):
+  checkpoints.save(tmp_path, state, step=1, metadata=metadata, data_state=None)
+  policy = checkpoints.load_policy(str(tmp_path))
+  assert policy.step == 1 and policy.vocab == VOCAB and policy.image_size == IMAGE_SIZE
+  images = np.random.default_rng(0).integers(0, 256, (2, 2 * IMAGE_SIZE, 2 * IMAGE_SIZE, 3),
+                                              dtype=np.uint8)  # resized to the trained size
+  states = np.zeros((2, 7), np.float32)
+  actions = policy(images, states, "open the drawer")
+  bounds = ActionBounds()
+  assert actions.shape == (2, 7)
+  assert (actions >= np.asarray(bounds.low)).all() and (actions <= np.asarray(bounds.high)).all()
+  expected = cql.sample_actions(state, resize_frames(images, IMAGE_SIZE), states,
+                                VOCAB.one_hot(VOCAB.ids(["open the drawer"] * 2)), config=config)
+  np.testing.assert_allclose(actions, bounds.unnormalize(np.asarray(expected)), atol=1e-6)
+  with pytest.raises(ValueError, match="unknown task 'sort the bins'"):
+    policy(images, states, "sort the bins")

@@ -1,0 +1,318 @@
+"""The training loop: exact resume after a kill, fine-tuning from pre-training, refusals, NaN
+stops, metric logging, and the TF-free path. One tiny CQL agent, compiled once for all tests."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from ptr_jax import checkpoints, metrics_writer, train
+from ptr_jax.data import InMemoryDataset, TransitionConfig
+from tests.conftest import IMAGE_SIZE, tiny_cql_config
+from tests.data.toy_bridge import make_episode
+
+BATCH_SIZE = 8
+PRIOR_TASKS = ("put_spoon_in_pot", "open_drawer")
+TARGET_TASK = "put_carrot_on_plate"
+TRANSITIONS = TransitionConfig(image_size=IMAGE_SIZE)
+
+
+def episodes(tasks, first_id: int, length: int = 7, instruction: str = ""):
+  return [make_episode(first_id + i, "bridge_data_v2", "toykitchen2", task, instruction, length,
+                       image_size=IMAGE_SIZE) for i, task in enumerate(tasks)]
+
+
+def datasets():
+  prior = InMemoryDataset.from_episodes(episodes(PRIOR_TASKS * 2, 0), config=TRANSITIONS)
+  target = InMemoryDataset.from_episodes(episodes([TARGET_TASK] * 2, 10), config=TRANSITIONS)
+  return prior, target
+
+
+def make_data() -> train.TrainData:
+  """Fresh samplers (they hold the data positions) over the same tiny datasets."""
+  prior, target = datasets()
+  vocab = train.joint_vocabulary(train.dataset_tasks(prior), train.dataset_tasks(target),
+                                 num_placeholders=1)
+  return train.TrainData.from_datasets(prior, target, seed=0, vocab=vocab)
+
+
+def experiment_config(pretrain_steps: int = 6) -> ml_collections.ConfigDict:
+  def phase(num_steps, tau):
+    return dict(num_steps=num_steps, batch_size=BATCH_SIZE, tau=tau, log_every=2,
+                checkpoint_every=2, max_to_keep=0)
+  return ml_collections.ConfigDict(dict(seed=0, agent=tiny_cql_config(),
+                                        pretrain=phase(pretrain_steps, 1.0),
+                                        finetune=phase(2, 0.5), log=dict(wandb_project="")))
+
+
+class KillAtStep:
+  """A writer that 'kills' the run (KeyboardInterrupt) when asked to log `step`."""
+
+  def __init__(self, step: int):
+    self.step = step
+
+  def write(self, step, metrics):
+    del metrics
+    if step == self.step:
+      raise KeyboardInterrupt(f"killed at step {step}")
+
+  def close(self):
+    pass
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+  """An uninterrupted 6-step pre-training run, logged by the standard writer."""
+  workdir = str(tmp_path_factory.mktemp("pretrain"))
+  writer = metrics_writer.make_writer(workdir)
+  result = train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
+                       writer=writer, progress=False)
+  writer.close()
+  return result
+
+
+def params_of(state):
+  return jax.tree.leaves(jax.device_get((state.params, state.opt_states, state.target_params)))
+
+
+def test_killed_run_resumes_to_the_same_parameters(tmp_path, pretrained):
+  workdir = str(tmp_path)
+  with pytest.raises(KeyboardInterrupt):
+    train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
+                writer=KillAtStep(4), progress=False)
+  assert checkpoints.latest_step(workdir) == 2  # the kill hit before step 4 was saved
+
+  resumed = train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
+                        writer=None, progress=False)
+  assert resumed.step == 6 and int(resumed.state.step) == 6
+  for mine, theirs in zip(params_of(resumed.state), params_of(pretrained.state)):
+    np.testing.assert_array_equal(mine, theirs)
+  np.testing.assert_array_equal(jax.random.key_data(resumed.state.rng),
+                                jax.random.key_data(pretrained.state.rng))
+  _, _, resumed_data = checkpoints.restore(workdir)
+  _, _, reference_data = checkpoints.restore(pretrained.workdir)
+  assert resumed_data == reference_data
+  # Every run in this module used one compiled update.
+  assert train.compiled_update(experiment_config().agent)._cache_size() == 1
+
+
+def test_metrics_are_prefixed_and_written_as_jsonl_and_tensorboard(pretrained):
+  records = metrics_writer.read_jsonl(os.path.join(pretrained.workdir, "metrics.jsonl"))
+  assert [record["step"] for record in records] == [2, 4, 6]
+  for key in ("train/critic_loss", "train/actor_loss", "train/q_data", "data/tau",
+              "data/prior_count", "timer/steps_per_second", "timer/data_fraction"):
+    assert key in records[-1], key
+  assert records[-1]["data/prior_count"] == BATCH_SIZE
+  events = os.listdir(os.path.join(pretrained.workdir, "tensorboard"))
+  assert len(events) == 1 and events[0].startswith("events.out.tfevents.")
+  assert checkpoints.all_steps(pretrained.workdir) == [2, 4, 6]
+
+
+def test_finetuning_continues_the_pretrained_state(tmp_path, pretrained):
+  workdir = str(tmp_path)
+  writer = metrics_writer.make_writer(workdir, tensorboard=False)
+  result = train.train(experiment_config(), workdir, data=make_data(), phase="finetune",
+                       writer=writer, init_workdir=pretrained.workdir, progress=False)
+  writer.close()
+  assert result.step == 8 and int(result.state.step) == 8
+  # Adam's step count continued from pre-training: the optimiser state was carried over.
+  counts = [int(leaf) for path, leaf in jax.tree_util.tree_leaves_with_path(
+      result.state.opt_states) if "count" in jax.tree_util.keystr(path)]
+  assert counts and all(count == 8 for count in counts)
+  records = metrics_writer.read_jsonl(os.path.join(workdir, "metrics.jsonl"))
+  assert records[-1]["data/prior_count"] == BATCH_SIZE // 2
+  assert records[-1][f"data/task_count/{TARGET_TASK.replace('_', ' ')}"] > 0
+  metadata = checkpoints.restore_metadata(workdir)
+  assert metadata["phase"] == "finetune" and metadata["init"]["step"] == 6
+
+
+def test_finetuning_refuses_an_incompatible_config_or_vocabulary(tmp_path, pretrained):
+  config = experiment_config()
+  config.agent.critic.hidden_dims = (32, 16)
+  with pytest.raises(ValueError, match=r"agent config mismatch.*agent\.critic\.hidden_dims"):
+    train.train(config, str(tmp_path / "a"), data=make_data(), phase="finetune",
+                init_workdir=pretrained.workdir, progress=False)
+  # A prior without one of its tasks: the one-hot still has 3 slots, but the ids moved.
+  prior, target = datasets()
+  other_prior = dataclasses.replace(prior, task_ids=np.zeros_like(prior.task_ids))
+  vocab = train.joint_vocabulary(train.dataset_tasks(other_prior), train.dataset_tasks(target),
+                                 num_placeholders=2)
+  data = train.TrainData.from_datasets(other_prior, target, seed=0, vocab=vocab)
+  with pytest.raises(ValueError, match="task vocabulary mismatch at id 1"):
+    train.train(experiment_config(), str(tmp_path / "b"), data=data, phase="finetune",
+                init_workdir=pretrained.workdir, progress=False)
+  with pytest.raises(ValueError, match="holds a 'pretrain' run"):
+    train.train(experiment_config(), pretrained.workdir, data=make_data(), phase="finetune",
+                init_workdir=pretrained.workdir, progress=False)
+
+
+class PoisonedSampler:
+  """Delegates to a sampler, with NaN rewards from draw number `from_draw` (1-based) on."""
+
+  def __init__(self, sampler, from_draw: int):
+    self.sampler, self.from_draw, self.draws = sampler, from_draw, 0
+
+  def sample(self, count):
+    self.draws += 1
+    batch = self.sampler.sample(count)
+    if self.draws >= self.from_draw:
+      batch = batch._replace(rewards=np.full_like(batch.rewards, np.nan))
+    return batch
+
+  def get_state(self):
+    return self.sampler.get_state()
+
+  def set_state(self, state):
+    self.sampler.set_state(state)
+
+
+def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
+  data = make_data()
+  data = dataclasses.replace(data, prior=PoisonedSampler(data.prior, from_draw=3))
+  with pytest.raises(train.NonFiniteMetricsError,
+                     match=r"train/bellman_loss became non-finite .* at step 3.*train/critic_loss"
+                           r".*last good checkpoint is step 2"):
+    train.train(experiment_config(), str(tmp_path), data=data, phase="pretrain", progress=False)
+  assert checkpoints.all_steps(tmp_path) == [2]
+  state, _, _ = checkpoints.restore(tmp_path)
+  assert all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(jax.device_get(state.params)))
+
+
+def test_resume_refuses_other_data(tmp_path, pretrained):
+  prior, target = datasets()
+  shorter = prior.episodes_subset([0, 1, 2])
+  vocab = train.joint_vocabulary(train.dataset_tasks(prior), train.dataset_tasks(target),
+                                 num_placeholders=1)
+  data = train.TrainData.from_datasets(shorter, target, seed=0, vocab=vocab)
+  config = experiment_config(pretrain_steps=8)  # a longer run may resume: num_steps may change
+  with pytest.raises(ValueError, match="dataset_fingerprint mismatch .*prior data"):
+    train.train(config, pretrained.workdir, data=data, phase="pretrain", progress=False)
+  config.pretrain.batch_size = 4
+  with pytest.raises(ValueError, match=r"config mismatch .*pretrain\.batch_size: 4 here, 8"):
+    train.train(config, pretrained.workdir, data=make_data(), phase="pretrain", progress=False)
+
+
+def test_in_memory_path_imports_no_tensorflow():
+  code = "\n".join([
+      "import sys",
+      "sys.modules['tensorflow'] = None  # any import of TensorFlow now fails",
+      "from ptr_jax import checkpoints, evaluation, metrics_writer, reproduce, selection, train",
+      "from tests.test_train import make_data",
+      "data = make_data()",
+      "batch, metrics = train.BatchMixer(data.prior, data.target, train.MixingSchedule(0.5), 8,",
+      "                                  data.vocab).next()",
+      "assert batch.images.shape == (8, 16, 16, 3) and metrics['data/prior_count'] == 4",
+  ])
+  repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = {**os.environ, "PYTHONPATH": repo, "JAX_PLATFORMS": "cpu"}
+  result = subprocess.run([sys.executable, "-c", code], cwd=repo, env=env, capture_output=True,
+                          text=True, timeout=120)
+  assert result.returncode == 0, result.stderr[-3000:]
+
+
+def test_experiment_configs_switch_methods_and_set_the_paper_hyperparameters():
+  from experiments.configs import methods, ptr_bridge, ptr_sim
+  for method in methods.METHODS:
+    for module in (ptr_sim, ptr_bridge):
+      full, smoke = module.get_config(method), module.get_config(f"{method},smoke")
+      assert full.method == smoke.method == method
+      assert smoke.pretrain.num_steps <= 32 and smoke.pretrain.batch_size <= 8
+      alpha, discount, image_size = (1.0, 0.98, 64) if module is ptr_sim else (10.0, 0.96, 128)
+      assert full.data.image_size == image_size
+      if full.agent.kind == "cql" or method == "awbc":  # AW-BC's frozen critic is PTR's
+        critic_agent = full.agent if full.agent.kind == "cql" else full.agent.awbc.agent
+        assert (critic_agent.cql.alpha, critic_agent.discount) == (alpha, discount)
+  sim = {method: ptr_sim.get_config(method) for method in methods.METHODS}
+  assert sim["ptr"].finetune.enabled and sim["ptr"].pretrain.tau == 1.0
+  assert sim["cql_joint"].agent.kind == "cql" and sim["cql_joint"].pretrain.tau == 0.9
+  assert not sim["cql_joint"].finetune.enabled
+  assert sim["bc_target_only"].pretrain.tau == 0.0 and sim["bc_target_only"].data.prior_path is None
+  assert sim["bc_finetune"].agent.policy.kind == "deterministic"
+  assert sim["bc_finetune"].agent.policy.dropout_rate == 0.4
+  assert sim["ar_bc"].agent.policy.kind == "autoregressive"
+  assert sim["awbc"].agent.awbc.enabled and sim["awbc"].awbc_workdir is None
+  assert ptr_sim.get_config("ptr,retarget").data.target_path.endswith("retarget_target.npz")
+  assert ptr_bridge.get_config("ptr").data.prior_path is None  # a required placeholder
+  with pytest.raises(ValueError, match="expected one method"):
+    ptr_sim.get_config("ptr,bc_joint")
+
+
+def test_an_experiment_runs_from_its_config(tmp_path):
+  """pretrain -> finetune -> select -> evaluate, as the launchers run them, on toy data whose
+  target demos carry the bin-sort instruction (so the simulator can evaluate the policy)."""
+  import envs
+  from experiments.configs import ptr_sim
+  from ptr_jax import evaluation, selection
+  bin_sort = envs.suites.get_suite("bin_sort").target_tasks[0]
+  prior = episodes(PRIOR_TASKS * 2, 0)
+  target = episodes([TARGET_TASK] * 2, 10, instruction=bin_sort)
+  heldout = episodes([TARGET_TASK] * 2, 20, length=9, instruction=bin_sort)
+  config = ptr_sim.get_config("ptr,bin_sort,smoke")
+  config.agent = tiny_cql_config()  # the update the other tests compiled
+  for role, role_episodes in (("prior", prior), ("target", target), ("heldout", heldout)):
+    path = str(tmp_path / f"{role}.npz")
+    envs.save_episodes(path, role_episodes)
+    config.data[f"{role}_path"] = path
+  config.data.image_size = IMAGE_SIZE
+  for phase_config in (config.pretrain, config.finetune):
+    phase_config.update(num_steps=4, log_every=2, checkpoint_every=2, batch_size=BATCH_SIZE)
+  workdir = str(tmp_path / "run")
+  assert train.run(config, workdir, "pretrain", progress=False).step == 4
+  assert train.run(config, workdir, "finetune", progress=False).step == 8
+  record = selection.run(config, workdir)
+  assert record["selected_step"] in (6, 8)
+  config.eval.update(num_episodes=1, max_steps=2, num_videos=1, every_checkpoint=True)
+  result = evaluation.run(config, workdir)
+  assert result["step"] == record["selected_step"] and result["tasks"][0]["task"] == bin_sort
+  assert 0.0 <= result["success_rate"] <= 1.0 and len(result["tasks"][0]["video_paths"]) == 1
+  assert result["selection_vs_success"]["steps"] == [6, 8]
+  for name in ("metrics.jsonl", selection.SELECTION_FILE, selection.PLOT_FILE,
+               evaluation.EVAL_FILE):
+    assert os.path.exists(os.path.join(workdir, "finetune", name)), name
+
+
+def test_tensorboard_events_read_back_with_tensorflow(tmp_path):
+  tf = pytest.importorskip("tensorflow")
+  assert metrics_writer.crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
+  writer = metrics_writer.TensorBoardWriter(str(tmp_path))
+  writer.write(5, {"train/critic_loss": 1.5, "timer/steps_per_second": float("nan")})
+  writer.write(2**40, {"data/tau": 0.9})
+  writer.close()
+  events = list(tf.compat.v1.train.summary_iterator(writer.path))
+  assert events[0].file_version == "brain.Event:2"
+  scalars = [(event.step, {value.tag: value.simple_value for value in event.summary.value})
+             for event in events[1:]]
+  assert scalars[0][0] == 5 and scalars[0][1]["train/critic_loss"] == 1.5
+  assert np.isnan(scalars[0][1]["timer/steps_per_second"])
+  assert scalars[1] == (2**40, {"data/tau": pytest.approx(0.9)})
+
+
+def test_table_report_aggregates_seeds_with_intervals(tmp_path):
+  from ptr_jax import reproduce
+
+  def record(method, seed, successes, score):
+    return {"method": method, "seed": seed, "success_rate": successes / 10,
+            "tasks": [{"success_rate": successes / 10, "num_episodes": 10}],
+            "selection_score": score, "wall_seconds": 60.0}
+  records = [record("ptr", 0, 3, 0.5), record("ptr", 1, 5, 0.7), record("ptr", 2, 4, 0.6),
+             record("bc_finetune", 0, 1, None)]
+  rows = reproduce.aggregate(records)
+  assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
+  ptr, bc = rows
+  assert ptr["success_rate"] == pytest.approx(0.4) and ptr["episodes"] == 30
+  # t-interval over 3 seeds: t(0.975, 2) = 4.303, sd = 0.1.
+  assert ptr["ci95_half_width"] == pytest.approx(4.3027 * 0.1 / np.sqrt(3), rel=1e-3)
+  low, high = ptr["pooled_wilson_95"]
+  assert low < 0.4 < high and ptr["selection_score"] == pytest.approx(0.6)
+  assert np.isnan(bc["ci95_half_width"]) and bc["selection_score"] is None
+  path = reproduce.write_report(rows, str(tmp_path), title="test table", scale="unit test",
+                                paper={"ptr": (17.41, 1.77)})
+  text = open(path).read()
+  assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
+  assert "| 0.600 | n/a |" in text  # selection score; no every-checkpoint evaluation
+  assert os.path.exists(tmp_path / reproduce.CHART_FILE)
