@@ -37,10 +37,12 @@ def test_each_loss_reaches_only_its_subtree(cql_setup, batch):
   config, state = cql_setup
   _, prepared = cql._prepare(state, batch, config)
   reach = {"critic": {"critic"}, "actor": {"policy"}, "temperature": {"temperature"}}
+  grads_of = jax.jit(lambda params: {
+      term: jax.grad(lambda p: cql.loss_terms(p, state, batch, prepared, config=config)[0][term])(
+          params) for term in reach})
+  all_grads = grads_of(state.params)
   for term, subtrees in reach.items():
-    grads = jax.grad(lambda p: cql.loss_terms(p, state, batch, prepared, config=config)[0][term])(
-        state.params)
-    for name, grad in grads.items():
+    for name, grad in all_grads[term].items():
       assert (_max_abs(grad) > 0) == (name in subtrees), (term, name)
 
 

@@ -84,8 +84,8 @@ def _ensemble_inputs(batch=5):
 def test_ensemble_members_differ_and_equal_separately_built_critics():
   images, tasks, actions = _ensemble_inputs()
   ensemble = networks.CriticEnsemble(encoder=ENCODER, head=HEAD, num_qs=2)
-  params = ensemble.init(jax.random.key(0), images, tasks, actions)["params"]
-  q = ensemble.apply({"params": params}, images, tasks, actions)
+  params = jax.jit(ensemble.init)(jax.random.key(0), images, tasks, actions)["params"]
+  q = jax.jit(ensemble.apply)({"params": params}, images, tasks, actions)
   assert q.shape == (2, 5)
   assert not np.allclose(q[0], q[1])  # split param rngs: members start different
   for leaf in jax.tree.leaves(params):  # the encoder is inside the vmap: every leaf is stacked
@@ -93,7 +93,7 @@ def test_ensemble_members_differ_and_equal_separately_built_critics():
   single = networks.Critic(encoder=ENCODER, head=HEAD)
   for member in range(2):
     member_params = jax.tree.map(lambda x: x[member], params)
-    q_single = single.apply({"params": member_params}, images, tasks, actions)
+    q_single = jax.jit(single.apply)({"params": member_params}, images, tasks, actions)
     np.testing.assert_allclose(np.asarray(q_single), np.asarray(q[member]), rtol=1e-5, atol=1e-6)
 
 
