@@ -1,8 +1,8 @@
 """Data-parallel weak scaling of the CQL update: a fixed batch per device over 1, 2, 4 ... devices.
 
-    python benchmarks/scaling.py --devices=1,2,4                 # ResNet-34, 128x128, 64 per device
+    python -m benchmarks.scaling --devices=1,2,4                 # ResNet-34, 128x128, 64 per device
     XLA_FLAGS=--xla_force_host_platform_device_count=4 JAX_PLATFORMS=cpu \\
-        python benchmarks/scaling.py --settings=tiny --devices=1,2,4   # a CPU smoke run
+        python -m benchmarks.scaling --settings=tiny --devices=1,2,4   # a CPU smoke run
 
 For each device count N the global batch is N * per-device batch, split over a 1-D "data" mesh
 (ptr_jax.parallel); the state is replicated and the step is the same jitted update as on one
@@ -25,8 +25,8 @@ import jax
 import numpy as np
 
 from ptr_jax import parallel
+from benchmarks.synthetic import random_batch
 from ptr_jax.agents import configs, cql
-from ptr_jax.types import Batch
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("settings", "paper", "paper | tiny")
@@ -40,20 +40,6 @@ flags.DEFINE_string("json_out", "", "also write the rows as JSON here")
 
 # name: (architecture, image size, per-device batch)
 SETTINGS = {"paper": ("resnet34", 128, 64), "tiny": ("small_conv", 32, 8)}
-
-
-def random_batch(rng: np.random.Generator, batch_size: int, image_size: int,
-                 num_tasks: int = 16) -> Batch:
-  shape = (batch_size, image_size, image_size, 3)
-  return Batch(
-      images=rng.integers(0, 256, shape, dtype=np.uint8),
-      states=rng.normal(size=(batch_size, 7)).astype(np.float32),
-      actions=rng.uniform(-1, 1, (batch_size, 7)).astype(np.float32),
-      rewards=np.where(rng.random(batch_size) < 0.1, 10.0, -1.0).astype(np.float32),
-      masks=(rng.random(batch_size) > 0.1).astype(np.float32),
-      next_images=rng.integers(0, 256, shape, dtype=np.uint8),
-      next_states=rng.normal(size=(batch_size, 7)).astype(np.float32),
-      tasks=np.eye(num_tasks, dtype=np.float32)[rng.integers(0, num_tasks, batch_size)])
 
 
 def measure(config, num_devices: int, per_device_batch: int, image_size: int) -> dict:

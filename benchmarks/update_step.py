@@ -1,7 +1,7 @@
 """Learner throughput: update steps/s, ms/step, FLOPs/step and the fraction of the card's peak.
 
-    python benchmarks/update_step.py                       # the paper's setting + bf16 batches
-    python benchmarks/update_step.py --settings=tiny       # a CPU smoke run
+    python -m benchmarks.update_step                       # the paper's setting + bf16 batches
+    python -m benchmarks.update_step --settings=tiny       # a CPU smoke run
 
 FLOPs are counted on the lowered (pre-optimisation) HLO: after GPU compilation XLA's cost
 analysis no longer counts the convolutions that it hands to cuDNN. Batches are random but
@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.synthetic import random_batch
 from ptr_jax.agents import configs, cql
-from ptr_jax.types import Batch
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("settings", "paper", "paper | tiny | comma-separated names from SETTINGS")
@@ -44,19 +44,6 @@ SETTINGS = {
     "tiny": ("small_conv", 32, 8, False, "float32"),
 }
 GROUPS = {"paper": [k for k in SETTINGS if k != "tiny"], "tiny": ["tiny"]}
-
-
-def random_batch(rng: np.random.Generator, batch_size: int, image_size: int, num_tasks: int = 16):
-  shape = (batch_size, image_size, image_size, 3)
-  return Batch(
-      images=rng.integers(0, 256, shape, dtype=np.uint8),
-      states=rng.normal(size=(batch_size, 7)).astype(np.float32),
-      actions=rng.uniform(-1, 1, (batch_size, 7)).astype(np.float32),
-      rewards=np.where(rng.random(batch_size) < 0.1, 10.0, -1.0).astype(np.float32),
-      masks=(rng.random(batch_size) > 0.1).astype(np.float32),
-      next_images=rng.integers(0, 256, shape, dtype=np.uint8),
-      next_states=rng.normal(size=(batch_size, 7)).astype(np.float32),
-      tasks=np.eye(num_tasks, dtype=np.float32)[rng.integers(0, num_tasks, batch_size)])
 
 
 def measure(name: str) -> dict:
