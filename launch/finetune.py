@@ -8,6 +8,10 @@ the very same agent and optimiser state, after checking that the config and task
 are compatible. Writes <workdir>/finetune/: orbax checkpoints (all kept, for checkpoint
 selection), metrics.jsonl and TensorBoard events. Re-running the same command resumes from the
 latest fine-tuning checkpoint.
+
+Data parallelism over all local devices: --config.mesh.num_devices=0 (or N; batch sizes must be
+multiples of the device count). Several hosts: the same command on every host with
+--config.mesh.multi_host=True (jax.distributed is started here, before any other jax call).
 """
 
 import json
@@ -15,7 +19,7 @@ import json
 from absl import app, flags
 from ml_collections import config_flags
 
-from ptr_jax import train
+from ptr_jax import parallel, train
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
@@ -27,8 +31,11 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Experiment directory (one per m
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  config = _CONFIG.value
+  if "mesh" in config:  # before any other jax call
+    parallel.initialize_distributed(config.mesh)
   train.hide_gpus_from_tensorflow()
-  result = train.run(_CONFIG.value, _WORKDIR.value, "finetune")
+  result = train.run(config, _WORKDIR.value, "finetune")
   print(json.dumps({"phase": "finetune", "step": result.step, "workdir": result.workdir}))
 
 

@@ -5,6 +5,10 @@ r"""Phase 1: pre-train from scratch (PTR's multi-task CQL, or any baseline's sin
 
 Writes <workdir>/pretrain/: orbax checkpoints, metrics.jsonl and TensorBoard events. Re-running
 the same command resumes from the latest checkpoint.
+
+Data parallelism over all local devices: --config.mesh.num_devices=0 (or N; batch sizes must be
+multiples of the device count). Several hosts: the same command on every host with
+--config.mesh.multi_host=True (jax.distributed is started here, before any other jax call).
 """
 
 import json
@@ -12,7 +16,7 @@ import json
 from absl import app, flags
 from ml_collections import config_flags
 
-from ptr_jax import train
+from ptr_jax import parallel, train
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
@@ -24,8 +28,11 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Experiment directory (one per m
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  config = _CONFIG.value
+  if "mesh" in config:  # before any other jax call
+    parallel.initialize_distributed(config.mesh)
   train.hide_gpus_from_tensorflow()
-  result = train.run(_CONFIG.value, _WORKDIR.value, "pretrain")
+  result = train.run(config, _WORKDIR.value, "pretrain")
   print(json.dumps({"phase": "pretrain", "step": result.step, "workdir": result.workdir}))
 
 

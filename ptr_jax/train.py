@@ -33,6 +33,18 @@ NaN or Inf; log and checkpoint steps check the record, so a broken run raises
 `NonFiniteMetricsError` naming the metric and the step, before it could save a broken state:
 the last good checkpoint stays the latest.
 
+Devices. `config.mesh` (optional; `parallel.mesh_from_config`) selects data parallelism: with
+num_devices 1 (the default) on one host, or no `mesh` entry, the loop runs on one device exactly
+as it always has; num_devices > 1 (0 = all) replicates the state over a 1-D "data" mesh and
+splits every batch's rows over it (`ptr_jax.parallel`), so phase batch sizes must be multiples
+of the device count. The step computes what one device computes on the same global batch (to
+float rounding). Checkpoints hold the state whole, so a run resumes under any device count.
+On several hosts (mesh.multi_host; the launcher calls `parallel.initialize_distributed`), `data`
+holds this host's share (`experiment_data` splits it by whole episodes) and each host draws its
+part of every global batch (`parallel.host_mixer`: exactly floor(B * tau) prior rows over all
+hosts); a resumed multi-host run restores every host's samplers from process 0's saved state, so
+its data stream is a fresh draw, not the exact continuation.
+
 This module imports no TensorFlow: data held in memory (`InMemoryDataset`) trains without it.
 """
 
@@ -51,8 +63,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tqdm
+from jax.sharding import Mesh
 
-from ptr_jax import checkpoints, metrics_writer
+from ptr_jax import checkpoints, metrics_writer, parallel
 from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState
 from ptr_jax.data.index import EpisodeFilter
@@ -134,8 +147,12 @@ def fingerprint_source(source) -> str:
   if records is None:
     raise TypeError(f"cannot fingerprint a {type(source).__name__}: expected an InMemorySampler "
                     "or an RldsTransitionSource")
+  return _fingerprint_records(records, source.config)
+
+
+def _fingerprint_records(records, transitions: TransitionConfig) -> str:
   digest = hashlib.sha256("\n".join(record.key for record in records).encode())
-  digest.update(repr(source.config).encode())
+  digest.update(repr(transitions).encode())
   return digest.hexdigest()[:16]
 
 
@@ -203,17 +220,26 @@ class TrainResult:
   workdir: str
 
 
-_COMPILED_UPDATES: dict[tuple[str, str], Callable] = {}
+_COMPILED_UPDATES: dict[tuple[str, str, Mesh | None], Callable] = {}
 
 
-def compiled_update(agent_config) -> Callable:
-  """jax.jit(agent.update) for `agent_config` with the state donated, built once per process and
-  config (a notebook or test that trains twice compiles once)."""
-  key = (agent_config.kind, agent_config.to_json_best_effort(sort_keys=True))
+def compiled_update(agent_config, mesh: Mesh | None = None,
+                    state: AgentState | None = None) -> Callable:
+  """jax.jit(agent.update) for `agent_config` with the state donated, built once per process,
+  config and mesh (a notebook or test that trains twice compiles once).
+
+  mesh: None for one device; else the step is `parallel.jit_update` on `mesh` (state replicated,
+  batch rows split), and `state` (any state of this agent config) gives the state's structure.
+  """
+  key = (agent_config.kind, agent_config.to_json_best_effort(sort_keys=True), mesh)
   if key not in _COMPILED_UPDATES:
-    agent = get_agent(agent_config.kind)
-    _COMPILED_UPDATES[key] = jax.jit(functools.partial(agent.update, config=agent_config),
-                                     donate_argnums=0)
+    update = functools.partial(get_agent(agent_config.kind).update, config=agent_config)
+    if mesh is None:
+      _COMPILED_UPDATES[key] = jax.jit(update, donate_argnums=0)
+    elif state is None:
+      raise ValueError("compiled_update: a mesh needs `state` for the state shardings")
+    else:
+      _COMPILED_UPDATES[key] = parallel.jit_update(update, mesh, state)
   return _COMPILED_UPDATES[key]
 
 
@@ -275,14 +301,22 @@ def _metadata(config, phase: str, data: TrainData, init: dict | None) -> dict:
 
 
 def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_factory,
-                   init_workdir: str | None, frozen_agent: AgentState | None):
+                   init_workdir: str | None, frozen_agent: AgentState | None,
+                   mesh: Mesh | None):
   """(state, mixer, init) for a fresh or resumed run; init = {"workdir", "step"} of the
-  checkpoint fine-tuning started from (None when pre-training)."""
+  checkpoint fine-tuning started from (None when pre-training). The state is on the first local
+  device, or replicated over `mesh` when one is given."""
   agent_config = config.agent
 
   def template():
     return checkpoints.abstract_state(agent_config, vocab_size=data.vocab.size,
                                       image_size=data.transitions.image_size)
+
+  def restore(source_workdir: str, step: int):
+    # Onto the mesh whatever device count wrote the checkpoint (orbax stores whole arrays).
+    target = template()
+    shardings = None if mesh is None else parallel.state_shardings(target, mesh)
+    return checkpoints.restore(source_workdir, target, step=step, shardings=shardings)
 
   # Compatibility is checked on the metadata first: a mismatched config would otherwise fail
   # inside orbax with a shape error instead of naming the field.
@@ -296,7 +330,7 @@ def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_fact
         image_size=data.transitions.image_size, dataset_fingerprint=data.fingerprint,
         exact_vocab=True, experiment_config=config,
         experiment_ignore=_resume_ignore(config, phase))
-    state, metadata, data_state = checkpoints.restore(workdir, template(), step=metadata["step"])
+    state, metadata, data_state = restore(workdir, metadata["step"])
     init = metadata["init"]
     mixer = mixer_factory(init["step"] if init else 0)
     mixer.set_state(data_state)
@@ -309,7 +343,7 @@ def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_fact
     checkpoints.check_compatible(metadata, agent_config, data.vocab,
                                  action_bounds=data.transitions.action_bounds,
                                  image_size=data.transitions.image_size)
-    state, metadata, _ = checkpoints.restore(init_workdir, template(), step=metadata["step"])
+    state, metadata, _ = restore(init_workdir, metadata["step"])
     prior_fingerprint = (metadata.get("dataset_fingerprint") or {}).get("prior")
     if prior_fingerprint and prior_fingerprint != data.fingerprint.get("prior", prior_fingerprint):
       logging.warning("fine-tuning on prior data (%s) other than pre-training's (%s)",
@@ -325,6 +359,8 @@ def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_fact
   rng = jax.random.key(config.seed)
   extra = (frozen_agent,) if agent_config.kind == "bc" and agent_config.awbc.enabled else ()
   state = agent.create(agent_config, rng, batch, *extra)
+  if mesh is not None:
+    return parallel.put_state(state, mesh), mixer_factory(0), None
   # Committed to the device a restore places it on, so fresh and resumed runs share one
   # compiled update (jit keys its cache on whether arguments are committed).
   return jax.device_put(state, jax.local_devices()[0]), mixer_factory(0), None
@@ -339,7 +375,10 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
   writer: receives train/, data/ and timer/ metrics every `log_every` steps (None: not logged);
   init_workdir: the run fine-tuning continues (phase "finetune" only);
   frozen_agent: the fine-tuned PTR state whose critic weights AW-BC (config.agent.awbc).
-  Raises NonFiniteMetricsError on NaN/Inf metrics and ValueError on an incompatible checkpoint.
+  config.mesh (optional) selects the devices (see the module docstring); on several hosts `data`
+  is this host's share and batch_size stays the global batch size.
+  Raises NonFiniteMetricsError on NaN/Inf metrics and ValueError on an incompatible checkpoint
+  or a batch size that the device count does not divide.
   """
   if phase not in PHASES:
     raise ValueError(f"unknown phase {phase!r}; expected one of {PHASES}")
@@ -347,17 +386,25 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
   for key in ("log_every", "checkpoint_every", "batch_size"):
     if phase_config[key] < 1:
       raise ValueError(f"config.{phase}.{key} must be >= 1, got {phase_config[key]}")
+  mesh = parallel.mesh_from_config(config.get("mesh"))
+  if mesh is not None and phase_config.batch_size % mesh.size:
+    raise ValueError(f"config.{phase}.batch_size={phase_config.batch_size} is not divisible by "
+                     f"the {mesh.size} devices of config.mesh (num_devices="
+                     f"{config.mesh.get('num_devices', 1)}); use a multiple of {mesh.size}")
 
   def mixer_factory(init_step: int) -> BatchMixer:
-    return BatchMixer(data.prior, data.target, _schedule(phase_config, init_step),
-                      phase_config.batch_size, data.vocab)
+    schedule = _schedule(phase_config, init_step)
+    if jax.process_count() > 1:  # this host's rows of each global batch
+      return parallel.host_mixer(data.prior, data.target, schedule, phase_config.batch_size,
+                                 data.vocab)
+    return BatchMixer(data.prior, data.target, schedule, phase_config.batch_size, data.vocab)
 
   state, mixer, init = _initial_state(config, workdir, phase, data, mixer_factory, init_workdir,
-                                      frozen_agent)
+                                      frozen_agent, mesh)
   start_step = int(jax.device_get(state.step))
   end_step = (init["step"] if init else 0) + phase_config.num_steps
   metadata = _metadata(config, phase, data, init)
-  update = compiled_update(config.agent)
+  update = compiled_update(config.agent, mesh, state)
   max_to_keep = phase_config.max_to_keep or None
   first_bad_step = None
   last_metrics: dict[str, float] = {}
@@ -368,12 +415,13 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
     for step in range(start_step + 1, end_step + 1):  # `step` = state.step after this update
       data_start = time.perf_counter()
       batch, data_metrics = mixer.next()
-      batch = jax.device_put(batch)
+      batch = jax.device_put(batch) if mesh is None else parallel.shard_batch(batch, mesh)
       data_seconds += time.perf_counter() - data_start
       with jax.transfer_guard("disallow"):  # no hidden host<->device copies in the hot loop
         state, metrics = update(state, batch)
         if first_bad_step is None:
-          first_bad_step = jax.device_put({name: np.int32(-1) for name in metrics})
+          first_bad_step = jax.device_put({name: np.int32(-1) for name in metrics},
+                                          None if mesh is None else parallel.replicated(mesh))
         first_bad_step = _track_nonfinite(first_bad_step, metrics, state.step)
       interval_steps += 1
       bar.update(1)
@@ -475,6 +523,10 @@ def experiment_data(config, phase: str = "pretrain"
   batches of the phase's prior rows floor(B * tau)) instead of held in memory: bridge at 128x128
   would take ~100 GiB of RAM. Its resumed stream is a fresh shuffle, not the exact
   continuation (see RldsTransitionSource).
+
+  On several hosts (jax.process_count() > 1) the samplers draw from this host's whole episodes
+  only (`parallel.process_share`, `parallel.host_share`; the streamed prior reads only this
+  host's records), while the fingerprint stays the whole data's, the same on every host.
   """
   data_config = config.data
   stream = bool(data_config.get("stream_prior")) and bool(data_config.prior_path)
@@ -489,20 +541,36 @@ def experiment_data(config, phase: str = "pretrain"
                            num_placeholders=data_config.num_placeholders,
                            aliases=dict(data_config.target_aliases))
   heldout = with_vocabulary(heldout, vocab) if heldout is not None else None
+  multi_host = jax.process_count() > 1
   if not stream:
-    return TrainData.from_datasets(prior, target, seed=config.seed, vocab=vocab), heldout
+    data = TrainData.from_datasets(prior, target, seed=config.seed, vocab=vocab)
+    if multi_host:
+      data = dataclasses.replace(data, **{
+          role: seeded_sampler(parallel.process_share(dataset), vocab, seed=config.seed, role=role)
+          for role, dataset in (("prior", prior), ("target", target)) if dataset is not None})
+    return data, heldout
   from ptr_jax.data import pipeline  # pylint: disable=import-outside-toplevel
   phase_config = config[phase]
   prior_rows = MixingSchedule(tau=phase_config.tau).prior_count(0, phase_config.batch_size)
+  # Of the whole data (what from_sources computes on one host), before the host split.
+  fingerprint = {"prior": _fingerprint_records(records, transitions)}
+  if target is not None:
+    target = with_vocabulary(target, vocab)
+    fingerprint["target"] = fingerprint_dataset(target)
+  if multi_host:
+    records = parallel.host_share(records, [record.length for record in records])
+    prior_rows = parallel.share_of(prior_rows, jax.process_index(), jax.process_count())
   source = pipeline.RldsTransitionSource(
       index, records, vocab, transitions, pipeline.PipelineConfig(
           batch_size=max(1, prior_rows), shuffle_buffer=data_config.shuffle_buffer,
           num_threads=data_config.num_threads, ram_budget_gb=data_config.ram_budget_gb,
           seed=config.seed))
-  target_sampler = (seeded_sampler(target, vocab, seed=config.seed, role="target")
-                    if target is not None else None)
-  return TrainData.from_sources(source, target_sampler, vocab=vocab,
-                                transitions=transitions), heldout
+  target_sampler = None
+  if target is not None:
+    target_sampler = seeded_sampler(parallel.process_share(target) if multi_host else target,
+                                    vocab, seed=config.seed, role="target")
+  return TrainData(prior=source, target=target_sampler, vocab=vocab, transitions=transitions,
+                   fingerprint=fingerprint), heldout
 
 
 def _awbc_frozen_agent(config, data: TrainData) -> AgentState:

@@ -9,6 +9,9 @@ while it trains the same state on its own single device. The worker restores WOR
 state the test saved on 1 device) onto 4 devices, takes NUM_STEPS data-parallel steps on the
 global batches `batch(i)`, writes what the test compares (WORKDIR/four_devices_step*.npz, a
 checkpoint WORKDIR/four_devices) and prints one JSON line of results. Any failure exits non-zero.
+It also runs `train.train` from `train_config(NUM_DEVICES)` (the config switch), whose final
+state the test compares with the same run on 1 device, and leaves a 4-device run stopped at step
+TRAIN_STEPS / 2 (WORKDIR/train_half) for the test to resume on 1 device.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import shutil
 import sys
 
 import jax
@@ -24,16 +28,30 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from ptr_jax import checkpoints, parallel  # noqa: E402
+from experiments.configs import ptr_sim  # noqa: E402
+from ptr_jax import checkpoints, parallel, train  # noqa: E402
 from ptr_jax.agents import cql  # noqa: E402
 from ptr_jax.agents.augment import augment  # noqa: E402
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig  # noqa: E402
 from ptr_jax.types import ActionBounds  # noqa: E402
-from tests import conftest  # noqa: E402
+from tests import conftest, test_train  # noqa: E402
 from tests.data.toy_bridge import make_episode  # noqa: E402
 
 NUM_DEVICES = 4
 NUM_STEPS = 3
+TRAIN_STEPS = 4
+
+
+def train_config(num_devices: int, num_steps: int = TRAIN_STEPS):
+  """The ptr_sim smoke config at test_train's scale (its tiny agent, 16x16 images, batch 8, a
+  checkpoint every 2 steps) with mesh.num_devices = num_devices."""
+  config = ptr_sim.get_config("ptr,smoke")
+  config.agent = conftest.tiny_cql_config()  # the update test_train compiles
+  config.data.image_size = conftest.IMAGE_SIZE
+  config.pretrain.update(num_steps=num_steps, batch_size=test_train.BATCH_SIZE, log_every=2,
+                         checkpoint_every=2)
+  config.mesh.num_devices = num_devices
+  return config
 
 
 def batch(step: int):
@@ -213,6 +231,37 @@ def check_sharded_dataset() -> dict:
   return results
 
 
+def check_train(workdir: str) -> dict:
+  """train() on 4 devices from the config switch: a whole run, and one stopped halfway (copied
+  for the test to resume on 1 device) that resumes here on 4 devices."""
+  whole = train.train(train_config(NUM_DEVICES), os.path.join(workdir, "train_four_devices"),
+                      data=test_train.make_data(), progress=False)
+  save_leaves(os.path.join(workdir, "train_four_devices.npz"), whole.state)
+  half = os.path.join(workdir, "train_half_four_devices")
+  train.train(train_config(NUM_DEVICES, TRAIN_STEPS // 2), half, data=test_train.make_data(),
+              progress=False)
+  shutil.copytree(half, os.path.join(workdir, "train_half"))
+  compiles = []  # XLA compilations from here on
+  jax.monitoring.register_event_duration_secs_listener(
+      lambda event, seconds, **kwargs: compiles.append(event)
+      if event == "/jax/core/compile/backend_compile_duration" else None)
+  resumed = train.train(train_config(NUM_DEVICES), half, data=test_train.make_data(),
+                        progress=False)
+  results = dict(train_step=whole.step, train_replicated=on_all_devices(whole.state),
+                 train_resumed_difference=max_leaf_difference(
+                     os.path.join(workdir, "train_four_devices.npz"), resumed.state),
+                 train_resume_compiles=len(compiles))
+  indivisible = train_config(NUM_DEVICES)
+  indivisible.pretrain.batch_size = 6
+  try:
+    train.train(indivisible, os.path.join(workdir, "indivisible"), data=test_train.make_data(),
+                progress=False)
+    results["train_indivisible_error"] = None
+  except ValueError as error:
+    results["train_indivisible_error"] = str(error)
+  return results
+
+
 def main(argv):
   if len(argv) != 2:
     raise SystemExit("usage: parallel_worker.py WORKDIR")
@@ -223,6 +272,7 @@ def main(argv):
   results.update(check_update(argv[1]))
   results.update(check_augment_randomness())
   results.update(check_sharded_dataset())
+  results.update(check_train(argv[1]))
   print(json.dumps(results))
 
 

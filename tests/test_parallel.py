@@ -1,5 +1,6 @@
 """Data parallelism (ptr_jax.parallel): 4 simulated devices against 1, checkpoints across device
-counts, host shares and exact mixing counts per global batch.
+counts, host shares and exact mixing counts per global batch, and train() on 4 devices from the
+config switch (config.mesh) against 1.
 
 The 4-device checks need XLA_FLAGS=--xla_force_host_platform_device_count=4 before jax starts, so
 they run in one subprocess (tests/parallel_worker.py) whose JSON results the tests below read;
@@ -17,10 +18,11 @@ import ml_collections
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints, parallel
+from experiments.configs import ptr_sim
+from ptr_jax import checkpoints, parallel, train
 from ptr_jax.agents import cql
 from ptr_jax.data import InMemoryDataset, MixingSchedule, TaskVocabulary, TransitionConfig
-from tests import conftest, parallel_worker
+from tests import conftest, parallel_worker, test_train
 from tests.data.toy_bridge import make_episode
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -30,8 +32,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def runs(tmp_path_factory):
   """The same state trained NUM_STEPS steps on 4 devices (the worker) and on 1 (here), at once.
 
-  Returns (worker results, workdir, reference) where reference holds this process's metrics and
-  leaf dumps after steps 1 and NUM_STEPS.
+  Returns (worker results, workdir, reference) where reference holds this process's metrics,
+  states after steps 1 and NUM_STEPS, and "train": the TrainResult of train_config(1).
   """
   config = conftest.tiny_cql_config()
   state = cql.create(config, jax.random.key(7), conftest.random_batch())
@@ -54,6 +56,9 @@ def runs(tmp_path_factory):
       state, metrics = update(state, parallel_worker.batch(i))
       reference["metrics"].append({key: float(value) for key, value in metrics.items()})
       reference[f"step{i + 1}"] = state
+    reference["train"] = train.train(parallel_worker.train_config(1),
+                                     os.path.join(workdir, "train"), data=test_train.make_data(),
+                                     progress=False)
     stdout, stderr = process.communicate(timeout=600)
   finally:
     if process.poll() is None:
@@ -122,6 +127,32 @@ def test_checkpoint_from_four_devices_restores_on_one(runs):
   assert int(restored.step) == parallel_worker.NUM_STEPS
 
 
+def test_training_on_four_devices_from_the_config_switch_matches_one_device(runs):
+  results, workdir, reference = runs
+  assert results["train_step"] == reference["train"].step == parallel_worker.TRAIN_STEPS
+  assert parallel_worker.max_leaf_difference(os.path.join(workdir, "train_four_devices.npz"),
+                                             reference["train"].state) < 1e-4
+  assert results["train_replicated"]
+  # Stopped at step 2 and resumed on 4 devices: exactly the uninterrupted 4-device run.
+  assert results["train_resumed_difference"] == 0.0
+  assert results["train_resume_compiles"] == 0  # the resumed run reused the fresh runs' step
+  assert "batch_size=6 is not divisible by the 4 devices" in results["train_indivisible_error"]
+
+
+def test_training_checkpointed_on_four_devices_resumes_on_one(runs):
+  _, workdir, reference = runs
+  half = os.path.join(workdir, "train_half")
+  assert checkpoints.latest_step(half) == parallel_worker.TRAIN_STEPS // 2
+  resumed = train.train(parallel_worker.train_config(1), half, data=test_train.make_data(),
+                        progress=False)
+  assert resumed.step == parallel_worker.TRAIN_STEPS
+  assert {device for leaf in jax.tree.leaves(resumed.state) for device in leaf.devices()} == {
+      jax.devices()[0]}
+  dump = os.path.join(workdir, "train_resumed_on_one.npz")
+  parallel_worker.save_leaves(dump, resumed.state)
+  assert parallel_worker.max_leaf_difference(dump, reference["train"].state) < 1e-4
+
+
 def test_sharded_dataset_keeps_exact_global_mixing(runs):
   results, _, _ = runs
   assert results["prior_counts"] == results["expected_prior_counts"]
@@ -180,6 +211,7 @@ def test_two_hosts_feed_one_global_batch():
 
 def test_single_device_stays_the_default():
   assert parallel.mesh_from_config(None) is None
+  assert parallel.mesh_from_config(ptr_sim.get_config("ptr").mesh) is None
   assert parallel.mesh_from_config(ml_collections.ConfigDict(
       dict(num_devices=1, multi_host=False))) is None
   assert parallel.mesh_from_config(ml_collections.ConfigDict(

@@ -84,7 +84,7 @@ def experiment_config(method: str, *, cql_agent: ml_collections.ConfigDict, arch
                       pretrain_steps: int, finetune_steps: int, batch_size: int, tau: float,
                       log_every: int, pretrain_checkpoint_every: int,
                       finetune_checkpoint_every: int) -> ml_collections.ConfigDict:
-  """seed, method, agent, pretrain, finetune (and awbc_workdir) for one method."""
+  """seed, method, agent, pretrain, finetune, mesh (and awbc_workdir) for one method."""
   if method not in _SWITCHES:
     raise ValueError(f"unknown method {method!r}; expected one of {list(METHODS)}")
   _, schedule, two_phase = _SWITCHES[method]
@@ -105,7 +105,17 @@ def experiment_config(method: str, *, cql_agent: ml_collections.ConfigDict, arch
   # Another run's phase workdir to fine-tune from (default: <workdir>/pretrain).
   config.finetune.init_workdir = ml_collections.config_dict.placeholder(str)
   config.awbc_workdir = ml_collections.config_dict.placeholder(str)  # AW-BC: <PTR run>/finetune
+  config.mesh = mesh_config()
   return config
+
+
+def mesh_config() -> ml_collections.ConfigDict:
+  """Devices for `ptr_jax.parallel.mesh_from_config`: num_devices 1 = the single-device path,
+  N > 1 = data parallelism over the first N devices, 0 = all devices (batch sizes must be
+  multiples of the device count). multi_host starts jax.distributed in the launcher; an empty
+  coordinator_address, num_processes 0 and process_id -1 are detected from the cluster."""
+  return ml_collections.ConfigDict(dict(num_devices=1, multi_host=False, coordinator_address="",
+                                        num_processes=0, process_id=-1))
 
 
 def uses_prior_data(method: str) -> bool:
