@@ -31,6 +31,7 @@ flags.DEFINE_integer("repeats", 5, "timed repeats (the median is reported)")
 flags.DEFINE_float("peak_tflops_fp32", 494.7, "card peak for float32 work (H100 SXM dense TF32)")
 flags.DEFINE_float("peak_tflops_bf16", 989.4, "card peak for bfloat16 work (H100 SXM dense)")
 flags.DEFINE_string("json_out", "", "also write the rows as JSON here")
+flags.DEFINE_bool("flops_only", False, "count FLOPs per step on the lowered HLO, time nothing")
 
 # name: (architecture, image size, batch, share_encoder, compute dtype)
 SETTINGS = {
@@ -56,6 +57,9 @@ def measure(name: str) -> dict:
   step = jax.jit(functools.partial(cql.update, config=config), donate_argnums=0)
   lowered = step.lower(state, batch)
   flops = (lowered.cost_analysis() or {}).get("flops", float("nan"))
+  if FLAGS.flops_only:
+    return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
+                share_encoder=share_encoder, dtype=dtype, tflop_per_step=flops / 1e12)
   compiled = lowered.compile()
   for _ in range(3):
     state, metrics = compiled(state, batch)
@@ -88,6 +92,8 @@ def main(argv):
     row = measure(name)
     rows.append(row)
     print(json.dumps(row), flush=True)
+  if FLAGS.flops_only:
+    return
   header = ("setting", "steps/s", "ms/step", "spread ms", "TFLOP/step", "TFLOP/s", "of peak")
   print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
   for r in rows:
