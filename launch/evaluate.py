@@ -9,27 +9,22 @@ Uses the checkpoint that launch.select_checkpoint chose (else the last one) of <
 
 import json
 
-from absl import app, flags
-from ml_collections import config_flags
+from absl import app
 
-from ptr_jax import evaluation, train
+from launch import common
+from ptr_jax import evaluation
 
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
-    lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Experiment directory of the run to evaluate.",
-                               required=True)
+_CONFIG, _WORKDIR = common.experiment_flags(
+    "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
+    "Experiment directory of the run to evaluate.")
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  train.hide_gpus_from_tensorflow()
+  common.start(argv, _CONFIG.value)
   record = evaluation.run(_CONFIG.value, _WORKDIR.value)
   print(json.dumps({key: record[key] for key in ("method", "suite", "seed", "step",
                                                  "selection_score", "success_rate")}))
 
 
 if __name__ == "__main__":
-  flags.mark_flags_as_required(["config"])
   app.run(main)

@@ -11,31 +11,18 @@ multiples of the device count). Several hosts: the same command on every host wi
 --config.mesh.multi_host=True (jax.distributed is started here, before any other jax call).
 """
 
-import json
+from absl import app
 
-from absl import app, flags
-from ml_collections import config_flags
+from launch import common
 
-from ptr_jax import parallel, train
-
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
-    lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Experiment directory (one per method and seed).",
-                               required=True)
+_CONFIG, _WORKDIR = common.experiment_flags(
+    "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
+    "Experiment directory (one per method and seed).")
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  config = _CONFIG.value
-  if "mesh" in config:  # before any other jax call
-    parallel.initialize_distributed(config.mesh)
-  train.hide_gpus_from_tensorflow()
-  result = train.run(config, _WORKDIR.value, "pretrain")
-  print(json.dumps({"phase": "pretrain", "step": result.step, "workdir": result.workdir}))
+  common.run_phase(argv, _CONFIG.value, _WORKDIR.value, "pretrain")
 
 
 if __name__ == "__main__":
-  flags.mark_flags_as_required(["config"])
   app.run(main)

@@ -9,25 +9,21 @@ Re-running the same command skips finished method-seeds and resumes interrupted 
 
 import json
 
-from absl import app, flags
-from ml_collections import config_flags
+from absl import app
 
-from ptr_jax import reproduce, train
+from launch import common
+from ptr_jax import reproduce
 
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "Table config, e.g. experiments/configs/ptr_sim.py:table", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Directory of the table's runs and report.",
-                               required=True)
+_CONFIG, _WORKDIR = common.experiment_flags(
+    "Table config, e.g. experiments/configs/ptr_sim.py:table",
+    "Directory of the table's runs and report.")
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  train.hide_gpus_from_tensorflow()
+  common.start(argv, _CONFIG.value)
   for row in reproduce.run_table(_CONFIG.value, _WORKDIR.value):
     print(json.dumps(row))
 
 
 if __name__ == "__main__":
-  flags.mark_flags_as_required(["config"])
   app.run(main)

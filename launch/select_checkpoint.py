@@ -11,27 +11,22 @@ have no critic: their last checkpoint is selected.
 
 import json
 
-from absl import app, flags
-from ml_collections import config_flags
+from absl import app
 
-from ptr_jax import selection, train
+from launch import common
+from ptr_jax import selection
 
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
-    lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Experiment directory of the run to select from.",
-                               required=True)
+_CONFIG, _WORKDIR = common.experiment_flags(
+    "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
+    "Experiment directory of the run to select from.")
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  train.hide_gpus_from_tensorflow()
+  common.start(argv, _CONFIG.value)
   record = selection.run(_CONFIG.value, _WORKDIR.value)
   print(json.dumps({"selected_step": record["selected_step"],
                     "selected_score": record["selected_score"]}))
 
 
 if __name__ == "__main__":
-  flags.mark_flags_as_required(["config"])
   app.run(main)

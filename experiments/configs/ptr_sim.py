@@ -163,5 +163,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   suite, smoke = (suites[0] if suites else "bin_sort"), "smoke" in variants
   if is_table:
     return table_config(suite, smoke, quickstart="quickstart" in variants)
-  return method_config(method, suite, smoke or "quickstart" in variants,
-                       quickstart="quickstart" in variants)
+  # data_dir is a field of its own, so `--config.data_dir=DIR` moves every dataset path.
+  data_dir = ml_collections.FieldReference("runs/sim_data")
+  config = method_config(method, suite, smoke or "quickstart" in variants, data_dir,
+                         quickstart="quickstart" in variants)
+  config.data_dir = data_dir
+  return config
