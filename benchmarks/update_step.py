@@ -47,6 +47,16 @@ SETTINGS = {
 GROUPS = {"paper": [k for k in SETTINGS if k != "tiny"], "tiny": ["tiny"]}
 
 
+def count_flops(step, lowered, state, batch) -> float:
+  """FLOPs of one step from the lowered, pre-optimisation HLO. On GPU `Lowered.cost_analysis()`
+  returns None (jax 0.11.2, H100), so the same step is lowered for the CPU and counted there: the
+  lowered HLO is the program before any backend rewrites it."""
+  analysis = lowered.cost_analysis()
+  if not analysis:
+    analysis = step.trace(state, batch).lower(lowering_platforms=("cpu",)).cost_analysis()
+  return float((analysis or {}).get("flops", float("nan")))
+
+
 def measure(name: str) -> dict:
   architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
   config = configs.cql_config(architecture)
@@ -56,7 +66,7 @@ def measure(name: str) -> dict:
   state = cql.create(config, jax.random.key(0), batch)
   step = jax.jit(functools.partial(cql.update, config=config), donate_argnums=0)
   lowered = step.lower(state, batch)
-  flops = (lowered.cost_analysis() or {}).get("flops", float("nan"))
+  flops = count_flops(step, lowered, state, batch)
   if FLAGS.flops_only:
     return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
                 share_encoder=share_encoder, dtype=dtype, tflop_per_step=flops / 1e12)
