@@ -109,6 +109,28 @@ def experiment_config(method: str, *, cql_agent: ml_collections.ConfigDict, arch
   return config
 
 
+# The CPU-test scale shared by every experiment family's `smoke` variant.
+SMOKE_SCHEDULE = dict(pretrain_steps=16, finetune_steps=16, batch_size=8, tau=0.9, log_every=4,
+                      pretrain_checkpoint_every=8, finetune_checkpoint_every=8)
+
+
+def make_tiny(agent: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """Shrinks a CQL agent config to CPU-test size: 3-layer conv encoder, 32-wide MLPs."""
+  agent.encoder.architecture = "small_conv"
+  agent.encoder.num_filters = 4
+  agent.encoder.embed_dim = 16
+  agent.critic.hidden_dims = (32, 32)
+  agent.policy.hidden_dims = (32, 32)
+  return agent
+
+
+def shrink_bc_policy(config: ml_collections.ConfigDict, hidden_dims) -> None:
+  """BC methods build their own policy config: give it the smoke widths and few bins."""
+  if config.agent.kind == "bc":
+    config.agent.policy.hidden_dims = hidden_dims
+    config.agent.policy.num_bins = 11
+
+
 def mesh_config() -> ml_collections.ConfigDict:
   """Devices for `ptr_jax.parallel.mesh_from_config`: num_devices 1 = the single-device path,
   N > 1 = data parallelism over the first N devices, 0 = all devices (batch sizes must be

@@ -51,23 +51,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
   agent = agent_configs.cql_config(ARCHITECTURE)  # alpha 10, gamma 0.96 are its defaults
   if smoke:
-    agent.encoder.architecture = "small_conv"
-    agent.encoder.num_filters = 4
-    agent.encoder.embed_dim = 16
-    agent.critic.hidden_dims = (32, 32)
-    agent.policy.hidden_dims = (32, 32)
-    config = methods.experiment_config(
-        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=16, finetune_steps=16,
-        batch_size=8, tau=0.9, log_every=4, pretrain_checkpoint_every=8,
-        finetune_checkpoint_every=8)
+    config = methods.experiment_config(method, cql_agent=methods.make_tiny(agent),
+                                       architecture=ARCHITECTURE, **methods.SMOKE_SCHEDULE)
+    methods.shrink_bc_policy(config, agent.policy.hidden_dims)
   else:
     config = methods.experiment_config(
         method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=200_000,
         finetune_steps=50_000, batch_size=64, tau=0.9, log_every=500,
         pretrain_checkpoint_every=10_000, finetune_checkpoint_every=2_500)
-  if smoke and config.agent.kind == "bc":
-    config.agent.policy.hidden_dims = (32, 32)
-    config.agent.policy.num_bins = 11
 
   config.scenario = scenario
   placeholder = ml_collections.config_dict.placeholder

@@ -59,13 +59,7 @@ def cql_agent(smoke: bool) -> ml_collections.ConfigDict:
   agent = agent_configs.cql_config(ARCHITECTURE)
   agent.cql.alpha = 1.0
   agent.discount = 0.98
-  if smoke:
-    agent.encoder.architecture = "small_conv"
-    agent.encoder.num_filters = 4
-    agent.encoder.embed_dim = 16
-    agent.critic.hidden_dims = (32, 32)
-    agent.policy.hidden_dims = (32, 32)
-  return agent
+  return methods.make_tiny(agent) if smoke else agent
 
 
 def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data",
@@ -84,18 +78,15 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
         finetune_steps=200, batch_size=32, tau=0.9, log_every=50, pretrain_checkpoint_every=300,
         finetune_checkpoint_every=50)
   elif smoke:
-    config = methods.experiment_config(
-        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=16, finetune_steps=16,
-        batch_size=8, tau=0.9, log_every=4, pretrain_checkpoint_every=8,
-        finetune_checkpoint_every=8)
+    config = methods.experiment_config(method, cql_agent=agent, architecture=ARCHITECTURE,
+                                       **methods.SMOKE_SCHEDULE)
   else:
     config = methods.experiment_config(
         method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=20_000,
         finetune_steps=10_000, batch_size=64, tau=0.9, log_every=200,
         pretrain_checkpoint_every=5_000, finetune_checkpoint_every=1_000)
-  if smoke and config.agent.kind == "bc":
-    config.agent.policy.hidden_dims = agent.policy.hidden_dims
-    config.agent.policy.num_bins = 11
+  if smoke:
+    methods.shrink_bc_policy(config, agent.policy.hidden_dims)
 
   config.suite = suite
   prior_name, target_name = SUITE_DATASETS[suite]
