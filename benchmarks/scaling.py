@@ -18,14 +18,13 @@ from __future__ import annotations
 import functools
 import json
 import statistics
-import time
 
 from absl import app, flags
 import jax
 import numpy as np
 
 from ptr_jax import parallel
-from benchmarks.synthetic import random_batch
+from benchmarks.common import random_batch, time_steps
 from ptr_jax.agents import configs, cql
 
 FLAGS = flags.FLAGS
@@ -49,16 +48,8 @@ def measure(config, num_devices: int, per_device_batch: int, image_size: int) ->
   state = parallel.put_state(cql.create(config, jax.random.key(0), global_batch), mesh)
   batch = parallel.shard_batch(global_batch, mesh)
   step = parallel.jit_update(functools.partial(cql.update, config=config), mesh, state)
-  for _ in range(3):  # compile and warm up
-    state, metrics = step(state, batch)
-  jax.block_until_ready(metrics)
-  times = []
-  for _ in range(FLAGS.repeats):
-    start = time.perf_counter()
-    for _ in range(FLAGS.steps):
-      state, metrics = step(state, batch)
-    jax.block_until_ready(metrics)
-    times.append((time.perf_counter() - start) / FLAGS.steps)
+  times, state, metrics = time_steps(step, state, batch, steps=FLAGS.steps,
+                                     repeats=FLAGS.repeats)  # the warm-up compiles
   if not np.isfinite(float(metrics["critic_loss"])):
     raise FloatingPointError(f"{num_devices} devices: non-finite critic loss")
   seconds = statistics.median(times)

@@ -14,14 +14,13 @@ from __future__ import annotations
 import functools
 import json
 import statistics
-import time
 
 from absl import app, flags
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.synthetic import random_batch
+from benchmarks.common import random_batch, time_steps
 from ptr_jax.agents import configs, cql
 
 FLAGS = flags.FLAGS
@@ -70,17 +69,8 @@ def measure(name: str) -> dict:
   if FLAGS.flops_only:
     return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
                 share_encoder=share_encoder, dtype=dtype, tflop_per_step=flops / 1e12)
-  compiled = lowered.compile()
-  for _ in range(3):
-    state, metrics = compiled(state, batch)
-  jax.block_until_ready(metrics)
-  times = []
-  for _ in range(FLAGS.repeats):
-    start = time.perf_counter()
-    for _ in range(FLAGS.steps):
-      state, metrics = compiled(state, batch)
-    jax.block_until_ready(metrics)
-    times.append((time.perf_counter() - start) / FLAGS.steps)
+  times, state, metrics = time_steps(lowered.compile(), state, batch, steps=FLAGS.steps,
+                                     repeats=FLAGS.repeats)
   seconds = statistics.median(times)
   peak = FLAGS.peak_tflops_bf16 if dtype == "bfloat16" else FLAGS.peak_tflops_fp32
   achieved = flops / seconds / 1e12

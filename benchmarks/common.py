@@ -1,7 +1,10 @@
-"""Random but realistic learner batches for the throughput benchmarks (no flags, no jax)."""
+"""What the throughput benchmarks share: realistic random batches and the timing loop (no flags)."""
 
 from __future__ import annotations
 
+import time
+
+import jax
 import numpy as np
 
 from ptr_jax.types import Batch
@@ -20,3 +23,20 @@ def random_batch(rng: np.random.Generator, batch_size: int, image_size: int,
       next_images=rng.integers(0, 256, shape, dtype=np.uint8),
       next_states=rng.normal(size=(batch_size, 7)).astype(np.float32),
       tasks=np.eye(num_tasks, dtype=np.float32)[rng.integers(0, num_tasks, batch_size)])
+
+
+def time_steps(step, state, batch, *, steps: int, repeats: int, warmup: int = 3):
+  """Seconds per call of `step(state, batch) -> (state, metrics)`: one value per repeat of
+  `steps` calls, after `warmup` calls; the device is synchronised before each clock read.
+  Returns (seconds per step for each repeat, last state, last metrics)."""
+  for _ in range(warmup):
+    state, metrics = step(state, batch)
+  jax.block_until_ready(metrics)
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    for _ in range(steps):
+      state, metrics = step(state, batch)
+    jax.block_until_ready(metrics)
+    times.append((time.perf_counter() - start) / steps)
+  return times, state, metrics
