@@ -11,6 +11,7 @@ the update step alone.
 
 from __future__ import annotations
 
+import ast
 import functools
 import json
 import statistics
@@ -18,10 +19,12 @@ import statistics
 from absl import app, flags
 import jax
 import jax.numpy as jnp
+import flax.linen as nn
 import numpy as np
 
 from benchmarks.common import random_batch, time_steps
 from ptr_jax.agents import configs, cql
+from ptr_jax.networks import encoders
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("settings", "paper", "paper | tiny | comma-separated names from SETTINGS")
@@ -31,6 +34,11 @@ flags.DEFINE_float("peak_tflops_fp32", 494.7, "card peak for float32 work (H100 
 flags.DEFINE_float("peak_tflops_bf16", 989.4, "card peak for bfloat16 work (H100 SXM dense)")
 flags.DEFINE_string("json_out", "", "also write the rows as JSON here")
 flags.DEFINE_bool("flops_only", False, "count FLOPs per step on the lowered HLO, time nothing")
+flags.DEFINE_multi_string("set", [], "agent config override KEY=VALUE applied to every setting, "
+                          "e.g. --set=encoder.norm=none --set=augment.enabled=False")
+flags.DEFINE_enum("impl", "ours", ["ours", "flax"],
+                  "A/B switch: 'flax' builds the ResNets with flax.linen.GroupNorm and "
+                  "nn.max_pool instead of ptr_jax's GroupNorm and sliced max-pool")
 
 # name: (architecture, image size, batch, share_encoder, compute dtype)
 SETTINGS = {
@@ -41,9 +49,11 @@ SETTINGS = {
     "b256_shared_bf16": ("resnet34", 128, 256, True, "bfloat16"),
     "b256_independent_bf16": ("resnet34", 128, 256, False, "bfloat16"),
     "b512_independent_bf16": ("resnet34", 128, 512, False, "bfloat16"),
+    "sim_resnet18_fp32": ("resnet18", 64, 64, False, "float32"),  # experiments/configs/ptr_sim.py
     "tiny": ("small_conv", 32, 8, False, "float32"),
 }
-GROUPS = {"paper": [k for k in SETTINGS if k != "tiny"], "tiny": ["tiny"]}
+GROUPS = {"paper": [k for k in SETTINGS if k.startswith(("paper", "b256", "b512"))],
+          "tiny": ["tiny"]}
 
 
 def count_flops(step, lowered, state, batch) -> float:
@@ -56,14 +66,52 @@ def count_flops(step, lowered, state, batch) -> float:
   return float((analysis or {}).get("flops", float("nan")))
 
 
-def measure(name: str) -> dict:
+def apply_overrides(config, overrides) -> None:
+  """KEY=VALUE strings (dotted keys, Python literals or bare strings) onto a ConfigDict."""
+  for override in overrides:
+    key, sep, text = override.partition("=")
+    if not sep:
+      raise ValueError(f"--set {override!r}: expected KEY=VALUE")
+    try:
+      value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+      value = text
+    *parents, leaf = key.split(".")
+    node = config
+    for parent in parents:
+      node = node[parent]
+    node[leaf] = value
+
+
+def use_flax_layers() -> None:
+  """The A/B baseline: flax.linen.GroupNorm for norm='group' and nn.max_pool in the stem."""
+  original = encoders.make_norm
+
+  def make_norm(norm, *, num_groups, train, dtype, name=None):
+    if norm == "group":
+      return nn.GroupNorm(num_groups=num_groups, dtype=dtype, name=name)
+    return original(norm, num_groups=num_groups, train=train, dtype=dtype, name=name)
+
+  encoders.make_norm = make_norm
+  encoders.max_pool_3x3_stride2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
+
+
+def build(name: str, overrides=()):
+  """(jitted donating step, state, batch, config) for one setting."""
   architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
   config = configs.cql_config(architecture)
   config.critic.share_encoder = share_encoder
   config.compute_dtype = dtype
+  apply_overrides(config, overrides)
   batch = jax.device_put(random_batch(np.random.default_rng(0), batch_size, image_size))
   state = cql.create(config, jax.random.key(0), batch)
   step = jax.jit(functools.partial(cql.update, config=config), donate_argnums=0)
+  return step, state, batch, config
+
+
+def measure(name: str) -> dict:
+  architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
+  step, state, batch, _ = build(name, FLAGS.set)
   lowered = step.lower(state, batch)
   flops = count_flops(step, lowered, state, batch)
   if FLAGS.flops_only:
@@ -77,7 +125,8 @@ def measure(name: str) -> dict:
   if not np.isfinite(float(metrics["critic_loss"])):
     raise FloatingPointError(f"{name}: non-finite critic loss")
   return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
-              share_encoder=share_encoder, dtype=dtype, steps_per_s=1.0 / seconds,
+              share_encoder=share_encoder, dtype=dtype, overrides=list(FLAGS.set),
+              impl=FLAGS.impl, steps_per_s=1.0 / seconds,
               ms_per_step=1e3 * seconds, spread_ms=1e3 * (max(times) - min(times)),
               tflop_per_step=flops / 1e12, achieved_tflops=achieved,
               fraction_of_peak=achieved / peak, samples_per_s=batch_size / seconds)
@@ -86,7 +135,10 @@ def measure(name: str) -> dict:
 def main(argv):
   del argv
   names = GROUPS.get(FLAGS.settings) or FLAGS.settings.split(",")
-  print(f"devices: {jax.devices()}  jax {jax.__version__}")
+  if FLAGS.impl == "flax":
+    use_flax_layers()
+  print(f"devices: {jax.devices()}  jax {jax.__version__}  overrides {FLAGS.set}  "
+        f"impl {FLAGS.impl}")
   rows = []
   for name in names:
     row = measure(name)

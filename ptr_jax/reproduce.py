@@ -51,9 +51,20 @@ def run_method_seed(config, workdir: str, *, progress: bool = True) -> dict:
   selection.run(config, workdir)
   record = evaluation.run(config, workdir)
   record["wall_seconds"] = time.perf_counter() - start  # of this invocation (resumes add up)
+  record["device"] = jax.devices()[0].device_kind
   with open(path, "w", encoding="utf-8") as file:
     json.dump(record, file, indent=1)
   return record
+
+
+def method_names(methods) -> list[str]:
+  """Method names from a tuple of names or from the command line's spellings, which reach the
+  config as a string or a 1-tuple: ptr,bc_finetune | (ptr,bc_finetune) | ('ptr', 'bc_finetune')."""
+  entries = [methods] if isinstance(methods, str) else list(methods)
+  names = []
+  for entry in entries:
+    names += [name.strip(" '\"()[]") for name in entry.split(",")]
+  return [name for name in names if name]
 
 
 def _ordered_methods(methods: Sequence[str]) -> list[str]:
@@ -86,7 +97,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "pooled_wilson_95": wilson_interval(successes, episodes), "episodes": episodes,
         "selection_score": float(np.mean(scores)) if scores else None,
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
-        "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs]))})
+        "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
+        "devices": sorted({run.get("device", "unknown") for run in runs})})
   return rows
 
 
@@ -96,8 +108,10 @@ def _percent(value: float) -> str:
 
 def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  paper: dict | None = None) -> str:
-  """<workdir>/report.md (the table, the device and the date) and report.png (bar chart)."""
-  device = jax.devices()[0].device_kind
+  """<workdir>/report.md (the table, the device and the date) and report.png (bar chart). The
+  device is the one each method-seed ran on (its run.json), so a report aggregated elsewhere
+  names the machine that did the work."""
+  device = ", ".join(sorted({d for row in rows for d in row.get("devices", ())})) or "unknown"
   lines = [f"# {title}", "",
            f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
@@ -138,7 +152,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
 def run_table(table_config, workdir: str, *, progress: bool = True) -> list[dict]:
   """Runs table_config.methods (empty: every entry of table_config.runs) for every seed of
   table_config.seeds, writes the report and returns its rows."""
-  methods = _ordered_methods(list(table_config.methods or table_config.runs.keys()))
+  methods = _ordered_methods(method_names(table_config.methods) or list(table_config.runs.keys()))
   unknown = set(methods) - set(table_config.runs.keys())
   if unknown:
     raise ValueError(f"table_config.methods names unknown methods {sorted(unknown)}; known: "

@@ -191,11 +191,13 @@ def test_shared_encoder_and_batchnorm_variants_train(batch):
 
 
 def _toy_bandit(batch_size=16, image_size=8):
-  """One state, one-step episodes: the data holds a good action (reward 1) and a bad one (0)."""
+  """One state, one-step episodes: the data holds a good action (reward 1) and a bad one (0).
+  The one image is textured: on a constant image GroupNorm divides rounding noise by ~0."""
   good, bad = np.full(7, 0.5, np.float32), np.full(7, -0.5, np.float32)
   actions = np.stack([good if i % 2 == 0 else bad for i in range(batch_size)])
   rewards = (np.arange(batch_size) % 2 == 0).astype(np.float32)
-  images = np.full((batch_size, image_size, image_size, 3), 128, np.uint8)
+  image = np.random.default_rng(0).integers(0, 256, (image_size, image_size, 3), dtype=np.uint8)
+  images = np.repeat(image[None], batch_size, axis=0)
   return Batch(images=images, states=np.zeros((batch_size, 7), np.float32), actions=actions,
                rewards=rewards, masks=np.zeros(batch_size, np.float32), next_images=images,
                next_states=np.zeros((batch_size, 7), np.float32),
@@ -203,8 +205,10 @@ def _toy_bandit(batch_size=16, image_size=8):
 
 
 def test_cql_learns_toy_bandit():
-  """CQL must rank the data actions above out-of-distribution ones, the rewarded one first, and
-  its greedy policy must pick the rewarded action."""
+  """CQL must rank both data actions far above out-of-distribution ones, and its greedy policy
+  must pick the rewarded one. (Between the two data actions the ranking is not asserted: the
+  policy's samples sit on the rewarded action, so the CQL term pushes its Q down too, and the
+  order flips with the seed.)"""
   batch, good, bad = _toy_bandit()
   config = tiny_cql_config(**{"cql.alpha": 1.0, "augment.enabled": False, "init_temperature": 0.1,
                               "optim.policy_lr": 1e-3, "optim.critic_lr": 1e-3,
@@ -220,7 +224,7 @@ def test_cql_learns_toy_bandit():
       rows(batch.tasks, len(actions)), jnp.asarray(actions), config=config)).min(axis=0)
   ood = np.random.default_rng(0).uniform(-1, 1, (64, 7)).astype(np.float32)
   q_good, q_bad = probe(good[None])[0], probe(bad[None])[0]
-  assert q_good > q_bad > np.percentile(probe(ood), 90)
+  assert min(q_good, q_bad) > np.percentile(probe(ood), 90) + 5.0
   greedy = np.asarray(cql.sample_actions(state, batch.images[:1], batch.states[:1],
                                          batch.tasks[:1], config=config))[0]
   assert np.linalg.norm(greedy - good) < 0.5 * np.linalg.norm(greedy - bad)

@@ -316,3 +316,19 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   assert "| 0.600 | n/a |" in text  # selection score; no every-checkpoint evaluation
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
+
+
+def test_table_methods_and_step_counts_come_from_the_command_line():
+  from experiments.configs import ptr_sim
+  from ptr_jax import reproduce
+  for spelling in ("ptr,bc_finetune", "(ptr,bc_finetune)", ("(ptr,bc_finetune)",),
+                   ("ptr", "bc_finetune"), "('ptr', 'bc_finetune')"):
+    assert reproduce.method_names(spelling) == ["ptr", "bc_finetune"], spelling
+  assert reproduce.method_names(()) == []
+  table = ptr_sim.get_config("table")
+  table.pretrain_steps, table.finetune_steps = 6000, 3000
+  ptr = table.runs.ptr.copy_and_resolve_references()
+  joint = table.runs.cql_joint.copy_and_resolve_references()
+  assert (ptr.pretrain.num_steps, ptr.finetune.num_steps) == (6000, 3000)
+  assert ptr.finetune.checkpoint_every == 3000 // ptr_sim.FINETUNE_CHECKPOINTS
+  assert joint.pretrain.num_steps == 9000 and not joint.finetune.enabled

@@ -23,7 +23,8 @@ PTR run: --config=...:awbc --config.awbc_workdir=runs/ptr_s0/finetune. The whole
 
   python -m launch.reproduce --config=experiments/configs/ptr_sim.py:table --workdir=runs/table
       [--config.seeds=(0,1,2) --config.methods=(ptr,bc_finetune) --config.data_dir=... \
-       --config.num_episodes=100 --config.runs.ptr.finetune.tau=0.8]
+       --config.num_episodes=100 --config.pretrain_steps=20000 --config.finetune_steps=10000 \
+       --config.runs.ptr.finetune.tau=0.8]
 
 The `smoke` variant (generate with --size=smoke) is a CPU-sized run: tiny networks, 16 steps per
 phase, batch 8, a few evaluation episodes. `quickstart` (what `make quickstart` runs through
@@ -62,11 +63,19 @@ def cql_agent(smoke: bool) -> ml_collections.ConfigDict:
   return methods.make_tiny(agent) if smoke else agent
 
 
+FULL_PRETRAIN_STEPS = 20_000
+FULL_FINETUNE_STEPS = 10_000
+FINETUNE_CHECKPOINTS = 10  # fine-tuning checkpoints scored for selection (full scale)
+
+
 def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data",
-                  num_episodes=None, quickstart: bool = False) -> ml_collections.ConfigDict:
-  """One method's experiment config. data_dir / num_episodes may be FieldReferences that a
-  table config shares between its methods. quickstart: smoke-sized data, small networks and a
-  few hundred steps (the `make quickstart` scale: minutes on 2 CPU cores)."""
+                  num_episodes=None, quickstart: bool = False, pretrain_steps=None,
+                  finetune_steps=None) -> ml_collections.ConfigDict:
+  """One method's experiment config. data_dir / num_episodes / pretrain_steps / finetune_steps
+  may be FieldReferences that a table config shares between its methods (the step counts apply
+  at full scale; fine-tuning saves FINETUNE_CHECKPOINTS checkpoints). quickstart: smoke-sized
+  data, small networks and a few hundred steps (the `make quickstart` scale: minutes on 2 CPU
+  cores)."""
   agent = cql_agent(smoke)
   if quickstart:
     agent.encoder.num_filters = 16
@@ -81,10 +90,13 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
     config = methods.experiment_config(method, cql_agent=agent, architecture=ARCHITECTURE,
                                        **methods.SMOKE_SCHEDULE)
   else:
+    pretrain_steps = FULL_PRETRAIN_STEPS if pretrain_steps is None else pretrain_steps
+    finetune_steps = FULL_FINETUNE_STEPS if finetune_steps is None else finetune_steps
     config = methods.experiment_config(
-        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=20_000,
-        finetune_steps=10_000, batch_size=64, tau=0.9, log_every=200,
-        pretrain_checkpoint_every=5_000, finetune_checkpoint_every=1_000)
+        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=pretrain_steps,
+        finetune_steps=finetune_steps, batch_size=64, tau=0.9, log_every=200,
+        pretrain_checkpoint_every=pretrain_steps // 4,
+        finetune_checkpoint_every=finetune_steps // FINETUNE_CHECKPOINTS)
   if smoke:
     methods.shrink_bc_policy(config, agent.policy.hidden_dims)
 
@@ -132,9 +144,14 @@ def table_config(suite: str, smoke: bool, quickstart: bool = False) -> ml_collec
   table.data_dir = ml_collections.FieldReference("runs/sim_data")
   table.num_episodes = ml_collections.FieldReference(
       20 if quickstart else 4 if smoke else 100)
+  # Full scale only: every method's phase lengths (single-phase methods train for the sum).
+  table.pretrain_steps = ml_collections.FieldReference(FULL_PRETRAIN_STEPS)
+  table.finetune_steps = ml_collections.FieldReference(FULL_FINETUNE_STEPS)
   table.runs = ml_collections.ConfigDict({
       method: method_config(method, suite, smoke, table.get_ref("data_dir"),
-                            table.get_ref("num_episodes"), quickstart=quickstart)
+                            table.get_ref("num_episodes"), quickstart=quickstart,
+                            pretrain_steps=table.get_ref("pretrain_steps"),
+                            finetune_steps=table.get_ref("finetune_steps"))
       for method in methods.METHODS})
   table.paper = PAPER_BIN_SORT if suite == "bin_sort" else {}
   table.scale = ("small-scale quickstart (2 CPU cores, smoke-sized data, small networks, "
