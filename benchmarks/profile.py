@@ -7,7 +7,7 @@ Times --steps_timed untraced steps (median of --repeats), then traces --steps up
 Perfetto JSON it writes and groups the device's kernel events into categories (convolutions and
 matrix products, reduction fusions, elementwise fusions, layout copies, memory transfers), with
 the top kernels by total time and the idle share of the step (launch gaps). Takes the same
---set and --impl switches as benchmarks.update_step.
+--set switch as benchmarks.update_step.
 """
 
 from __future__ import annotations
@@ -50,10 +50,10 @@ def category(name: str) -> str:
   return "other"
 
 
-def device_events(trace: dict, line: str = "Stream") -> tuple[list[dict], str]:
-  """The complete ('X') events on the `line` threads ("Stream": kernels; "XLA Ops": HLO ops) of
-  the first accelerator in a Perfetto trace; on a CPU-only trace, the XLA thunk events of the
-  host (so the parser runs everywhere)."""
+def device_events(trace: dict) -> tuple[list[dict], str]:
+  """The kernel events (complete 'X' events on the "Stream" threads) of the first accelerator in
+  a Perfetto trace; on a CPU-only trace, the XLA thunk events of the host (so the parser runs
+  everywhere)."""
   events = trace["traceEvents"] if isinstance(trace, dict) else trace
   processes = {e["pid"]: e["args"]["name"] for e in events
                if e.get("ph") == "M" and e.get("name") == "process_name"}
@@ -62,7 +62,7 @@ def device_events(trace: dict, line: str = "Stream") -> tuple[list[dict], str]:
   devices = sorted(pid for pid, name in processes.items() if "GPU" in name or "TPU" in name)
   if devices:
     pid = devices[0]
-    lines = {tid for (p, tid), name in threads.items() if p == pid and name.startswith(line)}
+    lines = {tid for (p, tid), name in threads.items() if p == pid and name.startswith("Stream")}
     return ([e for e in events if e.get("ph") == "X" and e.get("pid") == pid
              and (not lines or e.get("tid") in lines)], processes[pid])
   host_threads = {tid for (_, tid), name in threads.items()
@@ -126,20 +126,14 @@ def profile(name: str, trace_dir: str) -> dict:
     for _ in range(FLAGS.steps):
       state, metrics = step(state, batch)
     jax.block_until_ready(metrics)
-  trace = read_trace(trace_dir)
-  events, device = device_events(trace)
-  ops, _ = device_events(trace, line="XLA Ops")
-  row = dict(setting=name, device=device, overrides=list(FLAGS.set), impl=FLAGS.impl,
-             steps=FLAGS.steps, untraced_ms_per_step=1e3 * statistics.median(times),
-             **summarise(events, FLAGS.steps, FLAGS.top))
-  if ops and not device.startswith("host"):
-    row["top_ops"] = summarise(ops, FLAGS.steps, FLAGS.top)["top_kernels"]
-  return row
+  events, device = device_events(read_trace(trace_dir))
+  return dict(setting=name, device=device, overrides=list(FLAGS.set), steps=FLAGS.steps,
+              untraced_ms_per_step=1e3 * statistics.median(times),
+              **summarise(events, FLAGS.steps, FLAGS.top))
 
 
 def print_summary(row: dict) -> None:
-  print(f"\n## {row['setting']} on {row['device']}  (overrides {row['overrides']}, "
-        f"impl {row['impl']})")
+  print(f"\n## {row['setting']} on {row['device']}  (overrides {row['overrides']})")
   print(f"untraced {row['untraced_ms_per_step']:.2f} ms/step; traced: "
         f"span {row['span_ms_per_step']:.2f} ms/step, kernels busy {row['busy_ms_per_step']:.2f} "
         f"ms/step, idle {100 * row['idle_fraction']:.0f}%, "
@@ -150,16 +144,10 @@ def print_summary(row: dict) -> None:
   print("| kernel | category | ms/step | calls/step |\n|---|---|---|---|")
   for k in row["top_kernels"]:
     print(f"| {k['name']} | {k['category']} | {k['ms_per_step']:.3f} | {k['calls_per_step']:.0f} |")
-  if row.get("top_ops"):
-    print("| HLO op | ms/step | calls/step |\n|---|---|---|")
-    for k in row["top_ops"]:
-      print(f"| {k['name']} | {k['ms_per_step']:.3f} | {k['calls_per_step']:.0f} |")
 
 
 def main(argv):
   del argv
-  if FLAGS.impl == "flax":
-    update_step.use_flax_layers()
   names = update_step.GROUPS.get(FLAGS.settings) or FLAGS.settings.split(",")
   rows = []
   for name in names:

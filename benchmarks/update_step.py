@@ -19,12 +19,10 @@ import statistics
 from absl import app, flags
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 import numpy as np
 
 from benchmarks.common import random_batch, time_steps
 from ptr_jax.agents import configs, cql
-from ptr_jax.networks import encoders
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("settings", "paper", "paper | tiny | comma-separated names from SETTINGS")
@@ -36,9 +34,6 @@ flags.DEFINE_string("json_out", "", "also write the rows as JSON here")
 flags.DEFINE_bool("flops_only", False, "count FLOPs per step on the lowered HLO, time nothing")
 flags.DEFINE_multi_string("set", [], "agent config override KEY=VALUE applied to every setting, "
                           "e.g. --set=encoder.norm=none --set=augment.enabled=False")
-flags.DEFINE_enum("impl", "ours", ["ours", "flax"],
-                  "A/B switch: 'flax' builds the ResNets with flax.linen.GroupNorm and "
-                  "nn.max_pool instead of ptr_jax's GroupNorm and sliced max-pool")
 
 # name: (architecture, image size, batch, share_encoder, compute dtype)
 SETTINGS = {
@@ -49,7 +44,9 @@ SETTINGS = {
     "b256_shared_bf16": ("resnet34", 128, 256, True, "bfloat16"),
     "b256_independent_bf16": ("resnet34", 128, 256, False, "bfloat16"),
     "b512_independent_bf16": ("resnet34", 128, 512, False, "bfloat16"),
-    "sim_resnet18_fp32": ("resnet18", 64, 64, False, "float32"),  # experiments/configs/ptr_sim.py
+    # experiments/configs/ptr_sim.py: independent encoders (vmapped: grouped convolutions) vs one
+    "sim_resnet18_fp32": ("resnet18", 64, 64, False, "float32"),
+    "sim_resnet18_shared_fp32": ("resnet18", 64, 64, True, "float32"),
     "tiny": ("small_conv", 32, 8, False, "float32"),
 }
 GROUPS = {"paper": [k for k in SETTINGS if k.startswith(("paper", "b256", "b512"))],
@@ -58,12 +55,13 @@ GROUPS = {"paper": [k for k in SETTINGS if k.startswith(("paper", "b256", "b512"
 
 def count_flops(step, lowered, state, batch) -> float:
   """FLOPs of one step from the lowered, pre-optimisation HLO. On GPU `Lowered.cost_analysis()`
-  returns None (jax 0.11.2, H100), so the same step is lowered for the CPU and counted there: the
-  lowered HLO is the program before any backend rewrites it."""
-  analysis = lowered.cost_analysis()
-  if not analysis:
-    analysis = step.trace(state, batch).lower(lowering_platforms=("cpu",)).cost_analysis()
-  return float((analysis or {}).get("flops", float("nan")))
+  gives no usable "flops" (jax 0.11.2, H100 and H200), so the same step is lowered for the CPU and
+  counted there: the lowered HLO is the program before any backend rewrites it."""
+  flops = lambda analysis: float((analysis or {}).get("flops", float("nan")))
+  counted = flops(lowered.cost_analysis())
+  if not counted > 0:  # None, no "flops", or NaN
+    counted = flops(step.trace(state, batch).lower(lowering_platforms=("cpu",)).cost_analysis())
+  return counted
 
 
 def apply_overrides(config, overrides) -> None:
@@ -81,19 +79,6 @@ def apply_overrides(config, overrides) -> None:
     for parent in parents:
       node = node[parent]
     node[leaf] = value
-
-
-def use_flax_layers() -> None:
-  """The A/B baseline: flax.linen.GroupNorm for norm='group' and nn.max_pool in the stem."""
-  original = encoders.make_norm
-
-  def make_norm(norm, *, num_groups, train, dtype, name=None):
-    if norm == "group":
-      return nn.GroupNorm(num_groups=num_groups, dtype=dtype, name=name)
-    return original(norm, num_groups=num_groups, train=train, dtype=dtype, name=name)
-
-  encoders.make_norm = make_norm
-  encoders.max_pool_3x3_stride2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
 
 
 def build(name: str, overrides=()):
@@ -126,7 +111,7 @@ def measure(name: str) -> dict:
     raise FloatingPointError(f"{name}: non-finite critic loss")
   return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
               share_encoder=share_encoder, dtype=dtype, overrides=list(FLAGS.set),
-              impl=FLAGS.impl, steps_per_s=1.0 / seconds,
+              steps_per_s=1.0 / seconds,
               ms_per_step=1e3 * seconds, spread_ms=1e3 * (max(times) - min(times)),
               tflop_per_step=flops / 1e12, achieved_tflops=achieved,
               fraction_of_peak=achieved / peak, samples_per_s=batch_size / seconds)
@@ -135,10 +120,7 @@ def measure(name: str) -> dict:
 def main(argv):
   del argv
   names = GROUPS.get(FLAGS.settings) or FLAGS.settings.split(",")
-  if FLAGS.impl == "flax":
-    use_flax_layers()
-  print(f"devices: {jax.devices()}  jax {jax.__version__}  overrides {FLAGS.set}  "
-        f"impl {FLAGS.impl}")
+  print(f"devices: {jax.devices()}  jax {jax.__version__}  overrides {FLAGS.set}")
   rows = []
   for name in names:
     row = measure(name)

@@ -209,27 +209,3 @@ def test_agent_configs_build_every_policy_kind():
     common.make_policy(config, 7, train=True)
   with pytest.raises(ValueError, match="unknown agent kind"):
     configs.get_config("iql")
-
-
-def test_groupnorm_and_sliced_max_pool_match_flax():
-  import flax.linen as nn
-  from ptr_jax.networks import encoders
-  x = jax.random.normal(jax.random.key(0), (3, 7, 9, 16)) * 3.0 + 1.0
-  ours, ref = encoders.GroupNorm(num_groups=4), nn.GroupNorm(num_groups=4)
-  variables = ref.init(jax.random.key(1), x)
-  assert jax.tree.map(jnp.shape, variables) == jax.tree.map(
-      jnp.shape, ours.init(jax.random.key(1), x))  # same parameters: checkpoints interchange
-  variables = jax.tree.map(lambda v: v + jax.random.normal(jax.random.key(2), v.shape), variables)
-  np.testing.assert_allclose(ours.apply(variables, x), ref.apply(variables, x), atol=2e-5)
-  grad = lambda module: jax.grad(lambda v, x: (module.apply(v, x) ** 3).sum(), (0, 1))(
-      variables, x)
-  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3),
-               grad(ours), grad(ref))
-  with pytest.raises(ValueError, match="do not divide"):
-    encoders.GroupNorm(num_groups=3).init(jax.random.key(0), x)
-  pool = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
-  for shape in [(2, 8, 8, 3), (2, 7, 9, 3), (1, 64, 64, 4)]:
-    x = jax.random.normal(jax.random.key(3), shape)
-    np.testing.assert_array_equal(encoders.max_pool_3x3_stride2(x), pool(x))
-    np.testing.assert_array_equal(jax.grad(lambda x: (encoders.max_pool_3x3_stride2(x) ** 2).sum())(x),
-                                  jax.grad(lambda x: (pool(x) ** 2).sum())(x))

@@ -23,7 +23,7 @@ PTR run: --config=...:awbc --config.awbc_workdir=runs/ptr_s0/finetune. The whole
 
   python -m launch.reproduce --config=experiments/configs/ptr_sim.py:table --workdir=runs/table
       [--config.seeds=(0,1,2) --config.methods=(ptr,bc_finetune) --config.data_dir=... \
-       --config.num_episodes=100 --config.pretrain_steps=20000 --config.finetune_steps=10000 \
+       --config.num_episodes=100 --config.pretrain_steps=12000 --config.finetune_steps=6000 \
        --config.runs.ptr.finetune.tau=0.8]
 
 The `smoke` variant (generate with --size=smoke) is a CPU-sized run: tiny networks, 16 steps per
@@ -63,8 +63,12 @@ def cql_agent(smoke: bool) -> ml_collections.ConfigDict:
   return methods.make_tiny(agent) if smoke else agent
 
 
-FULL_PRETRAIN_STEPS = 20_000
-FULL_FINETUNE_STEPS = 10_000
+# Full scale: one method-seed (generation, both phases, selection, 50-100 evaluation episodes) in
+# one 10-minute GPU command. Calibrated on an H200 (2026-12-14), where the CQL step of this config
+# ran at ~20 steps/s in each of 3 PTR processes sharing the card (~60 steps/s together): 18k steps
+# take ~5 min at 60 steps/s, which leaves ~3 min for compiling, data, selection and evaluation.
+FULL_PRETRAIN_STEPS = 12_000
+FULL_FINETUNE_STEPS = 6_000
 FINETUNE_CHECKPOINTS = 10  # fine-tuning checkpoints scored for selection (full scale)
 
 

@@ -14,7 +14,6 @@ import functools
 from typing import Any, Sequence
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 Dtype = Any
@@ -29,61 +28,10 @@ NORMS = ("group", "batch", "layer", "none")
 POOLINGS = ("spatial_learned", "spatial_softmax", "avg")
 
 
-class GroupNorm(nn.Module):
-  """GroupNorm over (H, W, C/G) per image, with `nn.GroupNorm`'s parameters (scale, bias per
-  channel) and epsilon, written for XLA: per-channel sums of x and x^2 (one pass, reducing H and
-  W only), pooled into groups on the tiny (B, C) arrays, then one multiply-add per element. The
-  backward pass is again per-channel reductions plus one elementwise pass. Statistics are float32.
-  """
-
-  num_groups: int = 4
-  epsilon: float = 1e-6
-  dtype: Dtype = jnp.float32
-
-  @nn.compact
-  def __call__(self, x):
-    batch, channels = x.shape[0], x.shape[-1]
-    if channels % self.num_groups:
-      raise ValueError(f"GroupNorm: {self.num_groups} groups do not divide {channels} channels")
-    scale = self.param("scale", nn.initializers.ones, (channels,))
-    bias = self.param("bias", nn.initializers.zeros, (channels,))
-    spatial = tuple(range(1, x.ndim - 1))
-    x32 = x.astype(jnp.float32)
-    channel_mean = x32.mean(spatial)            # (B, C)
-    channel_square = jnp.square(x32).mean(spatial)
-    group = lambda v: v.reshape(batch, self.num_groups, -1).mean(-1, keepdims=True)
-    mean, square = group(channel_mean), group(channel_square)   # (B, G, 1)
-    inv_std = jax.lax.rsqrt(jnp.maximum(square - jnp.square(mean), 0.0) + self.epsilon)
-    group_size = channels // self.num_groups
-    mul = jnp.broadcast_to(inv_std, (batch, self.num_groups, group_size)).reshape(batch, channels)
-    mean = jnp.broadcast_to(mean, (batch, self.num_groups, group_size)).reshape(batch, channels)
-    mul = mul * scale
-    add = bias - mean * mul
-    expand = lambda v: v.reshape((batch,) + (1,) * len(spatial) + (channels,))
-    return (x32 * expand(mul) + expand(add)).astype(self.dtype)
-
-
-def max_pool_3x3_stride2(x):
-  """3x3 max-pool with stride 2 and SAME padding (`nn.max_pool`'s result) as the maximum of 9
-  strided slices: its gradient is elementwise selects instead of XLA's select-and-scatter."""
-  batch, height, width, channels = x.shape
-  out_h, out_w = -(-height // 2), -(-width // 2)
-  pad_h, pad_w = max(2 * out_h + 1 - height, 0), max(2 * out_w + 1 - width, 0)
-  padded = jnp.pad(x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2),
-                       (0, 0)), constant_values=-jnp.inf)
-  pooled = None
-  for i in range(3):
-    for j in range(3):
-      window = jax.lax.slice(padded, (0, i, j, 0),
-                             (batch, i + 2 * out_h - 1, j + 2 * out_w - 1, channels), (1, 2, 2, 1))
-      pooled = window if pooled is None else jnp.maximum(pooled, window)
-  return pooled
-
-
 def make_norm(norm: str, *, num_groups: int, train: bool, dtype: Dtype, name: str | None = None):
   """A normalisation layer factory for `norm` in NORMS."""
   if norm == "group":
-    return GroupNorm(num_groups=num_groups, dtype=dtype, name=name)
+    return nn.GroupNorm(num_groups=num_groups, dtype=dtype, name=name)
   if norm == "batch":
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, dtype=dtype, name=name)
   if norm == "layer":
@@ -171,7 +119,7 @@ class ResNetBackbone(nn.Module):
                 dtype=self.dtype, name="stem_conv")(x)
     x = make_norm(self.norm, num_groups=self.num_groups, train=self.train, dtype=self.dtype,
                   name="stem_norm")(x)
-    x = max_pool_3x3_stride2(nn.relu(x))
+    x = nn.max_pool(nn.relu(x), (3, 3), strides=(2, 2), padding="SAME")
     for stage, (num_blocks, stride) in enumerate(zip(self.stage_sizes, self.stage_strides)):
       for block in range(num_blocks):
         x = block_cls(self.num_filters * 2**stage, strides=stride if block == 0 else 1,

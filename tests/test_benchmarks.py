@@ -1,0 +1,66 @@
+"""The benchmark helpers that turn traces and flags into numbers (no timing is asserted)."""
+
+import ml_collections
+import pytest
+
+from benchmarks import profile, update_step
+
+
+def _trace():
+  """A Perfetto trace with a GPU process (two streams and a non-kernel line) and a host."""
+  meta = lambda pid, tid, kind, name: {"ph": "M", "pid": pid, "tid": tid, "name": kind,
+                                       "args": {"name": name}}
+  kernel = lambda tid, name, ts, dur: {"ph": "X", "pid": 7, "tid": tid, "name": name, "ts": ts,
+                                       "dur": dur}
+  return {"traceEvents": [
+      meta(7, 0, "process_name", "/device:GPU:0"), meta(1, 0, "process_name", "/host:CPU"),
+      meta(7, 1, "thread_name", "Stream #13(Compute)"),
+      meta(7, 2, "thread_name", "Stream #14(MemcpyD2D)"),
+      meta(7, 3, "thread_name", "XLA Modules"),
+      kernel(1, "sm90_xmma_fprop_implicit_gemm_tf32", 0.0, 60.0),
+      kernel(1, "input_reduce_fusion_3", 60.0, 20.0),
+      kernel(2, "memcpy128", 70.0, 20.0),          # overlaps the reduction by 10
+      kernel(1, "loop_add_fusion", 150.0, 50.0),   # after a 60-long gap
+      kernel(3, "jit_update", 0.0, 200.0),         # a module span, not a kernel
+      {"ph": "X", "pid": 1, "tid": 9, "name": "PjitFunction(update)", "ts": 0.0, "dur": 300.0}]}
+
+
+def test_profile_groups_gpu_kernels_and_finds_idle_time():
+  events, device = profile.device_events(_trace())
+  assert device == "/device:GPU:0" and len(events) == 4  # streams only
+  assert profile.busy_time(events) == pytest.approx(140.0)  # [0, 90] and [150, 200]
+  row = profile.summarise(events, steps=2, top=2)
+  assert row["span_ms_per_step"] == pytest.approx(0.1)  # 200 us over 2 steps
+  assert row["idle_fraction"] == pytest.approx(0.3)
+  assert row["kernels_per_step"] == 2
+  assert list(row["categories"]) == ["conv/matmul", "other fusion", "reduction fusion",
+                                     "memcpy/memset"]
+  assert row["categories"]["conv/matmul"]["share"] == pytest.approx(60 / 150)
+  assert [k["name"] for k in row["top_kernels"]] == ["sm90_xmma_fprop_implicit_gemm_tf32",
+                                                     "loop_add_fusion"]
+  with pytest.raises(RuntimeError, match="no device events"):
+    profile.summarise([], steps=1, top=1)
+
+
+def test_profile_falls_back_to_host_thunks_without_an_accelerator():
+  trace = {"traceEvents": [
+      {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
+      {"ph": "M", "pid": 1, "tid": 4, "name": "thread_name", "args": {"name": "tf_XLAEigen/1"}},
+      {"ph": "M", "pid": 1, "tid": 5, "name": "thread_name", "args": {"name": "python"}},
+      {"ph": "X", "pid": 1, "tid": 4, "name": "fusion.1", "ts": 0.0, "dur": 5.0},
+      {"ph": "X", "pid": 1, "tid": 5, "name": "PjitFunction(f)", "ts": 0.0, "dur": 9.0}]}
+  events, device = profile.device_events(trace)
+  assert device.startswith("host") and [e["name"] for e in events] == ["fusion.1"]
+
+
+def test_update_step_overrides_parse_literals_and_refuse_bad_input():
+  config = ml_collections.ConfigDict(dict(encoder=dict(norm="group", num_groups=4),
+                                          augment=dict(enabled=True)))
+  update_step.apply_overrides(config, ["encoder.norm=none", "encoder.num_groups=8",
+                                       "augment.enabled=False"])
+  assert (config.encoder.norm, config.encoder.num_groups, config.augment.enabled) == (
+      "none", 8, False)
+  with pytest.raises(ValueError, match="KEY=VALUE"):
+    update_step.apply_overrides(config, ["encoder.norm"])
+  with pytest.raises(KeyError):
+    update_step.apply_overrides(config, ["encoder.missing.leaf=1"])
