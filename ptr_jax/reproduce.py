@@ -52,6 +52,8 @@ def run_method_seed(config, workdir: str, *, progress: bool = True) -> dict:
   record = evaluation.run(config, workdir)
   record["wall_seconds"] = time.perf_counter() - start  # of this invocation (resumes add up)
   record["device"] = jax.devices()[0].device_kind
+  record["train_steps"] = {"pretrain": config.pretrain.num_steps,
+                           "finetune": config.finetune.num_steps if config.finetune.enabled else 0}
   with open(path, "w", encoding="utf-8") as file:
     json.dump(record, file, indent=1)
   return record
@@ -98,8 +100,16 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_score": float(np.mean(scores)) if scores else None,
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
-        "devices": sorted({run.get("device", "unknown") for run in runs})})
+        "devices": sorted({run.get("device", "unknown") for run in runs}),
+        "train_steps": sorted({_steps_text(run.get("train_steps")) for run in runs})})
   return rows
+
+
+def _steps_text(steps: dict | None) -> str:
+  if not steps:
+    return "n/a"
+  return (f"{steps['pretrain']} + {steps['finetune']}" if steps["finetune"]
+          else str(steps["pretrain"]))
 
 
 def _percent(value: float) -> str:
@@ -107,7 +117,7 @@ def _percent(value: float) -> str:
 
 
 def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
-                 paper: dict | None = None) -> str:
+                 paper: dict | None = None, missing: Sequence[str] = ()) -> str:
   """<workdir>/report.md (the table, the device and the date) and report.png (bar chart). The
   device is the one each method-seed ran on (its run.json), so a report aggregated elsewhere
   names the machine that did the work."""
@@ -115,8 +125,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   lines = [f"# {title}", "",
            f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
-           "| episodes | selection score | rho(score, success) | wall time / seed |",
-           "|---|---|---|---|---|---|---|---|"]
+           "| episodes | selection score | rho(score, success) | training steps "
+           "| wall time / seed |",
+           "|---|---|---|---|---|---|---|---|---|"]
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
@@ -125,7 +136,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
     lines.append(f"| {row['method']} | {len(row['seeds'])} | {_percent(row['success_rate'])} +- "
                  f"{_percent(row['ci95_half_width'])} | [{100 * low:.1f}, {100 * high:.1f}] | "
                  f"{row['episodes']} | {number(row['selection_score'])} | "
-                 f"{number(row['selection_vs_success'])} | {row['wall_seconds'] / 60:.1f} min |")
+                 f"{number(row['selection_vs_success'])} | "
+                 f"{', '.join(row.get('train_steps', ['n/a']))} | "
+                 f"{row['wall_seconds'] / 60:.1f} min |")
+  if missing:
+    lines += ["", "Not finished (not in the table): " + ", ".join(missing) + "."]
   if paper:
     lines += ["", "Paper (Table 7, simulated bin-sort, success % +- 95% CI): " + ", ".join(
         f"{method} {mean:.2f} +- {half:.2f}" for method, (mean, half) in paper.items())]
@@ -149,16 +164,28 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   return path
 
 
-def run_table(table_config, workdir: str, *, progress: bool = True) -> list[dict]:
-  """Runs table_config.methods (empty: every entry of table_config.runs) for every seed of
-  table_config.seeds, writes the report and returns its rows."""
+def _table_methods(table_config) -> list[str]:
   methods = _ordered_methods(method_names(table_config.methods) or list(table_config.runs.keys()))
   unknown = set(methods) - set(table_config.runs.keys())
   if unknown:
     raise ValueError(f"table_config.methods names unknown methods {sorted(unknown)}; known: "
                      f"{sorted(table_config.runs.keys())}")
+  return methods
+
+
+def _report(table_config, workdir: str, records: Sequence[dict],
+            missing: Sequence[str] = ()) -> list[dict]:
+  rows = aggregate(records)
+  write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
+               scale=table_config.scale, paper=dict(table_config.paper), missing=missing)
+  return rows
+
+
+def run_table(table_config, workdir: str, *, progress: bool = True) -> list[dict]:
+  """Runs table_config.methods (empty: every entry of table_config.runs) for every seed of
+  table_config.seeds, writes the report and returns its rows."""
   records = []
-  for method in methods:
+  for method in _table_methods(table_config):
     for seed in table_config.seeds:
       config = table_config.runs[method].copy_and_resolve_references()
       config.seed = seed
@@ -167,10 +194,25 @@ def run_table(table_config, workdir: str, *, progress: bool = True) -> list[dict
         config.awbc_workdir = train.phase_workdir(os.path.join(workdir, "ptr", f"seed_{seed}"),
                                                   "finetune")
       records.append(run_method_seed(config, run_dir, progress=progress))
-  rows = aggregate(records)
-  write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
-               scale=table_config.scale, paper=dict(table_config.paper))
-  return rows
+  return _report(table_config, workdir, records)
+
+
+def report_table(table_config, workdir: str) -> tuple[list[dict], list[str]]:
+  """The report of the method-seeds that have finished (their run.json exists), training
+  nothing: for a table assembled from runs made elsewhere (one GPU command per method, say).
+  Returns (rows, the "<method>/seed_<seed>" runs still missing)."""
+  records, missing = [], []
+  for method in _table_methods(table_config):
+    for seed in table_config.seeds:
+      path = os.path.join(workdir, method, f"seed_{seed}", RUN_FILE)
+      if not os.path.exists(path):
+        missing.append(f"{method}/seed_{seed}")
+        continue
+      with open(path, encoding="utf-8") as file:
+        records.append(json.load(file))
+  if not records:
+    raise FileNotFoundError(f"no finished method-seed ({RUN_FILE}) under {workdir}")
+  return _report(table_config, workdir, records, missing), missing
 
 
 def generate_suite_data(suite: str, data_dir: str, *, size: str, image_size: int = 64,

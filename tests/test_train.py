@@ -2,6 +2,7 @@
 stops, metric logging, and the TF-free path. One tiny CQL agent, compiled once for all tests."""
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -332,3 +333,26 @@ def test_table_methods_and_step_counts_come_from_the_command_line():
   assert (ptr.pretrain.num_steps, ptr.finetune.num_steps) == (6000, 3000)
   assert ptr.finetune.checkpoint_every == 3000 // ptr_sim.FINETUNE_CHECKPOINTS
   assert joint.pretrain.num_steps == 9000 and not joint.finetune.enabled
+
+
+def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
+  from experiments.configs import ptr_sim
+  from ptr_jax import reproduce
+  table = ptr_sim.get_config("table")
+  table.methods, table.seeds = ("ptr", "bc_finetune"), (0, 1)
+  with pytest.raises(FileNotFoundError, match="no finished method-seed"):
+    reproduce.report_table(table, str(tmp_path))
+  for method, seed, successes in (("ptr", 0, 3), ("bc_finetune", 1, 1)):
+    run_dir = tmp_path / method / f"seed_{seed}"
+    run_dir.mkdir(parents=True)
+    (run_dir / reproduce.RUN_FILE).write_text(json.dumps({
+        "method": method, "seed": seed, "success_rate": successes / 50,
+        "tasks": [{"success_rate": successes / 50, "num_episodes": 50}],
+        "selection_score": None, "wall_seconds": 100.0, "device": "NVIDIA H200",
+        "train_steps": {"pretrain": 6000, "finetune": 3000}}))
+  rows, missing = reproduce.report_table(table, str(tmp_path))
+  assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
+  assert missing == ["ptr/seed_1", "bc_finetune/seed_0"]
+  text = (tmp_path / reproduce.REPORT_FILE).read_text()
+  assert "Device: NVIDIA H200." in text and "ptr/seed_1, bc_finetune/seed_0" in text
+  assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
