@@ -5,7 +5,7 @@ r"""`make quickstart`: a small-scale PTR vs BC-finetune run on a fresh CPU machi
 Generates a small simulated bin-sort dataset, pre-trains, fine-tunes, selects and evaluates PTR
 and BC finetune at a small scale, and writes <workdir>/report.md with the table, PTR's
 Q-vs-time plot and a rollout GIF. It is a demonstration of the pipeline, not a result: the
-GPU-scale table is in the README.
+GPU-scale results and their status are in the README.
 """
 
 from absl import app, flags
@@ -24,7 +24,7 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   train.hide_gpus_from_tensorflow()
   report = reproduce.quickstart(_CONFIG.value, _WORKDIR.value)
-  print(f"wrote {report} (a small-scale run; see the README for the GPU-scale table)")
+  print(f"wrote {report} (a small-scale run; the GPU-scale results and their status are in the README)")
 
 
 if __name__ == "__main__":
