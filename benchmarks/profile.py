@@ -3,11 +3,12 @@ r"""Where an update step's device time goes: a kernel-level breakdown from a pro
     python -m benchmarks.profile --settings=paper_shared_fp32,paper_shared_bf16
     python -m benchmarks.profile --settings=tiny --steps=2      # CPU smoke run (host events)
 
-Times --steps_timed untraced steps (median of --repeats), then traces --steps update steps with `jax.profiler.trace(create_perfetto_trace=True)`, reads the
-Perfetto JSON it writes and groups the device's kernel events into categories (convolutions and
-matrix products, reduction fusions, elementwise fusions, layout copies, memory transfers), with
-the top kernels by total time and the idle share of the step (launch gaps). Takes the same
---set switch as benchmarks.update_step.
+Times --steps_timed untraced steps (median of --repeats), then traces --steps update steps with
+`jax.profiler.trace(create_perfetto_trace=True)`, reads the Perfetto JSON it writes and groups
+the device's kernel events into categories (convolutions and matrix products, reduction
+fusions, elementwise fusions, layout copies, memory transfers), with the top kernels by total
+time and the idle share of the step (launch gaps). Takes the same --set switch as
+benchmarks.update_step.
 """
 
 from __future__ import annotations

@@ -24,7 +24,8 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   train.hide_gpus_from_tensorflow()
   report = reproduce.quickstart(_CONFIG.value, _WORKDIR.value)
-  print(f"wrote {report} (a small-scale run; the GPU-scale results and their status are in the README)")
+  print(f"wrote {report} (a small-scale run; the GPU-scale results and their status are in "
+        "the README)")
 
 
 if __name__ == "__main__":

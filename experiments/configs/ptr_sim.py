@@ -159,8 +159,8 @@ def table_config(suite: str, smoke: bool, quickstart: bool = False) -> ml_collec
       for method in methods.METHODS})
   table.paper = PAPER_BIN_SORT if suite == "bin_sort" else {}
   table.scale = ("small-scale quickstart (2 CPU cores, smoke-sized data, small networks, "
-                 "hundreds of steps; the GPU-scale results and their status are in the README)" if quickstart
-                 else "smoke (CPU, tiny networks)" if smoke else "full")
+                 "hundreds of steps; the GPU-scale results and their status are in the README)"
+                 if quickstart else "smoke (CPU, tiny networks)" if smoke else "full")
   return table
 
 
