@@ -32,6 +32,8 @@ flags.DEFINE_float("peak_tflops_fp32", 494.7, "card peak for float32 work (H100 
 flags.DEFINE_float("peak_tflops_bf16", 989.4, "card peak for bfloat16 work (H100 SXM dense)")
 flags.DEFINE_string("json_out", "", "also write the rows as JSON here")
 flags.DEFINE_bool("flops_only", False, "count FLOPs per step on the lowered HLO, time nothing")
+flags.DEFINE_integer("seeds", 1, "agents trained together by one seed-vmapped update (each "
+                     "timed step then advances every seed by one update)")
 flags.DEFINE_multi_string("set", [], "agent config override KEY=VALUE applied to every setting, "
                           "e.g. --set=encoder.norm=none --set=augment.enabled=False")
 
@@ -81,22 +83,28 @@ def apply_overrides(config, overrides) -> None:
     node[leaf] = value
 
 
-def build(name: str, overrides=()):
-  """(jitted donating step, state, batch, config) for one setting."""
+def build(name: str, overrides=(), seeds: int = 1):
+  """(jitted donating step, state, batch, config) for one setting; seeds > 1 stacks that many
+  independent agents and batches and vmaps the update over them, as `train.train_seeds` does."""
   architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
   config = configs.cql_config(architecture)
   config.critic.share_encoder = share_encoder
   config.compute_dtype = dtype
   apply_overrides(config, overrides)
-  batch = jax.device_put(random_batch(np.random.default_rng(0), batch_size, image_size))
-  state = cql.create(config, jax.random.key(0), batch)
-  step = jax.jit(functools.partial(cql.update, config=config), donate_argnums=0)
-  return step, state, batch, config
+  update = functools.partial(cql.update, config=config)
+  batches = [random_batch(np.random.default_rng(seed), batch_size, image_size)
+             for seed in range(seeds)]
+  states = [cql.create(config, jax.random.key(seed), batches[0]) for seed in range(seeds)]
+  if seeds == 1:
+    return jax.jit(update, donate_argnums=0), states[0], jax.device_put(batches[0]), config
+  stack = lambda trees: jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+  return (jax.jit(jax.vmap(update), donate_argnums=0), stack(states),
+          jax.device_put(stack(batches)), config)
 
 
 def measure(name: str) -> dict:
   architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
-  step, state, batch, _ = build(name, FLAGS.set)
+  step, state, batch, _ = build(name, FLAGS.set, FLAGS.seeds)
   lowered = step.lower(state, batch)
   flops = count_flops(step, lowered, state, batch)
   if FLAGS.flops_only:
@@ -107,14 +115,16 @@ def measure(name: str) -> dict:
   seconds = statistics.median(times)
   peak = FLAGS.peak_tflops_bf16 if dtype == "bfloat16" else FLAGS.peak_tflops_fp32
   achieved = flops / seconds / 1e12
-  if not np.isfinite(float(metrics["critic_loss"])):
+  if not np.all(np.isfinite(np.asarray(metrics["critic_loss"]))):
     raise FloatingPointError(f"{name}: non-finite critic loss")
   return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
               share_encoder=share_encoder, dtype=dtype, overrides=list(FLAGS.set),
-              steps_per_s=1.0 / seconds,
+              seeds=FLAGS.seeds, steps_per_s=1.0 / seconds,
+              seed_steps_per_s=FLAGS.seeds / seconds,
               ms_per_step=1e3 * seconds, spread_ms=1e3 * (max(times) - min(times)),
               tflop_per_step=flops / 1e12, achieved_tflops=achieved,
-              fraction_of_peak=achieved / peak, samples_per_s=batch_size / seconds)
+              fraction_of_peak=achieved / peak,
+              samples_per_s=FLAGS.seeds * batch_size / seconds)
 
 
 def main(argv):
@@ -131,7 +141,8 @@ def main(argv):
   header = ("setting", "steps/s", "ms/step", "spread ms", "TFLOP/step", "TFLOP/s", "of peak")
   print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
   for r in rows:
-    print(f"| {r['setting']} | {r['steps_per_s']:.1f} | {r['ms_per_step']:.2f} | "
+    label = r["setting"] + (f" x {r['seeds']} seeds" if r["seeds"] > 1 else "")
+    print(f"| {label} | {r['steps_per_s']:.1f} | {r['ms_per_step']:.2f} | "
           f"{r['spread_ms']:.2f} | {r['tflop_per_step']:.2f} | {r['achieved_tflops']:.0f} | "
           f"{100 * r['fraction_of_peak']:.0f}% |")
   if FLAGS.json_out:

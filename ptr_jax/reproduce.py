@@ -7,7 +7,8 @@ Layout: <workdir>/<method>/seed_<seed>/ is one experiment workdir (pretrain/, fi
 selection.json and eval.json inside); <workdir>/report.md and report.png aggregate them. A
 finished method-seed (its run.json exists) is not run again, and an interrupted one resumes from
 its checkpoints, so re-running the command completes the table. AW-BC seeds use the PTR run of
-the same seed as their frozen critic, so PTR runs first.
+the same seed as their frozen critic, so PTR runs first. With table_config.vmap_seeds a
+method's seeds train together as one seed-vmapped update (`run_method_seeds`).
 
 Per method the report gives the mean success rate over seeds with a 95% t-interval over seeds
 (the paper's "95% CI"), the pooled Wilson interval over all episodes, the selection score of the
@@ -40,23 +41,42 @@ CHART_FILE = "report.png"
 def run_method_seed(config, workdir: str, *, progress: bool = True) -> dict:
   """pretrain -> finetune (if the method has one) -> select -> evaluate in `workdir`; returns
   the eval record plus wall_seconds, also written to <workdir>/run.json."""
-  path = os.path.join(workdir, RUN_FILE)
-  if os.path.exists(path):
+  return run_method_seeds([config], [workdir], progress=progress)[0]
+
+
+def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
+                     progress: bool = True) -> list[dict]:
+  """`run_method_seed` for several seeds of one method, trained together (one seed-vmapped
+  update, `train.run_seeds`), then selected and evaluated one by one. Seeds whose run.json
+  exists are read, not run. A seed's wall_seconds is its share of the joint training time plus
+  its own selection and evaluation."""
+  paths = [os.path.join(workdir, RUN_FILE) for workdir in workdirs]
+  todo = [index for index, path in enumerate(paths) if not os.path.exists(path)]
+  if todo:
+    todo_configs, todo_dirs = [configs[i] for i in todo], [workdirs[i] for i in todo]
+    start = time.perf_counter()
+    train.run_seeds(todo_configs, todo_dirs, "pretrain", progress=progress)
+    if todo_configs[0].finetune.enabled:
+      train.run_seeds(todo_configs, todo_dirs, "finetune", progress=progress)
+    train_share = (time.perf_counter() - start) / len(todo)
+    for index in todo:
+      config, start = configs[index], time.perf_counter()
+      selection.run(config, workdirs[index])
+      record = evaluation.run(config, workdirs[index])
+      # Of this invocation (resumes add up).
+      record["wall_seconds"] = train_share + time.perf_counter() - start
+      record["seeds_trained_together"] = len(todo)
+      record["device"] = jax.devices()[0].device_kind
+      record["train_steps"] = {
+          "pretrain": config.pretrain.num_steps,
+          "finetune": config.finetune.num_steps if config.finetune.enabled else 0}
+      with open(paths[index], "w", encoding="utf-8") as file:
+        json.dump(record, file, indent=1)
+  records = []
+  for path in paths:
     with open(path, encoding="utf-8") as file:
-      return json.load(file)
-  start = time.perf_counter()
-  train.run(config, workdir, "pretrain", progress=progress)
-  if config.finetune.enabled:
-    train.run(config, workdir, "finetune", progress=progress)
-  selection.run(config, workdir)
-  record = evaluation.run(config, workdir)
-  record["wall_seconds"] = time.perf_counter() - start  # of this invocation (resumes add up)
-  record["device"] = jax.devices()[0].device_kind
-  record["train_steps"] = {"pretrain": config.pretrain.num_steps,
-                           "finetune": config.finetune.num_steps if config.finetune.enabled else 0}
-  with open(path, "w", encoding="utf-8") as file:
-    json.dump(record, file, indent=1)
-  return record
+      records.append(json.load(file))
+  return records
 
 
 def method_names(methods) -> list[str]:
@@ -183,17 +203,24 @@ def _report(table_config, workdir: str, records: Sequence[dict],
 
 def run_table(table_config, workdir: str, *, progress: bool = True) -> list[dict]:
   """Runs table_config.methods (empty: every entry of table_config.runs) for every seed of
-  table_config.seeds, writes the report and returns its rows."""
+  table_config.seeds, writes the report and returns its rows. table_config.vmap_seeds trains a
+  method's seeds together (`run_method_seeds`), one seed after the other otherwise."""
   records = []
   for method in _table_methods(table_config):
+    configs, run_dirs = [], []
     for seed in table_config.seeds:
       config = table_config.runs[method].copy_and_resolve_references()
       config.seed = seed
-      run_dir = os.path.join(workdir, method, f"seed_{seed}")
+      run_dirs.append(os.path.join(workdir, method, f"seed_{seed}"))
       if config.agent.kind == "bc" and config.agent.awbc.enabled and not config.awbc_workdir:
         config.awbc_workdir = train.phase_workdir(os.path.join(workdir, "ptr", f"seed_{seed}"),
                                                   "finetune")
-      records.append(run_method_seed(config, run_dir, progress=progress))
+      configs.append(config)
+    if table_config.get("vmap_seeds"):
+      records += run_method_seeds(configs, run_dirs, progress=progress)
+    else:
+      records += [run_method_seed(config, run_dir, progress=progress)
+                  for config, run_dir in zip(configs, run_dirs)]
   return _report(table_config, workdir, records)
 
 

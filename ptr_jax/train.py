@@ -45,6 +45,10 @@ part of every global batch (`parallel.host_mixer`: exactly floor(B * tau) prior 
 hosts); a resumed multi-host run restores every host's samplers from process 0's saved state, so
 its data stream is a fresh draw, not the exact continuation.
 
+Seeds. `train_seeds` (and `run_seeds`) train several runs that differ only in config.seed as
+one update vmapped over the seeds, each with its own workdir, samplers, checkpoints and writer;
+they match separate `train` runs to float rounding and resume exactly.
+
 This module imports no TensorFlow: data held in memory (`InMemoryDataset`) trains without it.
 """
 
@@ -57,10 +61,11 @@ import importlib.util
 import logging
 import os
 import time
-from typing import Callable, Iterable, Mapping
+from typing import Callable, Iterable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import tqdm
 from jax.sharding import Mesh
@@ -220,21 +225,26 @@ class TrainResult:
   workdir: str
 
 
-_COMPILED_UPDATES: dict[tuple[str, str, Mesh | None], Callable] = {}
+_COMPILED_UPDATES: dict[tuple[str, str, Mesh | None, int], Callable] = {}
 
 
 def compiled_update(agent_config, mesh: Mesh | None = None,
-                    state: AgentState | None = None) -> Callable:
+                    state: AgentState | None = None, num_seeds: int = 0) -> Callable:
   """jax.jit(agent.update) for `agent_config` with the state donated, built once per process,
-  config and mesh (a notebook or test that trains twice compiles once).
+  config, mesh and seed count (a notebook or test that trains twice compiles once).
 
   mesh: None for one device; else the step is `parallel.jit_update` on `mesh` (state replicated,
   batch rows split), and `state` (any state of this agent config) gives the state's structure.
+  num_seeds > 0: the update vmapped over a leading seed axis of state and batch (one device).
   """
-  key = (agent_config.kind, agent_config.to_json_best_effort(sort_keys=True), mesh)
+  key = (agent_config.kind, agent_config.to_json_best_effort(sort_keys=True), mesh, num_seeds)
   if key not in _COMPILED_UPDATES:
     update = functools.partial(get_agent(agent_config.kind).update, config=agent_config)
-    if mesh is None:
+    if num_seeds:
+      if mesh is not None:
+        raise ValueError("compiled_update: seed-vmapped updates run on one device (mesh=None)")
+      _COMPILED_UPDATES[key] = jax.jit(jax.vmap(update), donate_argnums=0)
+    elif mesh is None:
       _COMPILED_UPDATES[key] = jax.jit(update, donate_argnums=0)
     elif state is None:
       raise ValueError("compiled_update: a mesh needs `state` for the state shardings")
@@ -245,7 +255,9 @@ def compiled_update(agent_config, mesh: Mesh | None = None,
 
 @functools.partial(jax.jit, donate_argnums=0)
 def _track_nonfinite(first_bad_step: dict, metrics: dict, step: jax.Array) -> dict:
-  """metric name -> the first step at which it was non-finite (-1: never), on device."""
+  """metric name -> the first step at which it was non-finite (-1: never), on device. step and
+  the metrics may carry a leading seed axis (seed-vmapped runs share one step counter)."""
+  step = jnp.max(step)
   return {name: jnp.where((first_bad < 0) & ~jnp.all(jnp.isfinite(metrics[name])), step,
                           first_bad)
           for name, first_bad in first_bad_step.items()}
@@ -366,6 +378,18 @@ def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_fact
   return jax.device_put(state, jax.local_devices()[0]), mixer_factory(0), None
 
 
+@dataclasses.dataclass
+class SeedRun:
+  """One run of `train_seeds`: the arguments `train` takes for one workdir."""
+
+  config: ml_collections.ConfigDict
+  workdir: str
+  data: TrainData
+  writer: MetricsWriter | None = None
+  init_workdir: str | None = None
+  frozen_agent: AgentState | None = None
+
+
 def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
           writer: MetricsWriter | None = None, init_workdir: str | None = None,
           frozen_agent: AgentState | None = None, progress: bool = True) -> TrainResult:
@@ -380,8 +404,53 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
   Raises NonFiniteMetricsError on NaN/Inf metrics and ValueError on an incompatible checkpoint
   or a batch size that the device count does not divide.
   """
+  run = SeedRun(config, workdir, data, writer, init_workdir, frozen_agent)
+  return train_seeds([run], phase=phase, progress=progress)[0]
+
+
+def _stack(trees):
+  return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def _stack_host(trees):
+  return jax.tree.map(lambda *leaves: np.stack(leaves), *trees)
+
+
+def _seed(tree, index: int):
+  return jax.tree.map(lambda leaf: leaf[index], tree)
+
+
+def _check_seed_runs(runs: Sequence[SeedRun], phase: str) -> None:
+  """Seed-vmapped runs must be one experiment but for config.seed, on one device."""
+  reference = runs[0].config
+  for run in runs[1:]:
+    for key in ("agent", phase):
+      if run.config[key].to_json_best_effort(sort_keys=True) != reference[key].to_json_best_effort(
+          sort_keys=True):
+        raise ValueError(f"train_seeds: the runs differ in config.{key}; only config.seed may "
+                         f"differ ({run.workdir} vs {runs[0].workdir})")
+  if len({run.config.seed for run in runs}) != len(runs):
+    raise ValueError(f"train_seeds: two runs share a seed: {[run.config.seed for run in runs]}")
+  if parallel.mesh_from_config(reference.get("mesh")) is not None:
+    raise ValueError("train_seeds: several seeds run on one device; set config.mesh.num_devices=1")
+
+
+def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
+                progress: bool = True) -> list[TrainResult]:
+  """`train` for several runs that differ only in config.seed (and so in parameters and data
+  draws), as one jitted update vmapped over the seeds: many small kernels become fewer larger
+  ones on an accelerator. Each run keeps its own workdir, samplers, checkpoints (one seed's
+  state each, as `train` writes them) and writer, and resumes like `train`; all runs must be at
+  the same step. One run is exactly `train`. Returns one TrainResult per run, in order.
+  """
   if phase not in PHASES:
     raise ValueError(f"unknown phase {phase!r}; expected one of {PHASES}")
+  if not runs:
+    raise ValueError("train_seeds needs at least one run")
+  vmapped = len(runs) > 1
+  if vmapped:
+    _check_seed_runs(runs, phase)
+  config = runs[0].config
   phase_config = config[phase]
   for key in ("log_every", "checkpoint_every", "batch_size"):
     if phase_config[key] < 1:
@@ -392,29 +461,39 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
                      f"the {mesh.size} devices of config.mesh (num_devices="
                      f"{config.mesh.get('num_devices', 1)}); use a multiple of {mesh.size}")
 
-  def mixer_factory(init_step: int) -> BatchMixer:
-    schedule = _schedule(phase_config, init_step)
-    if jax.process_count() > 1:  # this host's rows of each global batch
-      return parallel.host_mixer(data.prior, data.target, schedule, phase_config.batch_size,
-                                 data.vocab)
-    return BatchMixer(data.prior, data.target, schedule, phase_config.batch_size, data.vocab)
+  def mixer_factory(data: TrainData):
+    def make(init_step: int) -> BatchMixer:
+      schedule = _schedule(phase_config, init_step)
+      if jax.process_count() > 1:  # this host's rows of each global batch
+        return parallel.host_mixer(data.prior, data.target, schedule, phase_config.batch_size,
+                                   data.vocab)
+      return BatchMixer(data.prior, data.target, schedule, phase_config.batch_size, data.vocab)
+    return make
 
-  state, mixer, init = _initial_state(config, workdir, phase, data, mixer_factory, init_workdir,
-                                      frozen_agent, mesh)
-  start_step = int(jax.device_get(state.step))
-  end_step = (init["step"] if init else 0) + phase_config.num_steps
-  metadata = _metadata(config, phase, data, init)
-  update = compiled_update(config.agent, mesh, state)
+  initial = [_initial_state(run.config, run.workdir, phase, run.data, mixer_factory(run.data),
+                            run.init_workdir, run.frozen_agent, mesh) for run in runs]
+  start_steps = {int(jax.device_get(state.step)) for state, _, _ in initial}
+  if len(start_steps) > 1:
+    raise ValueError(f"train_seeds: the runs are at different steps {sorted(start_steps)}; "
+                     "resume them one by one with train() first")
+  start_step = start_steps.pop()
+  mixers = [mixer for _, mixer, _ in initial]
+  inits = [init for _, _, init in initial]
+  end_step = (inits[0]["step"] if inits[0] else 0) + phase_config.num_steps
+  metadata = [_metadata(run.config, phase, run.data, init) for run, init in zip(runs, inits)]
+  state = _stack([state for state, _, _ in initial]) if vmapped else initial[0][0]
+  update = compiled_update(config.agent, mesh, state, num_seeds=len(runs) if vmapped else 0)
   max_to_keep = phase_config.max_to_keep or None
   first_bad_step = None
-  last_metrics: dict[str, float] = {}
+  last_metrics: list[dict[str, float]] = [{} for _ in runs]
   interval_start, interval_steps, data_seconds = time.perf_counter(), 0, 0.0
   bar = tqdm.tqdm(total=end_step, initial=start_step, desc=phase, disable=not progress,
                   dynamic_ncols=True)
   try:
     for step in range(start_step + 1, end_step + 1):  # `step` = state.step after this update
       data_start = time.perf_counter()
-      batch, data_metrics = mixer.next()
+      batches, data_metrics = zip(*(mixer.next() for mixer in mixers))
+      batch = _stack_host(batches) if vmapped else batches[0]
       batch = jax.device_put(batch) if mesh is None else parallel.shard_batch(batch, mesh)
       data_seconds += time.perf_counter() - data_start
       with jax.transfer_guard("disallow"):  # no hidden host<->device copies in the hot loop
@@ -428,27 +507,35 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
       log_now = step % phase_config.log_every == 0 or step == end_step
       save_now = step % phase_config.checkpoint_every == 0 or step == end_step
       if log_now or save_now:
-        _raise_if_nonfinite(first_bad_step, workdir)
+        _raise_if_nonfinite(first_bad_step, runs[0].workdir)
       if log_now:
-        last_metrics = {f"train/{name}": float(value)
-                        for name, value in jax.device_get(metrics).items()}
+        host_metrics = jax.device_get(metrics)
         elapsed = time.perf_counter() - interval_start  # after the sync: device time included
-        last_metrics.update(data_metrics)
-        last_metrics.update({"timer/steps_per_second": interval_steps / elapsed,
-                             "timer/data_seconds_per_step": data_seconds / interval_steps,
-                             "timer/data_fraction": data_seconds / elapsed})
-        if writer is not None:
-          writer.write(step, last_metrics)
-        bar.set_postfix({name.split("/")[-1]: f"{value:.3g}" for name, value in last_metrics.items()
+        timers = {"timer/steps_per_second": interval_steps / elapsed,
+                  "timer/data_seconds_per_step": data_seconds / interval_steps,
+                  "timer/data_fraction": data_seconds / elapsed}
+        for index, run in enumerate(runs):
+          values = {f"train/{name}": float(value[index] if vmapped else value)
+                    for name, value in host_metrics.items()}
+          values.update(data_metrics[index])
+          values.update(timers)
+          last_metrics[index] = values
+          if run.writer is not None:
+            run.writer.write(step, values)
+        bar.set_postfix({name.split("/")[-1]: f"{value:.3g}"
+                         for name, value in last_metrics[0].items()
                          if name in ("train/critic_loss", "train/bc_loss", "train/q_data")})
         interval_start, interval_steps, data_seconds = time.perf_counter(), 0, 0.0
       if save_now:
-        checkpoints.save(workdir, state, step=step, metadata=metadata,
-                         data_state=mixer.get_state(), max_to_keep=max_to_keep)
+        for index, run in enumerate(runs):
+          checkpoints.save(run.workdir, _seed(state, index) if vmapped else state, step=step,
+                           metadata=metadata[index], data_state=mixers[index].get_state(),
+                           max_to_keep=max_to_keep)
   finally:
     bar.close()
-  return TrainResult(state=state, step=max(start_step, end_step), metrics=last_metrics,
-                     workdir=workdir)
+  return [TrainResult(state=_seed(state, index) if vmapped else state,
+                      step=max(start_step, end_step), metrics=last_metrics[index],
+                      workdir=run.workdir) for index, run in enumerate(runs)]
 
 
 def _transition_config(data_config) -> TransitionConfig:
@@ -598,32 +685,44 @@ def run(config, workdir: str, phase: str, *, writer: MetricsWriter | None = None
   writer (JSONL + TensorBoard, wandb if config.log.wandb_project), train the phase in
   <workdir>/<phase> (fine-tuning continues <workdir>/pretrain unless
   config.finetune.init_workdir names another run)."""
-  if phase == "finetune" and not config.finetune.enabled:
-    raise ValueError(f"method {config.get('method')!r} has no fine-tuning phase "
-                     "(config.finetune.enabled is False)")
-  tau = config[phase].tau
-  for role, needed in (("prior", tau > 0), ("target", tau < 1)):
-    if needed and not config.data[f"{role}_path"]:
-      raise ValueError(f"config.data.{role}_path is required: phase {phase!r} draws {role} data "
-                       f"(tau={tau}); set it with --config.data.{role}_path=...")
-  data, _ = experiment_data(config, phase)
-  run_dir = phase_workdir(workdir, phase)
-  init_workdir = None
-  if phase == "finetune":
-    init_workdir = config.finetune.get("init_workdir") or phase_workdir(workdir, "pretrain")
-  frozen_agent = None
-  if config.agent.kind == "bc" and config.agent.awbc.enabled:
-    frozen_agent = _awbc_frozen_agent(config, data)
-  own_writer = writer is None
-  if own_writer:
-    writer = metrics_writer.make_writer(run_dir, wandb_project=config.log.wandb_project,
-                                        wandb_name=config.log.get("wandb_name") or None,
-                                        wandb_config=checkpoints.config_to_json(config))
+  return run_seeds([config], [workdir], phase, writers=[writer], progress=progress)[0]
+
+
+def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
+              writers: Sequence[MetricsWriter | None] | None = None,
+              progress: bool = True) -> list[TrainResult]:
+  """`run` for several seeds of one experiment (configs differing only in seed, one workdir
+  each), trained together by `train_seeds` (one seed-vmapped update). Each seed loads its own
+  data samplers (the datasets are read once per seed)."""
+  writers = list(writers) if writers is not None else [None] * len(configs)
+  runs, own_writers = [], []
+  for config, workdir, writer in zip(configs, workdirs, writers):
+    if phase == "finetune" and not config.finetune.enabled:
+      raise ValueError(f"method {config.get('method')!r} has no fine-tuning phase "
+                       "(config.finetune.enabled is False)")
+    tau = config[phase].tau
+    for role, needed in (("prior", tau > 0), ("target", tau < 1)):
+      if needed and not config.data[f"{role}_path"]:
+        raise ValueError(f"config.data.{role}_path is required: phase {phase!r} draws {role} "
+                         f"data (tau={tau}); set it with --config.data.{role}_path=...")
+    data, _ = experiment_data(config, phase)
+    run_dir = phase_workdir(workdir, phase)
+    init_workdir = None
+    if phase == "finetune":
+      init_workdir = config.finetune.get("init_workdir") or phase_workdir(workdir, "pretrain")
+    frozen_agent = None
+    if config.agent.kind == "bc" and config.agent.awbc.enabled:
+      frozen_agent = _awbc_frozen_agent(config, data)
+    if writer is None:
+      writer = metrics_writer.make_writer(run_dir, wandb_project=config.log.wandb_project,
+                                          wandb_name=config.log.get("wandb_name") or None,
+                                          wandb_config=checkpoints.config_to_json(config))
+      own_writers.append(writer)
+    runs.append(SeedRun(config, run_dir, data, writer, init_workdir, frozen_agent))
   try:
-    return train(config, run_dir, data=data, phase=phase, writer=writer,
-                 init_workdir=init_workdir, frozen_agent=frozen_agent, progress=progress)
+    return train_seeds(runs, phase=phase, progress=progress)
   finally:
-    if own_writer:
+    for writer in own_writers:
       writer.close()
 
 

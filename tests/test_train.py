@@ -34,12 +34,12 @@ def datasets():
   return prior, target
 
 
-def make_data() -> train.TrainData:
+def make_data(seed: int = 0) -> train.TrainData:
   """Fresh samplers (they hold the data positions) over the same tiny datasets."""
   prior, target = datasets()
   vocab = train.joint_vocabulary(train.dataset_tasks(prior), train.dataset_tasks(target),
                                  num_placeholders=1)
-  return train.TrainData.from_datasets(prior, target, seed=0, vocab=vocab)
+  return train.TrainData.from_datasets(prior, target, seed=seed, vocab=vocab)
 
 
 def experiment_config(pretrain_steps: int = 6) -> ml_collections.ConfigDict:
@@ -243,12 +243,11 @@ def test_experiment_configs_switch_methods_and_set_the_paper_hyperparameters():
     ptr_sim.get_config("ptr,bc_joint")
 
 
-def test_an_experiment_runs_from_its_config(tmp_path):
-  """pretrain -> finetune -> select -> evaluate, as the launchers run them, on toy data whose
-  target demos carry the bin-sort instruction (so the simulator can evaluate the policy)."""
+def sim_experiment_config(tmp_path):
+  """A smoke PTR config on toy data whose target demos carry the bin-sort instruction (so the
+  simulator can evaluate the policy), 4 steps per phase."""
   import envs
   from experiments.configs import ptr_sim
-  from ptr_jax import evaluation, selection
   bin_sort = envs.suites.get_suite("bin_sort").target_tasks[0]
   prior = episodes(PRIOR_TASKS * 2, 0)
   target = episodes([TARGET_TASK] * 2, 10, instruction=bin_sort)
@@ -257,11 +256,19 @@ def test_an_experiment_runs_from_its_config(tmp_path):
   config.agent = tiny_cql_config()  # the update the other tests compiled
   for role, role_episodes in (("prior", prior), ("target", target), ("heldout", heldout)):
     path = str(tmp_path / f"{role}.npz")
-    envs.save_episodes(path, role_episodes)
+    if not os.path.exists(path):
+      envs.save_episodes(path, role_episodes)
     config.data[f"{role}_path"] = path
   config.data.image_size = IMAGE_SIZE
   for phase_config in (config.pretrain, config.finetune):
     phase_config.update(num_steps=4, log_every=2, checkpoint_every=2, batch_size=BATCH_SIZE)
+  return config, bin_sort
+
+
+def test_an_experiment_runs_from_its_config(tmp_path):
+  """pretrain -> finetune -> select -> evaluate, as the launchers run them."""
+  from ptr_jax import evaluation, selection
+  config, bin_sort = sim_experiment_config(tmp_path)
   workdir = str(tmp_path / "run")
   assert train.run(config, workdir, "pretrain", progress=False).step == 4
   assert train.run(config, workdir, "finetune", progress=False).step == 8
@@ -356,3 +363,65 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert "Device: NVIDIA H200." in text and "ptr/seed_1, bc_finetune/seed_0" in text
   assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
+
+
+def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path):
+  configs = [experiment_config() for _ in range(2)]
+  configs[1].seed = 1
+
+  def together(name, phase="pretrain", writers=(None, None)):
+    runs = [train.SeedRun(config, str(tmp_path / f"{name}{config.seed}"), make_data(config.seed),
+                          writer, str(tmp_path / f"together{config.seed}") if phase == "finetune"
+                          else None) for config, writer in zip(configs, writers)]
+    return train.train_seeds(runs, phase=phase, progress=False)
+
+  alone = [train.train(config, str(tmp_path / f"alone{config.seed}"), data=make_data(config.seed),
+                       progress=False) for config in configs]
+  joint = together("together")
+  for one, other in zip(alone, joint):
+    for mine, theirs in zip(params_of(one.state), params_of(other.state)):
+      np.testing.assert_allclose(mine, theirs, rtol=1e-4, atol=1e-5)
+    assert checkpoints.restore(one.workdir)[2] == checkpoints.restore(other.workdir)[2]
+  assert not np.allclose(params_of(joint[0].state)[0], params_of(joint[1].state)[0])
+
+  with pytest.raises(KeyboardInterrupt):  # killed while logging step 4: both keep step 2
+    together("killed", writers=(None, KillAtStep(4)))
+  assert [checkpoints.latest_step(str(tmp_path / f"killed{seed}")) for seed in (0, 1)] == [2, 2]
+  for resumed, uninterrupted in zip(together("killed"), joint):
+    for mine, theirs in zip(params_of(resumed.state), params_of(uninterrupted.state)):
+      np.testing.assert_array_equal(mine, theirs)
+
+  finetuned = together("finetune", phase="finetune")
+  reference = train.train(configs[1], str(tmp_path / "alone_finetune"), data=make_data(1),
+                          phase="finetune", init_workdir=str(tmp_path / "together1"),
+                          progress=False)
+  assert finetuned[1].step == reference.step == 8
+  for mine, theirs in zip(params_of(finetuned[1].state), params_of(reference.state)):
+    np.testing.assert_allclose(mine, theirs, rtol=1e-4, atol=1e-5)
+
+  other = experiment_config()
+  other.seed, other.agent.optim.critic_lr = 1, 1e-3
+  with pytest.raises(ValueError, match="differ in config.agent"):
+    train.train_seeds([train.SeedRun(configs[0], str(tmp_path / "x0"), make_data()),
+                       train.SeedRun(other, str(tmp_path / "x1"), make_data(1))])
+
+
+def test_a_method_trains_its_seeds_together(tmp_path):
+  from ptr_jax import reproduce
+  configs = []
+  for seed in (0, 1):
+    config, _ = sim_experiment_config(tmp_path)
+    config.seed = seed
+    config.eval.update(num_episodes=1, max_steps=2, num_videos=0)
+    configs.append(config)
+  workdirs = [str(tmp_path / f"seed_{seed}") for seed in (0, 1)]
+  records = reproduce.run_method_seeds(configs, workdirs, progress=False)
+  assert [record["seed"] for record in records] == [0, 1]
+  assert all(record["seeds_trained_together"] == 2 for record in records)
+  assert all(record["train_steps"] == {"pretrain": 4, "finetune": 4} for record in records)
+  for workdir in workdirs:
+    assert checkpoints.all_steps(os.path.join(workdir, "finetune")) == [6, 8]
+  # Finished seeds are read back, not retrained.
+  os.remove(os.path.join(workdirs[1], reproduce.RUN_FILE))
+  again = reproduce.run_method_seeds(configs, workdirs, progress=False)
+  assert again[0] == records[0] and again[1]["seeds_trained_together"] == 1

@@ -145,6 +145,9 @@ def table_config(suite: str, smoke: bool, quickstart: bool = False) -> ml_collec
   table.suite = suite
   table.methods = ("ptr", "bc_finetune") if quickstart else ()  # () = every method
   table.seeds = (0,) if smoke else (0, 1, 2)
+  # Train each method's seeds as one seed-vmapped update (on a GPU, small steps leave the card
+  # idle); the numbers equal separate runs to float rounding.
+  table.vmap_seeds = False
   table.data_dir = ml_collections.FieldReference("runs/sim_data")
   table.num_episodes = ml_collections.FieldReference(
       20 if quickstart else 4 if smoke else 100)
