@@ -441,7 +441,9 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   draws), as one jitted update vmapped over the seeds: many small kernels become fewer larger
   ones on an accelerator. Each run keeps its own workdir, samplers, checkpoints (one seed's
   state each, as `train` writes them) and writer, and resumes like `train`; all runs must be at
-  the same step. One run is exactly `train`. Returns one TrainResult per run, in order.
+  the same step. A non-finite metric in any seed stops all of them (NonFiniteMetricsError, the
+  last good checkpoints kept). One run is exactly `train`. Returns one TrainResult per run, in
+  order.
   """
   if phase not in PHASES:
     raise ValueError(f"unknown phase {phase!r}; expected one of {PHASES}")
