@@ -1,7 +1,9 @@
-"""What the throughput benchmarks share: realistic random batches and the timing loop (no flags)."""
+"""What the throughput benchmarks share: realistic random batches, the timing loop and the
+output (a markdown table to print, the rows as JSON). No flags."""
 
 from __future__ import annotations
 
+import json
 import time
 
 import jax
@@ -23,6 +25,19 @@ def random_batch(rng: np.random.Generator, batch_size: int, image_size: int,
       next_images=rng.integers(0, 256, shape, dtype=np.uint8),
       next_states=rng.normal(size=(batch_size, 7)).astype(np.float32),
       tasks=np.eye(num_tasks, dtype=np.float32)[rng.integers(0, num_tasks, batch_size)])
+
+
+def markdown_table(header, rows) -> str:
+  """A markdown table from header cells and one sequence of formatted cells per row."""
+  lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+  return "\n".join(lines + ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows])
+
+
+def write_json(path: str, rows) -> None:
+  """The rows as indented JSON at `path`; nothing when `path` is empty (the --json_out flags)."""
+  if path:
+    with open(path, "w") as f:
+      json.dump(rows, f, indent=1)
 
 
 def time_steps(step, state, batch, *, steps: int, repeats: int, warmup: int = 3):

@@ -26,7 +26,7 @@ from absl import app, flags
 import jax
 
 from benchmarks import update_step
-from benchmarks.common import time_steps
+from benchmarks.common import markdown_table, time_steps, write_json
 
 FLAGS = flags.FLAGS
 flags.DEFINE_integer("top", 25, "kernels listed per setting")
@@ -139,12 +139,12 @@ def print_summary(row: dict) -> None:
         f"span {row['span_ms_per_step']:.2f} ms/step, kernels busy {row['busy_ms_per_step']:.2f} "
         f"ms/step, idle {100 * row['idle_fraction']:.0f}%, "
         f"{row['kernels_per_step']:.0f} kernels/step")
-  print("| category | ms/step | share |\n|---|---|---|")
-  for label, c in row["categories"].items():
-    print(f"| {label} | {c['ms_per_step']:.2f} | {100 * c['share']:.0f}% |")
-  print("| kernel | category | ms/step | calls/step |\n|---|---|---|---|")
-  for k in row["top_kernels"]:
-    print(f"| {k['name']} | {k['category']} | {k['ms_per_step']:.3f} | {k['calls_per_step']:.0f} |")
+  print(markdown_table(("category", "ms/step", "share"), [
+      (label, f"{c['ms_per_step']:.2f}", f"{100 * c['share']:.0f}%")
+      for label, c in row["categories"].items()]))
+  print(markdown_table(("kernel", "category", "ms/step", "calls/step"), [
+      (k["name"], k["category"], f"{k['ms_per_step']:.3f}", f"{k['calls_per_step']:.0f}")
+      for k in row["top_kernels"]]))
 
 
 def main(argv):
@@ -156,9 +156,7 @@ def main(argv):
                  else tempfile.mkdtemp(prefix=f"profile_{name}_"))
     rows.append(profile(name, trace_dir))
     print_summary(rows[-1])
-  if FLAGS.json_out:
-    with open(FLAGS.json_out, "w") as f:
-      json.dump(rows, f, indent=1)
+  write_json(FLAGS.json_out, rows)
 
 
 if __name__ == "__main__":

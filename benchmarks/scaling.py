@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from ptr_jax import parallel
-from benchmarks.common import random_batch, time_steps
+from benchmarks.common import markdown_table, random_batch, time_steps, write_json
 from ptr_jax.agents import configs, cql
 
 FLAGS = flags.FLAGS
@@ -84,16 +84,15 @@ def main(argv):
     print(json.dumps(row), flush=True)
   base = next((r for r in rows if r["devices"] == 1), None)
   header = ("devices", "global batch", "steps/s", "ms/step", "samples/s", "efficiency")
-  print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
   for r in rows:
     if base is not None:
       r["efficiency"] = r["samples_per_s"] / (r["devices"] * base["samples_per_s"])
-    efficiency = f"{100 * r['efficiency']:.0f}%" if "efficiency" in r else "n/a (no 1-device row)"
-    print(f"| {r['devices']} | {r['global_batch']} | {r['steps_per_s']:.2f} | "
-          f"{r['ms_per_step']:.1f} | {r['samples_per_s']:.0f} | {efficiency} |")
-  if FLAGS.json_out:
-    with open(FLAGS.json_out, "w") as f:
-      json.dump(rows, f, indent=1)
+  print(markdown_table(header, [
+      (r["devices"], r["global_batch"], f"{r['steps_per_s']:.2f}", f"{r['ms_per_step']:.1f}",
+       f"{r['samples_per_s']:.0f}",
+       f"{100 * r['efficiency']:.0f}%" if "efficiency" in r else "n/a (no 1-device row)")
+      for r in rows]))
+  write_json(FLAGS.json_out, rows)
 
 
 if __name__ == "__main__":

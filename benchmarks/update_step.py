@@ -18,11 +18,10 @@ import statistics
 
 from absl import app, flags
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import random_batch, time_steps
-from ptr_jax.agents import configs, cql
+from benchmarks.common import markdown_table, random_batch, time_steps, write_json
+from ptr_jax.agents import common, configs, cql
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("settings", "paper", "paper | tiny | comma-separated names from SETTINGS")
@@ -97,9 +96,8 @@ def build(name: str, overrides=(), seeds: int = 1):
   states = [cql.create(config, jax.random.key(seed), batches[0]) for seed in range(seeds)]
   if seeds == 1:
     return jax.jit(update, donate_argnums=0), states[0], jax.device_put(batches[0]), config
-  stack = lambda trees: jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
-  return (jax.jit(jax.vmap(update), donate_argnums=0), stack(states),
-          jax.device_put(stack(batches)), config)
+  return (jax.jit(jax.vmap(update), donate_argnums=0), common.stack_trees(states),
+          jax.device_put(common.stack_trees(batches, np)), config)
 
 
 def measure(name: str) -> dict:
@@ -139,15 +137,12 @@ def main(argv):
   if FLAGS.flops_only:
     return
   header = ("setting", "steps/s", "ms/step", "spread ms", "TFLOP/step", "TFLOP/s", "of peak")
-  print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
-  for r in rows:
-    label = r["setting"] + (f" x {r['seeds']} seeds" if r["seeds"] > 1 else "")
-    print(f"| {label} | {r['steps_per_s']:.1f} | {r['ms_per_step']:.2f} | "
-          f"{r['spread_ms']:.2f} | {r['tflop_per_step']:.2f} | {r['achieved_tflops']:.0f} | "
-          f"{100 * r['fraction_of_peak']:.0f}% |")
-  if FLAGS.json_out:
-    with open(FLAGS.json_out, "w") as f:
-      json.dump(rows, f, indent=1)
+  print(markdown_table(header, [
+      (r["setting"] + (f" x {r['seeds']} seeds" if r["seeds"] > 1 else ""),
+       f"{r['steps_per_s']:.1f}", f"{r['ms_per_step']:.2f}", f"{r['spread_ms']:.2f}",
+       f"{r['tflop_per_step']:.2f}", f"{r['achieved_tflops']:.0f}",
+       f"{100 * r['fraction_of_peak']:.0f}%") for r in rows]))
+  write_json(FLAGS.json_out, rows)
 
 
 if __name__ == "__main__":

@@ -146,35 +146,29 @@ def _build_suites() -> dict[str, Suite]:
   known_objects = tuple(o for o in all_objects if o not in NEW_OBJECTS)
   prior_known = _single_pick_place_prior("ptr_sim_prior_known_objects", known_objects,
                                          excluded_objects=NEW_OBJECTS)
-  bin_sort_task = tasks_lib.bin_sort(*BIN_SORT_OBJECTS)
+  def target(name, tasks, domain, demos, max_steps=PICK_PLACE_MAX_STEPS, smoke_setups=1,
+             excluded=frozenset()):
+    """The target set: `demos` demonstrations of each task in `domain`, one distractor each."""
+    setups = tuple(tasks_lib.TaskSetup(task, domain, _distractor(task, domain, "target", excluded))
+                   for task in tasks)
+    return DatasetSpec(name, setups, episodes_per_setup=demos, max_steps=max_steps,
+                       smoke_setups=smoke_setups)
+
+  new_tasks = [tasks_lib.pick_place(obj, container) for obj in NEW_OBJECTS for container in BINS]
   suites = [
       Suite("bin_sort", "two objects never seen together, one into each bin in one episode",
             prior_bin_sort,
-            DatasetSpec("ptr_sim_bin_sort_target",
-                        (tasks_lib.TaskSetup(bin_sort_task, TARGET_DOMAIN,
-                                             _distractor(bin_sort_task, TARGET_DOMAIN, "target")),),
-                        episodes_per_setup=5, max_steps=BIN_SORT_MAX_STEPS, smoke_setups=1)),
+            target("ptr_sim_bin_sort_target", [tasks_lib.bin_sort(*BIN_SORT_OBJECTS)],
+                   TARGET_DOMAIN, 5, max_steps=BIN_SORT_MAX_STEPS)),
       Suite("retarget", "a known object into a container never seen in pre-training",
-            prior_all,
-            DatasetSpec("ptr_sim_retarget_target",
-                        (tasks_lib.TaskSetup(RETARGET_TASK, TARGET_DOMAIN,
-                                             _distractor(RETARGET_TASK, TARGET_DOMAIN, "target")),),
-                        episodes_per_setup=20, max_steps=PICK_PLACE_MAX_STEPS, smoke_setups=1)),
+            prior_all, target("ptr_sim_retarget_target", [RETARGET_TASK], TARGET_DOMAIN, 20)),
       Suite("heldout_domain_known_task", "a pre-training task in the held-out domain",
             prior_all,
-            DatasetSpec("ptr_sim_heldout_known_target",
-                        (tasks_lib.TaskSetup(KNOWN_TASK, HELD_OUT_DOMAIN,
-                                             _distractor(KNOWN_TASK, HELD_OUT_DOMAIN, "target")),),
-                        episodes_per_setup=15, max_steps=PICK_PLACE_MAX_STEPS, smoke_setups=1)),
+            target("ptr_sim_heldout_known_target", [KNOWN_TASK], HELD_OUT_DOMAIN, 15)),
       Suite("heldout_domain_new_tasks", "four tasks on unseen objects in the held-out domain",
             prior_known,
-            DatasetSpec("ptr_sim_heldout_new_target",
-                        tuple(tasks_lib.TaskSetup(
-                            tasks_lib.pick_place(obj, container), HELD_OUT_DOMAIN,
-                            _distractor(tasks_lib.pick_place(obj, container), HELD_OUT_DOMAIN,
-                                        "target", frozenset(NEW_OBJECTS)))
-                              for obj in NEW_OBJECTS for container in BINS),
-                        episodes_per_setup=10, max_steps=PICK_PLACE_MAX_STEPS, smoke_setups=2)),
+            target("ptr_sim_heldout_new_target", new_tasks, HELD_OUT_DOMAIN, 10, smoke_setups=2,
+                   excluded=frozenset(NEW_OBJECTS))),
   ]
   return {suite.name: suite for suite in suites}
 

@@ -72,7 +72,7 @@ from jax.sharding import Mesh
 
 from ptr_jax import checkpoints, metrics_writer, parallel
 from ptr_jax.agents import get_agent
-from ptr_jax.agents.common import AgentState
+from ptr_jax.agents.common import AgentState, stack_trees
 from ptr_jax.data.index import EpisodeFilter
 from ptr_jax.data.labels import TransitionConfig
 from ptr_jax.data.memory import InMemoryDataset, InMemorySampler
@@ -408,14 +408,6 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
   return train_seeds([run], phase=phase, progress=progress)[0]
 
 
-def _stack(trees):
-  return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
-
-
-def _stack_host(trees):
-  return jax.tree.map(lambda *leaves: np.stack(leaves), *trees)
-
-
 def _seed(tree, index: int):
   return jax.tree.map(lambda leaf: leaf[index], tree)
 
@@ -483,7 +475,7 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   inits = [init for _, _, init in initial]
   end_step = (inits[0]["step"] if inits[0] else 0) + phase_config.num_steps
   metadata = [_metadata(run.config, phase, run.data, init) for run, init in zip(runs, inits)]
-  state = _stack([state for state, _, _ in initial]) if vmapped else initial[0][0]
+  state = stack_trees([state for state, _, _ in initial]) if vmapped else initial[0][0]
   update = compiled_update(config.agent, mesh, state, num_seeds=len(runs) if vmapped else 0)
   max_to_keep = phase_config.max_to_keep or None
   first_bad_step = None
@@ -495,7 +487,7 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
     for step in range(start_step + 1, end_step + 1):  # `step` = state.step after this update
       data_start = time.perf_counter()
       batches, data_metrics = zip(*(mixer.next() for mixer in mixers))
-      batch = _stack_host(batches) if vmapped else batches[0]
+      batch = stack_trees(batches, np) if vmapped else batches[0]
       batch = jax.device_put(batch) if mesh is None else parallel.shard_batch(batch, mesh)
       data_seconds += time.perf_counter() - data_start
       with jax.transfer_guard("disallow"):  # no hidden host<->device copies in the hot loop
@@ -604,7 +596,7 @@ def _prior_stream(config, transitions: TransitionConfig):
   return index, index_lib.select_episodes(index.records, _episode_filter(data_config, "prior"))
 
 
-def experiment_data(config, phase: str = "pretrain"
+def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = None
                     ) -> tuple[TrainData, InMemoryDataset | None]:
   """(TrainData, held-out target episodes) for an experiment config, vocabulary included.
 
@@ -616,10 +608,17 @@ def experiment_data(config, phase: str = "pretrain"
   On several hosts (jax.process_count() > 1) the samplers draw from this host's whole episodes
   only (`parallel.process_share`, `parallel.host_share`; the streamed prior reads only this
   host's records), while the fingerprint stays the whole data's, the same on every host.
+
+  loaded: a dict that keeps the datasets read for each data config, so that the seeds of one
+  experiment (`run_seeds`) read them once; every call still builds samplers of its own seed.
   """
   data_config = config.data
   stream = bool(data_config.get("stream_prior")) and bool(data_config.prior_path)
-  prior, target, heldout = load_datasets(data_config, include_prior=not stream)
+  loaded = {} if loaded is None else loaded
+  key = (data_config.to_json_best_effort(sort_keys=True), stream)
+  if key not in loaded:
+    loaded[key] = load_datasets(data_config, include_prior=not stream)
+  prior, target, heldout = loaded[key]
   transitions = _transition_config(data_config)
   if stream:
     index, records = _prior_stream(config, transitions)
@@ -694,10 +693,10 @@ def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
               writers: Sequence[MetricsWriter | None] | None = None,
               progress: bool = True) -> list[TrainResult]:
   """`run` for several seeds of one experiment (configs differing only in seed, one workdir
-  each), trained together by `train_seeds` (one seed-vmapped update). Each seed loads its own
-  data samplers (the datasets are read once per seed)."""
+  each), trained together by `train_seeds` (one seed-vmapped update). The datasets are read
+  once; each seed draws from samplers of its own."""
   writers = list(writers) if writers is not None else [None] * len(configs)
-  runs, own_writers = [], []
+  runs, own_writers, loaded = [], [], {}
   for config, workdir, writer in zip(configs, workdirs, writers):
     if phase == "finetune" and not config.finetune.enabled:
       raise ValueError(f"method {config.get('method')!r} has no fine-tuning phase "
@@ -707,7 +706,7 @@ def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
       if needed and not config.data[f"{role}_path"]:
         raise ValueError(f"config.data.{role}_path is required: phase {phase!r} draws {role} "
                          f"data (tau={tau}); set it with --config.data.{role}_path=...")
-    data, _ = experiment_data(config, phase)
+    data, _ = experiment_data(config, phase, loaded=loaded)
     run_dir = phase_workdir(workdir, phase)
     init_workdir = None
     if phase == "finetune":

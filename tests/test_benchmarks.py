@@ -64,3 +64,13 @@ def test_update_step_overrides_parse_literals_and_refuse_bad_input():
     update_step.apply_overrides(config, ["encoder.norm"])
   with pytest.raises(KeyError):
     update_step.apply_overrides(config, ["encoder.missing.leaf=1"])
+
+
+def test_markdown_table_and_json_rows(tmp_path):
+  from benchmarks import common
+  assert common.markdown_table(("a", "b"), [(1, "x"), ("2", 3.5)]) == (
+      "| a | b |\n|---|---|\n| 1 | x |\n| 2 | 3.5 |")
+  path = tmp_path / "rows.json"
+  common.write_json(str(path), [{"a": 1}])
+  assert path.read_text().replace(" ", "").replace("\n", "") == '[{"a":1}]'
+  common.write_json("", [{"a": 1}])  # no --json_out: nothing written

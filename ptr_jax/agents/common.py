@@ -130,6 +130,12 @@ def polyak(target, online, rate: float):
   return jax.tree.map(lambda t, o: (1.0 - rate) * t + rate * o, target, online)
 
 
+def stack_trees(trees, xp=jnp):
+  """Same-structure pytrees (agent states, batches) -> one pytree with a leading axis, for an
+  update vmapped over seeds; xp=np stacks host arrays without touching the device."""
+  return jax.tree.map(lambda *leaves: xp.stack(leaves), *trees)
+
+
 def tile_rows(x, times: int, *, ensemble_axis: bool = False):
   """Repeats rows sample-major: (M, D) -> (times*M, D), row s*M + m = x[m]; with
   `ensemble_axis`, (Q, M, D) -> (Q, times*M, D). Used on embeddings, never on images."""
