@@ -48,6 +48,7 @@ SETTINGS = {
     # experiments/configs/ptr_sim.py: independent encoders (vmapped: grouped convolutions) vs one
     "sim_resnet18_fp32": ("resnet18", 64, 64, False, "float32"),
     "sim_resnet18_shared_fp32": ("resnet18", 64, 64, True, "float32"),
+    "sim_resnet18_shared_bf16": ("resnet18", 64, 64, True, "bfloat16"),
     "tiny": ("small_conv", 32, 8, False, "float32"),
 }
 GROUPS = {"paper": [k for k in SETTINGS if k.startswith(("paper", "b256", "b512"))],
