@@ -3,6 +3,10 @@
 # wheels (.whl; `bash ../shared/tools/device-carry.sh` fetches both), then prints the card and
 # the versions. Defines F, a filter for absl's I/W log lines.
 for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
+# JAX's persistent compilation cache lives in the git-ignored runs/, which a warm machine keeps
+# between calls: a later call with the same agent config (PTR and CQL joint, the BC methods)
+# loads the compiled update instead of compiling it again.
+export JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache
 export MUJOCO_GL=egl PYTHONUNBUFFERED=1 \
   __EGL_VENDOR_LIBRARY_FILENAMES=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
