@@ -79,6 +79,7 @@ from ptr_jax.data.memory import InMemoryDataset, InMemorySampler
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule, TransitionSampler
 from ptr_jax.data.vocab import TaskVocabulary
 from ptr_jax.metrics_writer import MetricsWriter
+from ptr_jax.types import ActionBounds
 
 PHASES = ("pretrain", "finetune")
 # Phase-config keys a resumed run may change (they do not change what any step computes).
@@ -533,10 +534,15 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
 
 
 def _transition_config(data_config) -> TransitionConfig:
+  """data.action_low / data.action_high (raw robot units; default the WidowX bounds) map the
+  actions to [-1, 1]; checkpoints store them, and the policy maps its actions back with them."""
+  default = ActionBounds()
+  bounds = ActionBounds(tuple(data_config.get("action_low") or default.low),
+                        tuple(data_config.get("action_high") or default.high))
   return TransitionConfig(camera=data_config.camera, image_size=data_config.image_size,
                           reward_steps=data_config.reward_steps,
                           reward_scale=data_config.reward_scale,
-                          reward_shift=data_config.reward_shift)
+                          reward_shift=data_config.reward_shift, action_bounds=bounds)
 
 
 def _episode_filter(data_config, role: str) -> EpisodeFilter:

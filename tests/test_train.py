@@ -265,6 +265,25 @@ def sim_experiment_config(tmp_path):
   return config, bin_sort
 
 
+def test_action_bounds_come_from_the_data_config_and_reach_the_checkpoint(tmp_path):
+  config, _ = sim_experiment_config(tmp_path)
+  default_target = train.load_datasets(config.data)[1]
+  wide = ((-0.1, -0.1, -0.1, -0.5, -0.5, -0.5, 0.0), (0.1, 0.1, 0.1, 0.5, 0.5, 0.5, 1.0))
+  config.data.action_low, config.data.action_high = wide
+  data, _ = train.experiment_data(config)
+  assert (data.transitions.action_bounds.low, data.transitions.action_bounds.high) == wide
+  wide_target = train.load_datasets(config.data)[1]
+  # Twice as wide, symmetric bounds halve the normalised deltas; the gripper's are unchanged.
+  np.testing.assert_allclose(wide_target.actions[:, :6], default_target.actions[:, :6] / 2,
+                             atol=1e-6)
+  np.testing.assert_array_equal(wide_target.actions[:, 6], default_target.actions[:, 6])
+  config.pretrain.num_steps = 2
+  workdir = str(tmp_path / "wide")
+  train.run(config, workdir, "pretrain", progress=False)
+  policy = checkpoints.load_policy(train.phase_workdir(workdir, "pretrain"))
+  assert (policy.action_bounds.low, policy.action_bounds.high) == wide
+
+
 def test_an_experiment_runs_from_its_config(tmp_path):
   """pretrain -> finetune -> select -> evaluate, as the launchers run them."""
   from ptr_jax import evaluation, selection

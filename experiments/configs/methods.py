@@ -24,6 +24,9 @@ from __future__ import annotations
 import ml_collections
 
 from ptr_jax.agents import configs as agent_configs
+from ptr_jax.types import ActionBounds
+
+WIDOWX = ActionBounds()  # the default action bounds: the WidowX 250 of bridge and the simulator
 
 METHODS = ("ptr", "bc_finetune", "bc_joint", "cql_joint", "bc_target_only", "cql_target_only",
            "bc_zero_shot", "cql_zero_shot", "awbc", "ar_bc")

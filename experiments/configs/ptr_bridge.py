@@ -75,6 +75,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       reward_steps=3,
       reward_scale=11.0,
       reward_shift=-1.0,
+      # Raw action bounds mapped to [-1, 1] (the WidowX 250's; data outside them is refused).
+      action_low=methods.WIDOWX.low,
+      action_high=methods.WIDOWX.high,
       num_placeholders=4,    # reserved one-hot slots for the target tasks
       target_aliases={},     # target task -> existing task, to re-target an id instead
       prior_filter=_prior_filter(scenario),

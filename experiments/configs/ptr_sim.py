@@ -122,6 +122,9 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
       reward_steps=3,
       reward_scale=11.0,
       reward_shift=-1.0,
+      # Raw action bounds mapped to [-1, 1] (the WidowX 250's; data outside them is refused).
+      action_low=methods.WIDOWX.low,
+      action_high=methods.WIDOWX.high,
       num_placeholders=TARGET_TASKS_PER_SUITE.get(suite, 1),
       target_aliases={},      # target task -> existing task, to re-target an id instead
   ))

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from absl import flags
+from absl import app, flags
 
 from tests.data.toy_bridge import DATASET_NAME, IMAGE_SIZE, make_episode
 from ptr_jax.data import (DataValidationError, RldsTransitionSource, TaskVocabulary, check_episode,
@@ -209,6 +209,26 @@ def test_cli_text_output_on_clean_data(bridge_data_dir, capsys):
   assert "scenes (4): tabletop, toykitchen2, toykitchen6, toysink3" in output
   assert "cameras with real images: image_0, image_1" in output
   assert output.rstrip().endswith("problems: none")
+
+
+def test_cli_action_bounds_flags(tmp_path, capsys):
+  episode = _episode(length=4)
+  episode.actions[1, 0] = 0.08  # outside WidowX's +-0.05 m
+  write_rlds_dataset([episode], str(tmp_path), "wide", image_size=SIZE)
+  argv = [f"--data_dir={tmp_path}", "--dataset=wide", f"--image_size={SIZE}"]
+  code, output = _run_cli_in_process(argv, capsys)
+  assert code == 1 and "action[0] = 0.08 outside [-0.05, 0.05]" in output
+  wide = ["--action_low=-0.1,-0.1,-0.1,-0.25,-0.25,-0.25,0",
+          "--action_high=0.1,0.1,0.1,0.25,0.25,0.25,1"]
+  code, output = _run_cli_in_process(argv + wide, capsys)
+  assert code == 0 and output.rstrip().endswith("problems: none")
+  from launch import validate_data
+  with pytest.raises(app.UsageError, match="need 7 values each, got 6 and 7"):
+    validate_data.action_bounds(["0"] * 6, ["1"] * 7)
+  with pytest.raises(app.UsageError, match="every high must exceed its low"):
+    validate_data.action_bounds(["0"] * 7, ["0"] * 7)
+  with pytest.raises(app.UsageError, match="must be numbers"):
+    validate_data.action_bounds(["x"] * 7, ["1"] * 7)
 
 
 def test_cli_json_and_exit_status_on_bad_data(tmp_path):
