@@ -184,6 +184,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   return path
 
 
+def _seed_dir(workdir: str, method: str, seed: int) -> str:
+  """<workdir>/<method>/seed_<seed>: one method-seed's experiment workdir in a table."""
+  return os.path.join(workdir, method, f"seed_{seed}")
+
+
 def _table_methods(table_config) -> list[str]:
   methods = _ordered_methods(method_names(table_config.methods) or list(table_config.runs.keys()))
   unknown = set(methods) - set(table_config.runs.keys())
@@ -211,10 +216,9 @@ def run_table(table_config, workdir: str, *, progress: bool = True) -> list[dict
     for seed in table_config.seeds:
       config = table_config.runs[method].copy_and_resolve_references()
       config.seed = seed
-      run_dirs.append(os.path.join(workdir, method, f"seed_{seed}"))
+      run_dirs.append(_seed_dir(workdir, method, seed))
       if config.agent.kind == "bc" and config.agent.awbc.enabled and not config.awbc_workdir:
-        config.awbc_workdir = train.phase_workdir(os.path.join(workdir, "ptr", f"seed_{seed}"),
-                                                  "finetune")
+        config.awbc_workdir = train.phase_workdir(_seed_dir(workdir, "ptr", seed), "finetune")
       configs.append(config)
     if table_config.get("vmap_seeds"):
       records += run_method_seeds(configs, run_dirs, progress=progress)
@@ -231,7 +235,7 @@ def report_table(table_config, workdir: str) -> tuple[list[dict], list[str]]:
   records, missing = [], []
   for method in _table_methods(table_config):
     for seed in table_config.seeds:
-      path = os.path.join(workdir, method, f"seed_{seed}", RUN_FILE)
+      path = os.path.join(_seed_dir(workdir, method, seed), RUN_FILE)
       if not os.path.exists(path):
         missing.append(f"{method}/seed_{seed}")
         continue

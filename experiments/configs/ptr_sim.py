@@ -68,8 +68,9 @@ def cql_agent(smoke: bool) -> ml_collections.ConfigDict:
 
 # Full scale: one method-seed (generation, both phases, selection, 50-100 evaluation episodes) in
 # one 10-minute GPU command. Calibrated on an H200 (2026-12-14), where the CQL step of this config
-# ran at ~20 steps/s in each of 3 PTR processes sharing the card (~60 steps/s together): 18k steps
-# take ~5 min at 60 steps/s, which leaves ~3 min for compiling, data, selection and evaluation.
+# ran at ~20 steps/s in each of 3 PTR processes sharing the card (~60 steps/s together, with the
+# independent critic encoders used then): 18k steps take ~5 min at 60 steps/s, which leaves
+# ~3 min for compiling, data, selection and evaluation.
 FULL_PRETRAIN_STEPS = 12_000
 FULL_FINETUNE_STEPS = 6_000
 FINETUNE_CHECKPOINTS = 10  # fine-tuning checkpoints scored for selection (full scale)
