@@ -4,22 +4,29 @@
 # EXTRA: more --config flags for every process; SIZE=smoke with TABLE=table,smoke checks the
 # script on a CPU. Each method's workdir comes back as
 # $OUT/<method>.tgz without checkpoints, and its log as $OUT/<method>.log.
+# The workdirs live in the git-ignored runs/device_table, which a warm machine keeps: a later call
+# resumes a method that ran out of time from its last checkpoint, reads finished method-seeds
+# instead of training them again, and gives awbc the PTR runs it needs (run awbc in a call after
+# the one that trained ptr).
 source benchmarks/device/sim_data.sh
 STEP_FLAGS=${STEPS:+--config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+}}
 METHOD_LIST=$(echo ${METHODS:-ptr} | tr ',' ' ')
 N=$(echo $METHOD_LIST | wc -w)
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $N, 2))")
+W=$PWD/runs/device_table
 for M in $METHOD_LIST; do
+  mkdir -p $W/$M
+  [ $M = awbc ] && ln -sfn ../ptr/ptr $W/awbc/ptr
   timeout ${BUDGET:-480} python3 -m launch.reproduce \
-    --config=experiments/configs/ptr_sim.py:${TABLE:-table} --workdir=/tmp/t_$M --config.data_dir=$D \
+    --config=experiments/configs/ptr_sim.py:${TABLE:-table} --workdir=$W/$M --config.data_dir=$D \
     --config.num_episodes=${EPISODES:-50} --config.methods=$M \
     --config.seeds="${SEEDS:-(0,1,2)}" --config.vmap_seeds=${VMAP:-True} $STEP_FLAGS $EXTRA \
     > /tmp/$M.log 2>&1 &
 done
 wait; date -u
 for M in $METHOD_LIST; do
-  (cd /tmp/t_$M && tar czf $OUT/$M.tgz --exclude=checkpoints --exclude=tensorboard .)
+  (cd $W/$M && tar czf $OUT/$M.tgz --exclude=checkpoints --exclude=tensorboard $M)
   cp /tmp/$M.log $OUT/
   echo "== $M"; F /tmp/$M.log | tr '\r' '\n' | grep -v "it/s\]$\|s/it\]$" | tail -5 | cut -c1-300
 done
-find /tmp/t_* -name run.json; du -sh $OUT/*
+find $W -name run.json; du -sh $OUT/*
