@@ -1,12 +1,14 @@
 """Reproduce a results table: every method x seed through pre-training, fine-tuning, checkpoint
-selection and simulated evaluation, then one markdown report with a bar chart.
+selection and simulated evaluation, then one markdown report with a bar chart and the training
+curves.
 
     report = reproduce.run_table(table_config, workdir)   # table_config: ptr_sim.py:table
 
 Layout: <workdir>/<method>/seed_<seed>/ is one experiment workdir (pretrain/, finetune/, with
 selection.json and eval.json inside); <workdir>/report.md and report.png aggregate them. A
 finished method-seed (its run.json exists) is not run again, and an interrupted one resumes from
-its checkpoints, so re-running the command completes the table. AW-BC seeds use the PTR run of
+its checkpoints, so re-running the command completes the table. <workdir>/training.png plots
+each method's training curves (CURVE_METRICS) over both phases. AW-BC seeds use the PTR run of
 the same seed as their frozen critic, so PTR runs first. With table_config.vmap_seeds a
 method's seeds train together as one seed-vmapped update (`run_method_seeds`).
 
@@ -31,11 +33,14 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy import stats
 
-from ptr_jax import evaluation, selection, train
+from ptr_jax import evaluation, metrics_writer, selection, train
 
 RUN_FILE = "run.json"
 REPORT_FILE = "report.md"
 CHART_FILE = "report.png"
+CURVES_FILE = "training.png"
+# The training curves of the report: a CQL method's Q(s, a_data) and a BC method's loss.
+CURVE_METRICS = (("train/q_data", "CQL: mean Q(s, a_data)"), ("train/bc_loss", "BC: loss"))
 
 
 def run_method_seed(config, workdir: str, *, progress: bool = True) -> dict:
@@ -198,11 +203,68 @@ def _table_methods(table_config) -> list[str]:
   return methods
 
 
+def training_curves(workdir: str, records: Sequence[dict]) -> dict:
+  """{metric: {method: (steps, values per seed)}} from the method-seeds' metrics.jsonl (both
+  phases; fine-tuning steps continue the pre-training count), for the metrics of
+  CURVE_METRICS that a method logs."""
+  curves = {metric: {} for metric, _ in CURVE_METRICS}
+  for record in records:
+    run_dir = _seed_dir(workdir, record["method"], record["seed"])
+    logged = []
+    for phase in ("pretrain", "finetune"):
+      path = os.path.join(train.phase_workdir(run_dir, phase), "metrics.jsonl")
+      if os.path.exists(path):
+        logged += metrics_writer.read_jsonl(path)
+    for metric in curves:
+      points = sorted({entry["step"]: entry[metric] for entry in logged
+                       if entry.get(metric) is not None}.items())
+      if points:
+        curves[metric].setdefault(record["method"], []).append(np.asarray(points).T)
+  return {metric: methods for metric, methods in curves.items() if methods}
+
+
+def plot_training_curves(workdir: str, records: Sequence[dict]) -> str | None:
+  """<workdir>/training.png: each method's curves of CURVE_METRICS over training steps, the mean
+  over seeds with the seeds' range shaded and the end of pre-training dotted. None (no file)
+  when no run logged them."""
+  curves = training_curves(workdir, records)
+  if not curves:
+    return None
+  phase_ends = {record["method"]: record["train_steps"]["pretrain"] for record in records
+                if record.get("train_steps", {}).get("finetune")}
+  figure = Figure(figsize=(5.0 * len(curves), 3.4), constrained_layout=True)
+  FigureCanvasAgg(figure)
+  titles = dict(CURVE_METRICS)
+  for ax, (metric, methods) in zip(np.atleast_1d(figure.subplots(1, len(curves))),
+                                   curves.items()):
+    for method, seeds in methods.items():
+      length = min(steps.size for steps, _ in seeds)  # a resumed seed may have logged more
+      steps = seeds[0][0][:length]
+      values = np.stack([values[:length] for _, values in seeds])
+      line, = ax.plot(steps, values.mean(axis=0), label=method, lw=1.2)
+      ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=line.get_color(),
+                      alpha=0.2, lw=0)
+      if method in phase_ends:
+        ax.axvline(phase_ends[method], color=line.get_color(), ls=":", lw=0.8)
+    ax.set_xlabel("training step")
+    ax.set_title(titles[metric], fontsize=9)
+    ax.legend(fontsize=7)
+  path = os.path.join(workdir, CURVES_FILE)
+  figure.savefig(path, dpi=110)
+  return path
+
+
 def _report(table_config, workdir: str, records: Sequence[dict],
             missing: Sequence[str] = ()) -> list[dict]:
   rows = aggregate(records)
-  write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
-               scale=table_config.scale, paper=dict(table_config.paper), missing=missing)
+  report = write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
+                        scale=table_config.scale, paper=dict(table_config.paper),
+                        missing=missing)
+  if plot_training_curves(workdir, records):
+    with open(report, "a", encoding="utf-8") as file:
+      file.write("\n".join(["", "Training curves (mean over seeds, the seeds' range shaded; dotted: "
+                            "the end of pre-training):", "", f"![training curves]({CURVES_FILE})",
+                            ""]))
   return rows
 
 

@@ -382,6 +382,34 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert "Device: NVIDIA H200." in text and "ptr/seed_1, bc_finetune/seed_0" in text
   assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
+  assert reproduce.CURVES_FILE not in text  # the runs logged no training metrics
+
+
+def test_report_plots_training_curves_across_both_phases(tmp_path):
+  from ptr_jax import metrics_writer, reproduce
+  records = []
+  for method, seed, metric, phases in (("ptr", 0, "train/q_data", ("pretrain", "finetune")),
+                                       ("ptr", 1, "train/q_data", ("pretrain", "finetune")),
+                                       ("bc_joint", 0, "train/bc_loss", ("pretrain",))):
+    run_dir = tmp_path / method / f"seed_{seed}"
+    for phase, steps in zip(phases, ((10, 20), (30, 40))):
+      writer = metrics_writer.JsonlWriter(str(run_dir / phase / "metrics.jsonl"))
+      for step in steps:
+        writer.write(step, {metric: -step / 10 - seed, "timer/steps_per_second": 5.0})
+      writer.close()
+    records.append({"method": method, "seed": seed, "train_steps": {
+        "pretrain": 20, "finetune": 20 if len(phases) == 2 else 0}})
+  curves = reproduce.training_curves(str(tmp_path), records)
+  assert set(curves) == {"train/q_data", "train/bc_loss"}
+  assert set(curves["train/q_data"]) == {"ptr"} and set(curves["train/bc_loss"]) == {"bc_joint"}
+  steps, values = curves["train/q_data"]["ptr"][1]  # seed 1: pre-training then fine-tuning
+  np.testing.assert_array_equal(steps, [10, 20, 30, 40])
+  np.testing.assert_allclose(values, [-2, -3, -4, -5])
+  assert reproduce.plot_training_curves(str(tmp_path), records) == str(
+      tmp_path / reproduce.CURVES_FILE)
+  assert os.path.getsize(tmp_path / reproduce.CURVES_FILE) > 0
+  # Runs that logged none of the curve metrics give no figure.
+  assert reproduce.plot_training_curves(str(tmp_path / "empty"), records[:1]) is None
 
 
 def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path):
