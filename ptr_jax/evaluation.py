@@ -50,6 +50,7 @@ def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool) -> d
         backend=eval_config.backend, image_size=policy.image_size,
         video_dir=os.path.join(phase_dir, "videos") if videos and eval_config.num_videos else None,
         num_videos=eval_config.num_videos, max_steps=eval_config.max_steps or None,
+        batch_size=eval_config.get("batch_size") or None,
         action_bounds=policy.action_bounds)
     results.append(result.to_dict())
   return {"tasks": results,

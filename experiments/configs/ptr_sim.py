@@ -131,9 +131,14 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
   ))
   if methods.uses_prior_data(method):
     config.data.prior_path = data_dir + f"/{prior_name}{suffix}.npz"
+  num_episodes = num_episodes if num_episodes is not None else (4 if smoke else 100)
   config.eval = ml_collections.ConfigDict(dict(
       tasks=(),               # () = the suite's target tasks
-      num_episodes=num_episodes if num_episodes is not None else (4 if smoke else 100),
+      num_episodes=num_episodes,
+      # Environments run at once: all episodes of a task in one batch, so the policy is called
+      # once per control step (on a GPU shared by several table processes each call waits behind
+      # the others' kernels, so fewer, larger calls finish sooner). 0 = the back end's default.
+      batch_size=num_episodes,
       seed=0,                 # initial states come from a stream no demonstration uses
       backend="mujoco",       # mujoco (CPU reference) | mjx (batched on the accelerator)
       num_videos=1 if smoke else 4,

@@ -34,6 +34,29 @@ def test_evaluate_a_policy_and_write_videos(tmp_path):
   assert result.to_dict()["ci95_high"] == high
 
 
+def test_rollouts_do_not_depend_on_the_batch_size():
+  task = envs.suites.get_suite(SUITE).target_tasks[0]
+
+  def recorded(batch_size):
+    calls = []
+
+    def moving_policy(images, states):   # deterministic, depends on what it sees
+      calls.append(images.copy())
+      phase = states.sum(axis=1, keepdims=True) + images.mean(axis=(1, 2, 3))[:, None] / 255
+      return np.tanh(np.sin(phase + np.arange(7)))
+
+    envs.evaluate(moving_policy, suite=SUITE, task=task, num_episodes=3, seed=0,
+                  batch_size=batch_size, max_steps=3)
+    return calls
+
+  together, split = recorded(3), recorded(2)
+  assert len(together) == 3 and len(split) == 6     # one batch vs two batches of 3 steps
+  for step in range(3):
+    np.testing.assert_array_equal(together[step][:2], split[step][:2])
+    np.testing.assert_array_equal(together[step][2], split[3 + step][0])
+  assert not np.array_equal(together[0], together[2])  # the policy moved the arm
+
+
 def test_demonstrator_solves_the_evaluation_task():
   task = envs.suites.get_suite(SUITE).target_tasks[0]
   result = envs.evaluate_demonstrator(suite=SUITE, task=task, num_episodes=2, seed=0)
