@@ -37,6 +37,9 @@ def _json_number(value: float):
   return value if math.isfinite(value) else str(value)
 
 
+JSONL_FILE = "metrics.jsonl"  # the JSONL log's name inside a phase workdir
+
+
 class JsonlWriter:
   """One line per write: {"step": s, "time": unix seconds, <metric>: value, ...}; appends, so
   a resumed run continues the same file."""
@@ -180,7 +183,7 @@ def make_writer(workdir: str, *, tensorboard: bool = True, wandb_project: str | 
                 wandb_name: str | None = None, wandb_config: dict | None = None) -> MultiWriter:
   """JSONL at `<workdir>/metrics.jsonl`, TensorBoard events under `<workdir>/tensorboard/`, and
   wandb when `wandb_project` is given."""
-  writers: list[MetricsWriter] = [JsonlWriter(os.path.join(workdir, "metrics.jsonl"))]
+  writers: list[MetricsWriter] = [JsonlWriter(os.path.join(workdir, JSONL_FILE))]
   if tensorboard:
     writers.append(TensorBoardWriter(os.path.join(workdir, "tensorboard")))
   if wandb_project:

@@ -211,12 +211,12 @@ def training_curves(workdir: str, records: Sequence[dict]) -> dict:
   for record in records:
     run_dir = _seed_dir(workdir, record["method"], record["seed"])
     logged = []
-    for phase in ("pretrain", "finetune"):
-      path = os.path.join(train.phase_workdir(run_dir, phase), "metrics.jsonl")
+    for phase in train.PHASES:
+      path = os.path.join(train.phase_workdir(run_dir, phase), metrics_writer.JSONL_FILE)
       if os.path.exists(path):
         logged += metrics_writer.read_jsonl(path)
     for metric in curves:
-      points = sorted({entry["step"]: entry[metric] for entry in logged
+      points = sorted({entry["step"]: float(entry[metric]) for entry in logged  # "nan" too
                        if entry.get(metric) is not None}.items())
       if points:
         curves[metric].setdefault(record["method"], []).append(np.asarray(points).T)
