@@ -142,10 +142,12 @@ def _percent(value: float) -> str:
 
 
 def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
-                 paper: dict | None = None, missing: Sequence[str] = ()) -> str:
-  """<workdir>/report.md (the table, the device and the date) and report.png (bar chart). The
-  device is the one each method-seed ran on (its run.json), so a report aggregated elsewhere
-  names the machine that did the work."""
+                 paper: dict | None = None, missing: Sequence[str] = (),
+                 curves_file: str | None = None) -> str:
+  """<workdir>/report.md (the table, the device and the date) and report.png (bar chart), with
+  the training-curves figure `curves_file` (in workdir) linked when given. The device is the one
+  each method-seed ran on (its run.json), so a report aggregated elsewhere names the machine
+  that did the work."""
   device = ", ".join(sorted({d for row in rows for d in row.get("devices", ())})) or "unknown"
   lines = [f"# {title}", "",
            f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
@@ -169,7 +171,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   if paper:
     lines += ["", "Paper (Table 7, simulated bin-sort, success % +- 95% CI): " + ", ".join(
         f"{method} {mean:.2f} +- {half:.2f}" for method, (mean, half) in paper.items())]
-  lines += ["", f"![success rates]({CHART_FILE})", ""]
+  lines += ["", f"![success rates]({CHART_FILE})"]
+  if curves_file:
+    lines += ["", "Training curves (mean over seeds, the seeds' range shaded; dotted: the end of "
+              "pre-training):", "", f"![training curves]({curves_file})"]
+  lines.append("")
   path = os.path.join(workdir, REPORT_FILE)
   with open(path, "w", encoding="utf-8") as file:
     file.write("\n".join(lines))
@@ -257,14 +263,10 @@ def plot_training_curves(workdir: str, records: Sequence[dict]) -> str | None:
 def _report(table_config, workdir: str, records: Sequence[dict],
             missing: Sequence[str] = ()) -> list[dict]:
   rows = aggregate(records)
-  report = write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
-                        scale=table_config.scale, paper=dict(table_config.paper),
-                        missing=missing)
-  if plot_training_curves(workdir, records):
-    with open(report, "a", encoding="utf-8") as file:
-      file.write("\n".join(["", "Training curves (mean over seeds, the seeds' range shaded; dotted: "
-                            "the end of pre-training):", "", f"![training curves]({CURVES_FILE})",
-                            ""]))
+  curves = plot_training_curves(workdir, records)
+  write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
+               scale=table_config.scale, paper=dict(table_config.paper), missing=missing,
+               curves_file=curves and os.path.basename(curves))
   return rows
 
 

@@ -393,7 +393,7 @@ def test_report_plots_training_curves_across_both_phases(tmp_path):
                                        ("bc_joint", 0, "train/bc_loss", ("pretrain",))):
     run_dir = tmp_path / method / f"seed_{seed}"
     for phase, steps in zip(phases, ((10, 20), (30, 40))):
-      writer = metrics_writer.JsonlWriter(str(run_dir / phase / "metrics.jsonl"))
+      writer = metrics_writer.JsonlWriter(str(run_dir / phase / metrics_writer.JSONL_FILE))
       for step in steps:
         writer.write(step, {metric: -step / 10 - seed, "timer/steps_per_second": 5.0})
       writer.close()
