@@ -230,6 +230,42 @@ def test_cql_learns_toy_bandit():
   assert np.linalg.norm(greedy - good) < 0.5 * np.linalg.norm(greedy - bad)
 
 
+def test_cql_bootstraps_to_the_chain_values():
+  """End to end through `update` (rewards, masks, s', discount, target critics, Polyak): on a
+  deterministic chain labelled as demonstrations are (reward 10 and terminal on the last 3
+  steps, -1 before), with actions uniform over [-1, 1] that do not change the next state,
+  Q(s_t, a) must converge to the chain's values V_t = -1 + gamma V_{t+1} for any action."""
+  length, copies, gamma = 6, 8, 0.8
+  frames = np.random.default_rng(0).integers(0, 256, (length, 8, 8, 3), dtype=np.uint8)
+  steps = np.tile(np.arange(length), copies)
+  terminal = steps >= length - 3
+  values = np.zeros(length)
+  for t in reversed(range(length)):
+    values[t] = 10.0 if t >= length - 3 else -1.0 + gamma * values[t + 1]
+
+  def chain_batch(seed):
+    actions = np.random.default_rng(seed).uniform(-1, 1, (steps.size, 7)).astype(np.float32)
+    return Batch(images=frames[steps], states=np.zeros((steps.size, 7), np.float32),
+                 actions=actions, rewards=np.where(terminal, 10.0, -1.0).astype(np.float32),
+                 masks=(~terminal).astype(np.float32),
+                 next_images=frames[np.minimum(steps + 1, length - 1)],
+                 next_states=np.zeros((steps.size, 7), np.float32),
+                 tasks=np.eye(3, dtype=np.float32)[np.zeros(steps.size, int)])
+
+  config = tiny_cql_config(**{"cql.alpha": 0.0, "augment.enabled": False, "discount": gamma,
+                              "target_update_rate": 0.05, "optim.critic_lr": 3e-3})
+  state = cql.create(config, jax.random.key(0), chain_batch(0))
+  update = jitted_update(cql, config, donate=True)
+  for seed in range(300):
+    state, _ = update(state, chain_batch(seed))
+  probe = chain_batch(10_000)  # actions never trained on
+  q = np.asarray(cql.q_values(state, probe.images, probe.states, probe.tasks,
+                              jnp.asarray(probe.actions), config=config)).min(axis=0)
+  per_step = np.array([q[steps == t].mean() for t in range(length)])
+  np.testing.assert_allclose(per_step, values, atol=0.3)
+  assert np.abs(q - values[steps]).max() < 1.0
+
+
 @pytest.mark.parametrize("kind", ["deterministic", "autoregressive"])
 def test_bc_overfits_a_tiny_dataset(kind):
   rng = np.random.default_rng(0)

@@ -103,7 +103,7 @@ def test_killed_run_resumes_to_the_same_parameters(tmp_path, pretrained):
 
 
 def test_metrics_are_prefixed_and_written_as_jsonl_and_tensorboard(pretrained):
-  records = metrics_writer.read_jsonl(os.path.join(pretrained.workdir, "metrics.jsonl"))
+  records = metrics_writer.read_jsonl(os.path.join(pretrained.workdir, metrics_writer.JSONL_FILE))
   assert [record["step"] for record in records] == [2, 4, 6]
   for key in ("train/critic_loss", "train/actor_loss", "train/q_data", "data/tau",
               "data/prior_count", "timer/steps_per_second", "timer/data_fraction"):
@@ -125,7 +125,7 @@ def test_finetuning_continues_the_pretrained_state(tmp_path, pretrained):
   counts = [int(leaf) for path, leaf in jax.tree_util.tree_leaves_with_path(
       result.state.opt_states) if "count" in jax.tree_util.keystr(path)]
   assert counts and all(count == 8 for count in counts)
-  records = metrics_writer.read_jsonl(os.path.join(workdir, "metrics.jsonl"))
+  records = metrics_writer.read_jsonl(os.path.join(workdir, metrics_writer.JSONL_FILE))
   assert records[-1]["data/prior_count"] == BATCH_SIZE // 2
   assert records[-1][f"data/task_count/{TARGET_TASK.replace('_', ' ')}"] > 0
   metadata = checkpoints.restore_metadata(workdir)
@@ -298,7 +298,7 @@ def test_an_experiment_runs_from_its_config(tmp_path):
   assert result["step"] == record["selected_step"] and result["tasks"][0]["task"] == bin_sort
   assert 0.0 <= result["success_rate"] <= 1.0 and len(result["tasks"][0]["video_paths"]) == 1
   assert result["selection_vs_success"]["steps"] == [6, 8]
-  for name in ("metrics.jsonl", selection.SELECTION_FILE, selection.PLOT_FILE,
+  for name in (metrics_writer.JSONL_FILE, selection.SELECTION_FILE, selection.PLOT_FILE,
                evaluation.EVAL_FILE):
     assert os.path.exists(os.path.join(workdir, "finetune", name)), name
 
