@@ -10,4 +10,7 @@ if [ ! -f $D/heldout/ptr_sim_bin_sort_target$SUFFIX.npz ]; then
   python3 -m launch.generate_data --suite=bin_sort --size=$SIZE --datasets=target --seed=1 \
     --out_dir=$D/heldout --workers=5 2>&1 | grep '^{'
 fi
-ls $D $D/heldout; date -u
+# One command per line: bash 5.2, sourcing a file inside a subshell `( ... )`, may exec the
+# last command of a final `a; b` line in place of the subshell, ending it there.
+ls $D $D/heldout
+date -u

@@ -29,4 +29,5 @@ for M in $METHOD_LIST; do
   cp /tmp/$M.log $OUT/
   echo "== $M"; F /tmp/$M.log | tr '\r' '\n' | grep -v "it/s\]$\|s/it\]$" | tail -5 | cut -c1-300
 done
-find $W -name run.json; du -sh $OUT/*
+find $W -name run.json
+du -sh $OUT/*  # one command per line: see sim_data.sh
