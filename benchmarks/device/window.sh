@@ -15,7 +15,7 @@ CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null)
 echo "card: ${CARD:-none}, window ${WINDOW:-480} s"
 if echo "$CARD" | grep -q H100 && [ ! -f runs/b_done ]; then
   for SETTING in b256_shared_bf16 b512_independent_bf16; do
-    timeout 100 python3 -m benchmarks.update_step --settings=$SETTING --steps=20 --repeats=3 \
+    timeout 120 python3 -m benchmarks.update_step --settings=$SETTING --steps=20 --repeats=3 \
       --json_out=$OUT/update_step_$SETTING.json 2>&1 | F | tee $OUT/update_step_$SETTING.txt \
       | tail -3
   done
