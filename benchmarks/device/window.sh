@@ -25,6 +25,8 @@ if [ $(left) -ge ${MIN_TABLE:-380} ]; then
   (source benchmarks/device/sim_data.sh)
   METHODS=${METHODS:-ptr,bc_finetune} STEPS=${STEPS:-4000+2000} BUDGET=$(($(left) - 30)) \
     source benchmarks/device/table.sh
+elif [ $(left) -lt 60 ]; then
+  echo "$(left) s left: nothing more fits this call"
 elif echo "$CARD" | grep -q H100; then
   timeout $(($(left) - 10)) python3 -m benchmarks.update_step --seeds=3 --steps=20 --repeats=3 \
     --settings=sim_resnet18_shared_fp32,sim_resnet18_shared_bf16 \
