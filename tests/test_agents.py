@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ptr_jax.agents import bc, common, cql, losses
+from ptr_jax.data.labels import TransitionConfig, label_episode
 from ptr_jax.types import Batch
 from tests.conftest import jitted_update, random_batch, tiny_bc_config, tiny_cql_config
 
@@ -232,13 +233,13 @@ def test_cql_learns_toy_bandit():
 
 def test_cql_bootstraps_to_the_chain_values():
   """End to end through `update` (rewards, masks, s', discount, target critics, Polyak): on a
-  deterministic chain labelled as demonstrations are (reward 10 and terminal on the last 3
-  steps, -1 before), with actions uniform over [-1, 1] that do not change the next state,
+  deterministic chain labelled by `label_episode` as demonstrations are (reward 10 and terminal
+  on the last 3 steps, -1 before), with actions uniform over [-1, 1] that do not change the next state,
   Q(s_t, a) must converge to the chain's values V_t = -1 + gamma V_{t+1} for any action."""
   length, copies, gamma = 6, 8, 0.8
   frames = np.random.default_rng(0).integers(0, 256, (length, 8, 8, 3), dtype=np.uint8)
   steps = np.tile(np.arange(length), copies)
-  terminal = steps >= length - 3
+  labels = label_episode(np.zeros((length, 7), np.float32), TransitionConfig())
   values = np.zeros(length)
   for t in reversed(range(length)):
     values[t] = 10.0 if t >= length - 3 else -1.0 + gamma * values[t + 1]
@@ -246,9 +247,8 @@ def test_cql_bootstraps_to_the_chain_values():
   def chain_batch(seed):
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps.size, 7)).astype(np.float32)
     return Batch(images=frames[steps], states=np.zeros((steps.size, 7), np.float32),
-                 actions=actions, rewards=np.where(terminal, 10.0, -1.0).astype(np.float32),
-                 masks=(~terminal).astype(np.float32),
-                 next_images=frames[np.minimum(steps + 1, length - 1)],
+                 actions=actions, rewards=labels.rewards[steps], masks=labels.masks[steps],
+                 next_images=frames[labels.next_steps[steps]],
                  next_states=np.zeros((steps.size, 7), np.float32),
                  tasks=np.eye(3, dtype=np.float32)[np.zeros(steps.size, int)])
 

@@ -1,7 +1,7 @@
 # After setup.sh: one device call that spends WINDOW seconds (default 480: the call's timeout
 # less setup and a margin) on what is still missing, in this order, whichever card came:
 #   1. on an H100 that has not run them yet (runs/b_done, kept by a warm machine): the learner
-#      rows of setting (b), one process per setting so that a cut-off call keeps the first;
+#      rows of setting (b) (learner_rows.sh);
 #   2. with at least MIN_TABLE seconds left (default 380): the table methods METHODS (default
 #      ptr,bc_finetune) at STEPS (default 4000+2000), with the rest of the window as their
 #      budget (table.sh: a warm machine resumes them in the next call);
@@ -14,11 +14,7 @@ left() { echo $((${WINDOW:-480} - (SECONDS - START))); }
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null)
 echo "card: ${CARD:-none}, window ${WINDOW:-480} s"
 if echo "$CARD" | grep -q H100 && [ ! -f runs/b_done ]; then
-  for SETTING in b256_shared_bf16 b512_independent_bf16; do
-    timeout 120 python3 -m benchmarks.update_step --settings=$SETTING --steps=20 --repeats=3 \
-      --json_out=$OUT/update_step_$SETTING.json 2>&1 | F | tee $OUT/update_step_$SETTING.txt \
-      | tail -3
-  done
+  ROWS=b source benchmarks/device/learner_rows.sh
   mkdir -p runs && touch runs/b_done
 fi
 if [ $(left) -ge ${MIN_TABLE:-380} ]; then
@@ -28,9 +24,7 @@ if [ $(left) -ge ${MIN_TABLE:-380} ]; then
 elif [ $(left) -lt 60 ]; then
   echo "$(left) s left: nothing more fits this call"
 elif echo "$CARD" | grep -q H100; then
-  timeout $(($(left) - 10)) python3 -m benchmarks.update_step --seeds=3 --steps=20 --repeats=3 \
-    --settings=sim_resnet18_shared_fp32,sim_resnet18_shared_bf16 \
-    --json_out=$OUT/update_step_sim.json 2>&1 | F | tee $OUT/update_step_sim.txt | tail -5
+  ROWS=sim SIM_LIMIT=$(($(left) - 10)) source benchmarks/device/learner_rows.sh
 else
   timeout $(($(left) - 10)) python3 -m benchmarks.profile --settings=paper_shared_bf16 --steps=5 \
     --repeats=3 --json_out=$OUT/profile_bf16.json 2>&1 | F | tee $OUT/profile_bf16.txt | tail -30
