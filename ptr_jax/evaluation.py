@@ -63,7 +63,8 @@ def run(config, workdir: str) -> dict:
 
   With config.eval.every_checkpoint, every scored checkpoint is evaluated too and the record's
   "selection_vs_success" holds their scores, success rates and Spearman's rho between the two:
-  how well the selection metric predicts simulated success.
+  how well the selection metric predicts simulated success (None when either is the same at
+  every checkpoint, e.g. when every checkpoint fails).
   """
   from ptr_jax import train  # pylint: disable=import-outside-toplevel
 
@@ -85,9 +86,12 @@ def run(config, workdir: str) -> dict:
     rates = [record["success_rate"] if other == step else
              evaluate_checkpoint(config, phase_dir, other, videos=False)["success_rate"]
              for other in steps]
+    scores = [scored[other] for other in steps]
+    # Undefined (None) when every checkpoint has the same success rate, e.g. all fail.
+    defined = len(set(rates)) > 1 and len(set(scores)) > 1
     record["selection_vs_success"] = {
-        "steps": steps, "scores": [scored[other] for other in steps], "success_rates": rates,
-        "spearman": selection.spearman([scored[other] for other in steps], rates)}
+        "steps": steps, "scores": scores, "success_rates": rates,
+        "spearman": selection.spearman(scores, rates) if defined else None}
   record["eval_seconds"] = time.perf_counter() - start
   with open(os.path.join(phase_dir, EVAL_FILE), "w", encoding="utf-8") as file:
     json.dump(record, file, indent=1)

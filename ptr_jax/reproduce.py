@@ -53,8 +53,11 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
                      progress: bool = True) -> list[dict]:
   """`run_method_seed` for several seeds of one method, trained together (one seed-vmapped
   update, `train.run_seeds`), then selected and evaluated one by one. Seeds whose run.json
-  exists are read, not run. A seed's wall_seconds is its share of the joint training time plus
-  its own selection and evaluation."""
+  exists are read, not run; a finished seed whose config asks for eval.every_checkpoint and
+  whose record lacks it is evaluated again (every scored checkpoint, no training) and its
+  run.json updated, so the selection-vs-success measurement can follow a table on the same
+  checkpoints. A seed's wall_seconds is its share of the joint training time plus its own
+  selection and evaluation (the later evaluation's time is its eval_seconds)."""
   paths = [os.path.join(workdir, RUN_FILE) for workdir in workdirs]
   todo = [index for index, path in enumerate(paths) if not os.path.exists(path)]
   if todo:
@@ -78,9 +81,14 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
       with open(paths[index], "w", encoding="utf-8") as file:
         json.dump(record, file, indent=1)
   records = []
-  for path in paths:
+  for config, workdir, path in zip(configs, workdirs, paths):
     with open(path, encoding="utf-8") as file:
-      records.append(json.load(file))
+      record = json.load(file)
+    if config.eval.every_checkpoint and "selection_vs_success" not in record:
+      record.update(evaluation.run(config, workdir))
+      with open(path, "w", encoding="utf-8") as file:
+        json.dump(record, file, indent=1)
+    records.append(record)
   return records
 
 
@@ -117,7 +125,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
     episodes = sum(task["num_episodes"] for run in runs for task in run["tasks"])
     scores = [run["selection_score"] for run in runs if run["selection_score"] is not None]
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
-                  if "selection_vs_success" in run]
+                  if (run.get("selection_vs_success") or {}).get("spearman") is not None]
     rows.append({
         "method": method, "seeds": [run["seed"] for run in runs],
         "success_rate": float(rates.mean()), "ci95_half_width": half_width,

@@ -298,6 +298,9 @@ def test_an_experiment_runs_from_its_config(tmp_path):
   assert result["step"] == record["selected_step"] and result["tasks"][0]["task"] == bin_sort
   assert 0.0 <= result["success_rate"] <= 1.0 and len(result["tasks"][0]["video_paths"]) == 1
   assert result["selection_vs_success"]["steps"] == [6, 8]
+  # 2-step episodes cannot sort both objects: rho over all-failing checkpoints is undefined.
+  assert result["selection_vs_success"]["success_rates"] == [0.0, 0.0]
+  assert result["selection_vs_success"]["spearman"] is None
   for name in (metrics_writer.JSONL_FILE, selection.SELECTION_FILE, selection.PLOT_FILE,
                evaluation.EVAL_FILE):
     assert os.path.exists(os.path.join(workdir, "finetune", name)), name
@@ -343,6 +346,10 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   assert "| 0.600 | n/a |" in text  # selection score; no every-checkpoint evaluation
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
+  # rho(score, success) is the mean over the seeds where it is defined.
+  for run, rho in zip(records[:3], (0.5, None, 0.1)):
+    run["selection_vs_success"] = {"spearman": rho}
+  assert reproduce.aggregate(records)[0]["selection_vs_success"] == pytest.approx(0.3)
 
 
 def test_table_methods_and_step_counts_come_from_the_command_line():
@@ -472,3 +479,13 @@ def test_a_method_trains_its_seeds_together(tmp_path):
   os.remove(os.path.join(workdirs[1], reproduce.RUN_FILE))
   again = reproduce.run_method_seeds(configs, workdirs, progress=False)
   assert again[0] == records[0] and again[1]["seeds_trained_together"] == 1
+  # Asking for every checkpoint's evaluation later adds it to the finished records; the rest
+  # of each record (training steps, device, wall time, the selected checkpoint's success) stays.
+  for config in configs:
+    config.eval.every_checkpoint = True
+  measured = reproduce.run_method_seeds(configs, workdirs, progress=False)
+  for record, old in zip(measured, again):
+    assert record["selection_vs_success"]["steps"] == [6, 8]
+    assert {key: record[key] for key in old if key != "eval_seconds"} == {
+        key: value for key, value in old.items() if key != "eval_seconds"}
+  assert reproduce.run_method_seeds(configs, workdirs, progress=False) == measured
