@@ -15,7 +15,8 @@ method's seeds train together as one seed-vmapped update (`run_method_seeds`).
 Per method the report gives the mean success rate over seeds with a 95% t-interval over seeds
 (the paper's "95% CI"), the pooled Wilson interval over all episodes, the selection score of the
 chosen checkpoints, Spearman's rho between selection score and success over checkpoints (when
-the runs set eval.every_checkpoint), and the wall time of a method-seed.
+the runs set eval.every_checkpoint, also drawn in selection_vs_success.png), and the wall time
+of a method-seed.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ RUN_FILE = "run.json"
 REPORT_FILE = "report.md"
 CHART_FILE = "report.png"
 CURVES_FILE = "training.png"
+SELECTION_PLOT_FILE = "selection_vs_success.png"
 # The training curves of the report: a CQL method's Q(s, a_data) and a BC method's loss.
 CURVE_METRICS = (("train/q_data", "CQL: mean Q(s, a_data)"), ("train/bc_loss", "BC: loss"))
 
@@ -151,9 +153,10 @@ def _percent(value: float) -> str:
 
 def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  paper: dict | None = None, missing: Sequence[str] = (),
-                 curves_file: str | None = None) -> str:
+                 curves_file: str | None = None, selection_file: str | None = None) -> str:
   """<workdir>/report.md (the table, the device and the date) and report.png (bar chart), with
-  the training-curves figure `curves_file` (in workdir) linked when given. The device is the one
+  the training-curves figure `curves_file` and the selection-vs-success figure `selection_file`
+  (both in workdir) linked when given. The device is the one
   each method-seed ran on (its run.json), so a report aggregated elsewhere names the machine
   that did the work."""
   device = ", ".join(sorted({d for row in rows for d in row.get("devices", ())})) or "unknown"
@@ -183,6 +186,10 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   if curves_file:
     lines += ["", "Training curves (mean over seeds, the seeds' range shaded; dotted: the end of "
               "pre-training):", "", f"![training curves]({curves_file})"]
+  if selection_file:
+    lines += ["", "Selection score against success at every scored checkpoint (one line per "
+              "method-seed, the selected checkpoint ringed):", "",
+              f"![selection vs success]({selection_file})"]
   lines.append("")
   path = os.path.join(workdir, REPORT_FILE)
   with open(path, "w", encoding="utf-8") as file:
@@ -268,13 +275,46 @@ def plot_training_curves(workdir: str, records: Sequence[dict]) -> str | None:
   return path
 
 
+def plot_selection_vs_success(workdir: str, records: Sequence[dict]) -> str | None:
+  """<workdir>/selection_vs_success.png: for every method-seed evaluated at every checkpoint
+  (eval.every_checkpoint), success rate against selection score over its checkpoints, the
+  selected one ringed. None (no file) when no record has that evaluation."""
+  runs = [record for record in records if record.get("selection_vs_success")]
+  if not runs:
+    return None
+  figure = Figure(figsize=(4.6, 3.4), constrained_layout=True)
+  FigureCanvasAgg(figure)
+  ax = figure.subplots()
+  for record in runs:
+    measured = record["selection_vs_success"]
+    order = np.argsort(measured["scores"])
+    scores = np.asarray(measured["scores"])[order]
+    rates = 100 * np.asarray(measured["success_rates"])[order]
+    rho = measured["spearman"]
+    label = (f"{record['method']} seed {record['seed']}, rho "
+             + ("n/a" if rho is None else f"{rho:.2f}"))
+    line, = ax.plot(scores, rates, "o-", ms=3, lw=0.8, label=label)
+    if record["step"] in measured["steps"]:
+      index = measured["steps"].index(record["step"])
+      ax.plot(measured["scores"][index], 100 * measured["success_rates"][index], "o", ms=9,
+              mfc="none", color=line.get_color())
+  ax.set_xlabel("selection score (Q vs time rank correlation)")
+  ax.set_ylabel("success rate (%)")
+  ax.legend(fontsize=6)
+  path = os.path.join(workdir, SELECTION_PLOT_FILE)
+  figure.savefig(path, dpi=110)
+  return path
+
+
 def _report(table_config, workdir: str, records: Sequence[dict],
             missing: Sequence[str] = ()) -> list[dict]:
   rows = aggregate(records)
   curves = plot_training_curves(workdir, records)
+  selection_plot = plot_selection_vs_success(workdir, records)
   write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
                scale=table_config.scale, paper=dict(table_config.paper), missing=missing,
-               curves_file=curves and os.path.basename(curves))
+               curves_file=curves and os.path.basename(curves),
+               selection_file=selection_plot and os.path.basename(selection_plot))
   return rows
 
 

@@ -346,10 +346,14 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   assert "| 0.600 | n/a |" in text  # selection score; no every-checkpoint evaluation
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
-  # rho(score, success) is the mean over the seeds where it is defined.
+  assert reproduce.plot_selection_vs_success(str(tmp_path), records) is None
+  # rho(score, success) is the mean over the seeds where it is defined, and drawn per seed.
   for run, rho in zip(records[:3], (0.5, None, 0.1)):
-    run["selection_vs_success"] = {"spearman": rho}
+    run.update(step=20, selection_vs_success={
+        "steps": [10, 20], "scores": [0.2, 0.4], "success_rates": [0.1, 0.3], "spearman": rho})
   assert reproduce.aggregate(records)[0]["selection_vs_success"] == pytest.approx(0.3)
+  plot = reproduce.plot_selection_vs_success(str(tmp_path), records)
+  assert plot == str(tmp_path / reproduce.SELECTION_PLOT_FILE) and os.path.getsize(plot) > 0
 
 
 def test_table_methods_and_step_counts_come_from_the_command_line():
@@ -390,6 +394,16 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   assert "Device: NVIDIA H200." in text and "ptr/seed_1, bc_finetune/seed_0" in text
   assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
   assert reproduce.CURVES_FILE not in text  # the runs logged no training metrics
+  assert reproduce.SELECTION_PLOT_FILE not in text  # nor were evaluated at every checkpoint
+  ptr_run = tmp_path / "ptr" / "seed_0" / reproduce.RUN_FILE
+  record = json.loads(ptr_run.read_text())
+  record.update(step=3000, selection_vs_success={
+      "steps": [1500, 3000], "scores": [0.1, 0.3], "success_rates": [0.0, 0.06], "spearman": 1.0})
+  ptr_run.write_text(json.dumps(record))
+  reproduce.report_table(table, str(tmp_path))
+  text = (tmp_path / reproduce.REPORT_FILE).read_text()
+  assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
+  assert "| 1.000 | 6000 + 3000 |" in text  # rho(score, success) of the one measured seed
 
 
 def test_report_plots_training_curves_across_both_phases(tmp_path):
