@@ -57,6 +57,39 @@ def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool) -> d
           "success_rate": sum(result["success_rate"] for result in results) / len(results)}
 
 
+def _evaluated_phase_dir(workdir: str) -> str:
+  """The phase that evaluation reads: finetune when it has checkpoints, else pretrain."""
+  from ptr_jax import train  # pylint: disable=import-outside-toplevel
+  phase_dir = train.phase_workdir(workdir, "finetune")
+  if not checkpoints.all_steps(phase_dir):
+    phase_dir = train.phase_workdir(workdir, "pretrain")
+  return phase_dir
+
+
+def _selection_vs_success(config, phase_dir: str, selected: int, selected_rate: float) -> dict:
+  """Scores, success rates and Spearman's rho over every scored checkpoint of phase_dir; the
+  selected checkpoint's success rate is given (already measured), the others are evaluated."""
+  with open(os.path.join(phase_dir, selection.SELECTION_FILE), encoding="utf-8") as file:
+    scored = {entry["step"]: entry["score"] for entry in json.load(file)["checkpoints"]}
+  if len(scored) < 2:
+    raise ValueError(f"eval.every_checkpoint needs at least 2 scored checkpoints in "
+                     f"{phase_dir}, found {len(scored)} (run launch.select_checkpoint first)")
+  steps = sorted(scored)
+  rates = [selected_rate if other == selected else
+           evaluate_checkpoint(config, phase_dir, other, videos=False)["success_rate"]
+           for other in steps]
+  scores = [scored[other] for other in steps]
+  # Undefined (None) when every checkpoint has the same success rate, e.g. all fail.
+  defined = len(set(rates)) > 1 and len(set(scores)) > 1
+  return {"steps": steps, "scores": scores, "success_rates": rates,
+          "spearman": selection.spearman(scores, rates) if defined else None}
+
+
+def _write(phase_dir: str, record: dict) -> None:
+  with open(os.path.join(phase_dir, EVAL_FILE), "w", encoding="utf-8") as file:
+    json.dump(record, file, indent=1)
+
+
 def run(config, workdir: str) -> dict:
   """Evaluates the experiment in `workdir` (its finetune phase if present, else pretrain) and
   returns the eval.json record: per task the success rate with its Wilson 95% interval.
@@ -66,33 +99,28 @@ def run(config, workdir: str) -> dict:
   how well the selection metric predicts simulated success (None when either is the same at
   every checkpoint, e.g. when every checkpoint fails).
   """
-  from ptr_jax import train  # pylint: disable=import-outside-toplevel
-
-  phase_dir = train.phase_workdir(workdir, "finetune")
-  if not checkpoints.all_steps(phase_dir):
-    phase_dir = train.phase_workdir(workdir, "pretrain")
+  phase_dir = _evaluated_phase_dir(workdir)
   step, score = selected_step(phase_dir)
   start = time.perf_counter()
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
             "step": step, "selection_score": score,
             **evaluate_checkpoint(config, phase_dir, step, videos=True)}
   if config.eval.every_checkpoint:
-    with open(os.path.join(phase_dir, selection.SELECTION_FILE), encoding="utf-8") as file:
-      scored = {entry["step"]: entry["score"] for entry in json.load(file)["checkpoints"]}
-    if len(scored) < 2:
-      raise ValueError(f"eval.every_checkpoint needs at least 2 scored checkpoints in "
-                       f"{phase_dir}, found {len(scored)} (run launch.select_checkpoint first)")
-    steps = sorted(scored)
-    rates = [record["success_rate"] if other == step else
-             evaluate_checkpoint(config, phase_dir, other, videos=False)["success_rate"]
-             for other in steps]
-    scores = [scored[other] for other in steps]
-    # Undefined (None) when every checkpoint has the same success rate, e.g. all fail.
-    defined = len(set(rates)) > 1 and len(set(scores)) > 1
-    record["selection_vs_success"] = {
-        "steps": steps, "scores": scores, "success_rates": rates,
-        "spearman": selection.spearman(scores, rates) if defined else None}
+    record["selection_vs_success"] = _selection_vs_success(config, phase_dir, step,
+                                                           record["success_rate"])
   record["eval_seconds"] = time.perf_counter() - start
-  with open(os.path.join(phase_dir, EVAL_FILE), "w", encoding="utf-8") as file:
-    json.dump(record, file, indent=1)
+  _write(phase_dir, record)
   return record
+
+
+def add_selection_vs_success(config, workdir: str) -> dict:
+  """For a run already evaluated (its eval.json exists) without every_checkpoint: evaluates its
+  other scored checkpoints, adds "selection_vs_success" to eval.json and returns it (as `run`
+  computes it; the selected checkpoint is not evaluated again)."""
+  phase_dir = _evaluated_phase_dir(workdir)
+  with open(os.path.join(phase_dir, EVAL_FILE), encoding="utf-8") as file:
+    record = json.load(file)
+  record["selection_vs_success"] = _selection_vs_success(config, phase_dir, record["step"],
+                                                         record["success_rate"])
+  _write(phase_dir, record)
+  return record["selection_vs_success"]

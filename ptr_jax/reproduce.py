@@ -56,10 +56,10 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
   """`run_method_seed` for several seeds of one method, trained together (one seed-vmapped
   update, `train.run_seeds`), then selected and evaluated one by one. Seeds whose run.json
   exists are read, not run; a finished seed whose config asks for eval.every_checkpoint and
-  whose record lacks it is evaluated again (every scored checkpoint, no training) and its
+  whose record lacks it has its other scored checkpoints evaluated (no training) and its
   run.json updated, so the selection-vs-success measurement can follow a table on the same
   checkpoints. A seed's wall_seconds is its share of the joint training time plus its own
-  selection and evaluation (the later evaluation's time is its eval_seconds)."""
+  selection and evaluation (not counting such a later evaluation)."""
   paths = [os.path.join(workdir, RUN_FILE) for workdir in workdirs]
   todo = [index for index, path in enumerate(paths) if not os.path.exists(path)]
   if todo:
@@ -87,7 +87,7 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
     with open(path, encoding="utf-8") as file:
       record = json.load(file)
     if config.eval.every_checkpoint and "selection_vs_success" not in record:
-      record.update(evaluation.run(config, workdir))
+      record["selection_vs_success"] = evaluation.add_selection_vs_success(config, workdir)
       with open(path, "w", encoding="utf-8") as file:
         json.dump(record, file, indent=1)
     records.append(record)

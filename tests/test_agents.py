@@ -234,8 +234,8 @@ def test_cql_learns_toy_bandit():
 def test_cql_bootstraps_to_the_chain_values():
   """End to end through `update` (rewards, masks, s', discount, target critics, Polyak): on a
   deterministic chain labelled by `label_episode` as demonstrations are (reward 10 and terminal
-  on the last 3 steps, -1 before), with actions uniform over [-1, 1] that do not change the next state,
-  Q(s_t, a) must converge to the chain's values V_t = -1 + gamma V_{t+1} for any action."""
+  on the last 3 steps, -1 before), with actions uniform over [-1, 1] that do not change the next
+  state, Q(s_t, a) must converge to the chain's values V_t = -1 + gamma V_{t+1} for any action."""
   length, copies, gamma = 6, 8, 0.8
   frames = np.random.default_rng(0).integers(0, 256, (length, 8, 8, 3), dtype=np.uint8)
   steps = np.tile(np.arange(length), copies)
