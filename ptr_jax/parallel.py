@@ -32,6 +32,8 @@ moments (ZeRO/FSDP) would save little memory and add all-gathers to every step.
 from __future__ import annotations
 
 import dataclasses
+import json
+import logging
 from typing import Any, Callable, NamedTuple, Sequence, TypeVar
 
 import jax
@@ -313,6 +315,39 @@ def host_mixer(prior: TransitionSampler | None, target: TransitionSampler | None
   index, count = _process(process_index, process_count)
   share = HostShareSchedule(schedule, global_batch_size, index, count)
   return BatchMixer(prior, target, share, share.local_batch_size, vocab)
+
+
+# ---------------------------------------------------------------------------------------------
+# The hosts' data-stream positions in a checkpoint.
+
+
+def checkpoint_data_state(state: dict) -> dict:
+  """What a checkpoint stores of the data streams: this host's `state` (`BatchMixer.get_state()`)
+  on one host; on several, {"hosts": [every host's state, in process order]}, gathered by a
+  collective, so every host must call it at the same save (the train loop does) and the one
+  checkpoint holds every host's sampler positions."""
+  if jax.process_count() == 1:
+    return state
+  from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+  encoded = np.frombuffer(json.dumps(state).encode(), np.uint8)
+  length = int(np.max(multihost_utils.process_allgather(np.int64(encoded.size))))
+  rows = multihost_utils.process_allgather(np.pad(encoded, (0, length - encoded.size)))
+  return {"hosts": [json.loads(bytes(row).rstrip(b"\0")) for row in np.asarray(rows)]}
+
+
+def host_data_state(saved: dict, *, process_index: int | None = None,
+                    process_count: int | None = None) -> dict | None:
+  """This host's part of a `checkpoint_data_state` record, or None (logged) when the checkpoint
+  was written by another number of hosts: the hosts' episode shares differ then, so each host's
+  data stream starts afresh. Defaults: this process of all processes."""
+  index, count = _process(process_index, process_count)
+  hosts = saved["hosts"] if "hosts" in saved else [saved]
+  if len(hosts) != count:
+    logging.warning("the checkpoint's data streams were written by %d host(s), this run has %d: "
+                    "each host's data stream restarts (the state resumes exactly)", len(hosts),
+                    count)
+    return None
+  return hosts[index]
 
 
 # ---------------------------------------------------------------------------------------------

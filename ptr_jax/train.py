@@ -42,8 +42,9 @@ float rounding). Checkpoints hold the state whole, so a run resumes under any de
 On several hosts (mesh.multi_host; the launcher calls `parallel.initialize_distributed`), `data`
 holds this host's share (`experiment_data` splits it by whole episodes) and each host draws its
 part of every global batch (`parallel.host_mixer`: exactly floor(B * tau) prior rows over all
-hosts); a resumed multi-host run restores every host's samplers from process 0's saved state, so
-its data stream is a fresh draw, not the exact continuation.
+hosts); every checkpoint holds every host's sampler positions, so a multi-host run resumed on
+as many hosts continues exactly, and one resumed on another number of hosts (or written by one
+host and resumed on several) restarts each host's data stream.
 
 Seeds. `train_seeds` (and `run_seeds`) train several runs that differ only in config.seed as
 one update vmapped over the seeds, each with its own workdir, samplers, checkpoints and writer;
@@ -163,10 +164,12 @@ def _fingerprint_records(records, transitions: TransitionConfig) -> str:
 
 
 def seeded_sampler(dataset: InMemoryDataset, vocab: TaskVocabulary, *, seed: int,
-                   role: str) -> InMemorySampler:
+                   role: str, host: int | None = None) -> InMemorySampler:
   """A sampler over `dataset` (task ids mapped into `vocab`) on the `role` stream of `seed`, so
-  prior and target draws are independent."""
-  stream = np.random.SeedSequence([seed, _SAMPLER_STREAMS[role]]).generate_state(1)[0]
+  prior and target draws are independent; on several hosts also of `host` (the process index),
+  so that the hosts' row draws are independent too."""
+  entropy = [seed, _SAMPLER_STREAMS[role]] + ([] if host is None else [host])
+  stream = np.random.SeedSequence(entropy).generate_state(1)[0]
   return with_vocabulary(dataset, vocab).sampler(int(stream))
 
 
@@ -346,7 +349,11 @@ def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_fact
     state, metadata, data_state = restore(workdir, metadata["step"])
     init = metadata["init"]
     mixer = mixer_factory(init["step"] if init else 0)
-    mixer.set_state(data_state)
+    host_state = parallel.host_data_state(data_state)
+    if host_state is None:  # written by another number of hosts: only the step carries over
+      mixer.step = int(metadata["step"])
+    else:
+      mixer.set_state(host_state)
     logging.info("resuming %s from step %d in %s", phase, metadata["step"], workdir)
     return state, mixer, init
   if phase == "finetune":
@@ -524,7 +531,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
       if save_now:
         for index, run in enumerate(runs):
           checkpoints.save(run.workdir, _seed(state, index) if vmapped else state, step=step,
-                           metadata=metadata[index], data_state=mixers[index].get_state(),
+                           metadata=metadata[index],
+                           data_state=parallel.checkpoint_data_state(mixers[index].get_state()),
                            max_to_keep=max_to_keep)
   finally:
     bar.close()
@@ -640,7 +648,8 @@ def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = No
     data = TrainData.from_datasets(prior, target, seed=config.seed, vocab=vocab)
     if multi_host:
       data = dataclasses.replace(data, **{
-          role: seeded_sampler(parallel.process_share(dataset), vocab, seed=config.seed, role=role)
+          role: seeded_sampler(parallel.process_share(dataset), vocab, seed=config.seed,
+                               role=role, host=jax.process_index())
           for role, dataset in (("prior", prior), ("target", target)) if dataset is not None})
     return data, heldout
   from ptr_jax.data import pipeline  # pylint: disable=import-outside-toplevel
@@ -662,7 +671,8 @@ def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = No
   target_sampler = None
   if target is not None:
     target_sampler = seeded_sampler(parallel.process_share(target) if multi_host else target,
-                                    vocab, seed=config.seed, role="target")
+                                    vocab, seed=config.seed, role="target",
+                                    host=jax.process_index() if multi_host else None)
   return TrainData(prior=source, target=target_sampler, vocab=vocab, transitions=transitions,
                    fingerprint=fingerprint), heldout
 

@@ -1,12 +1,16 @@
 """One of 2 processes (2 CPU devices each) that exercise ptr_jax.parallel's multi-host paths.
 
-    XLA_FLAGS=--xla_force_host_platform_device_count=2 python tests/multihost_worker.py PORT ID
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python tests/multihost_worker.py PORT ID WORKDIR
 
 Both processes join one jax.distributed run on localhost:PORT (CPU collectives over gloo), build
 one 4-device mesh, and each feeds only its share: its own episodes (process_share), its part of
 the exact prior count (host_mixer), its rows of the global batch (shard_batch), its devices' part
 of a sharded prior set (shard_transitions). A small least-squares step stands in for the agent
-update (the CQL update is checked against one device in parallel_worker.py). Prints one JSON line.
+update (the CQL update is checked against one device in parallel_worker.py). Then both train the
+smoke PTR config of `test_train.sim_experiment_config(WORKDIR)` (its data files written there by
+the test first) through `train.experiment_data` and `train.train`: 4 steps in WORKDIR/whole, and
+2 steps in WORKDIR/cut resumed to 4 with fresh samplers, as a restarted command would. Prints one
+JSON line.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import pathlib
 import sys
 
 import jax
@@ -26,9 +31,10 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from ptr_jax import parallel  # noqa: E402
+from ptr_jax import parallel, train  # noqa: E402
 from ptr_jax.data import (InMemoryDataset, MixingSchedule, TaskVocabulary,  # noqa: E402
                           TransitionConfig)
+from tests import test_train  # noqa: E402
 from tests.data.toy_bridge import make_episode  # noqa: E402
 
 GLOBAL_BATCH = 12
@@ -51,8 +57,31 @@ def update(state, batch):
           {"rows": jnp.float32(x.shape[0])})
 
 
+def train_whole_and_resumed(workdir: str) -> dict:
+  """Trains the smoke config on both hosts, uninterrupted and cut + resumed; compares the final
+  parameters (this host's copy)."""
+  config, _ = test_train.sim_experiment_config(pathlib.Path(workdir))
+  config.mesh.update(num_devices=0, multi_host=True)
+
+  def run(name: str, num_steps: int):
+    config.pretrain.num_steps = num_steps
+    data, _ = train.experiment_data(config)  # fresh samplers, this host's episodes
+    return train.train(config, os.path.join(workdir, name), data=data, progress=False)
+
+  whole = run("whole", 4)
+  run("cut", 2)
+  resumed = run("cut", 4)
+  whole_leaves, resumed_leaves = ([np.asarray(leaf.addressable_shards[0].data)
+                                   for leaf in jax.tree.leaves(result.state.params)]
+                                  for result in (whole, resumed))
+  return dict(train_steps=[whole.step, resumed.step],
+              whole_vs_resumed=max(float(np.max(np.abs(a - b)))
+                                   for a, b in zip(whole_leaves, resumed_leaves)),
+              params_sum=float(sum(np.sum(leaf, dtype=np.float64) for leaf in whole_leaves)))
+
+
 def main(argv):
-  port, process_id = int(argv[1]), int(argv[2])
+  port, process_id, workdir = int(argv[1]), int(argv[2]), argv[3]
   assert parallel.initialize_distributed(ml_collections.ConfigDict(dict(
       multi_host=True, coordinator_address=f"localhost:{port}", num_processes=2,
       process_id=process_id)))
@@ -92,8 +121,8 @@ def main(argv):
       metrics={key: float(value) for key, value in metrics.items()},
       w=np.asarray(state["w"].addressable_shards[0].data).tolist(), step=int(state["step"]),
       sharded_prior_rows=int(data.prior.images.shape[0]),
-      sampled_rows=int(sampled.tasks.shape[0]), sampled_prior=count_prior(sampled.tasks, mesh))),
-      flush=True)
+      sampled_rows=int(sampled.tasks.shape[0]), sampled_prior=count_prior(sampled.tasks, mesh),
+      **train_whole_and_resumed(workdir))), flush=True)
   jax.distributed.shutdown()
 
 

@@ -1,6 +1,6 @@
 """Data parallelism (ptr_jax.parallel): 4 simulated devices against 1, checkpoints across device
-counts, host shares and exact mixing counts per global batch, and train() on 4 devices from the
-config switch (config.mesh) against 1.
+counts, host shares and exact mixing counts per global batch, train() on 4 devices from the
+config switch (config.mesh) against 1, and train() on 2 processes (2 hosts) with exact resume.
 
 The 4-device checks need XLA_FLAGS=--xla_force_host_platform_device_count=4 before jax starts, so
 they run in one subprocess (tests/parallel_worker.py) whose JSON results the tests below read;
@@ -170,7 +170,11 @@ def test_indivisible_batch_is_refused(runs):
   assert results["indivisible_batch_refused"]
 
 
-def test_two_hosts_feed_one_global_batch():
+@pytest.fixture(scope="module")
+def two_hosts(tmp_path_factory):
+  """(per-host JSON results, workdir) of the two multihost_worker.py processes."""
+  workdir = tmp_path_factory.mktemp("two_hosts")
+  test_train.sim_experiment_config(workdir)  # the data files, written once before both read them
   with socket.socket() as probe:  # a free port for the coordinator
     probe.bind(("localhost", 0))
     port = probe.getsockname()[1]
@@ -178,12 +182,12 @@ def test_two_hosts_feed_one_global_batch():
              XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
                         " --xla_force_host_platform_device_count=2").strip())
   processes = [subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "multihost_worker.py"),
-                                 str(port), str(i)], env=env, stdout=subprocess.PIPE,
+                                 str(port), str(i), str(workdir)], env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True) for i in range(2)]
   outputs = []
   try:
     for process in processes:
-      stdout, stderr = process.communicate(timeout=180)
+      stdout, stderr = process.communicate(timeout=300)
       if process.returncode != 0:
         pytest.fail(f"multihost_worker.py exited {process.returncode}:\n{stderr[-4000:]}")
       outputs.append(json.loads(stdout.strip().splitlines()[-1]))
@@ -191,7 +195,11 @@ def test_two_hosts_feed_one_global_batch():
     for process in processes:
       if process.poll() is None:
         process.kill()
-  hosts = sorted(outputs, key=lambda out: out["process_id"])
+  return sorted(outputs, key=lambda out: out["process_id"]), workdir
+
+
+def test_two_hosts_feed_one_global_batch(two_hosts):
+  hosts, _ = two_hosts
   for host in hosts:
     assert (host["num_devices"], host["local_devices"], host["mesh_size"]) == (4, 2, 4)
     assert host["local_rows"] == 6 and host["global_shape"] == [12, 7]
@@ -207,6 +215,40 @@ def test_two_hosts_feed_one_global_batch():
   for host in hosts:
     np.testing.assert_allclose(host["w"], expected, rtol=1e-5, atol=1e-5)
     assert host["metrics"]["rows"] == 12
+
+
+def test_two_hosts_train_and_resume_exactly(two_hosts):
+  hosts, workdir = two_hosts
+  for host in hosts:
+    assert host["train_steps"] == [4, 4]
+    # Cut at step 2 and restarted with fresh samplers: every host's sampler positions came back
+    # from the checkpoint, so the resumed run drew the uninterrupted run's batches.
+    assert host["whole_vs_resumed"] == 0.0
+  assert hosts[0]["params_sum"] == hosts[1]["params_sum"]  # one replicated state
+  saved = checkpoints.restore(os.path.join(workdir, "cut"))[2]
+  assert [set(host) for host in saved["hosts"]] == [{"step", "prior", "target"}] * 2
+  assert saved["hosts"][0] != saved["hosts"][1]  # each host's own stream
+
+
+def test_a_two_host_checkpoint_resumes_on_one_host(two_hosts, caplog):
+  _, workdir = two_hosts
+  config, _ = test_train.sim_experiment_config(workdir)
+  config.pretrain.num_steps = 6
+  with caplog.at_level("WARNING"):
+    result = train.train(config, os.path.join(workdir, "whole"),
+                         data=train.experiment_data(config)[0], progress=False)
+  assert result.step == 6 and checkpoints.latest_step(os.path.join(workdir, "whole")) == 6
+  assert "written by 2 host(s), this run has 1" in caplog.text
+
+
+def test_host_data_state_picks_this_hosts_stream():
+  one = {"step": 4, "prior": {"p": 1}, "target": None}
+  two = {"hosts": [one, {**one, "prior": {"p": 2}}]}
+  assert parallel.host_data_state(one, process_index=0, process_count=1) == one
+  assert parallel.host_data_state(two, process_index=1, process_count=2)["prior"] == {"p": 2}
+  assert parallel.host_data_state(two, process_index=0, process_count=1) is None
+  assert parallel.host_data_state(one, process_index=1, process_count=2) is None
+  assert parallel.checkpoint_data_state(one) is one  # one process: stored as it is
 
 
 def test_single_device_stays_the_default():
