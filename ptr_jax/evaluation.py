@@ -70,7 +70,11 @@ def _selection_vs_success(config, phase_dir: str, selected: int, selected_rate: 
   """Scores, success rates and Spearman's rho over every scored checkpoint of phase_dir; the
   selected checkpoint's success rate is given (already measured), the others are evaluated."""
   with open(os.path.join(phase_dir, selection.SELECTION_FILE), encoding="utf-8") as file:
-    scored = {entry["step"]: entry["score"] for entry in json.load(file)["checkpoints"]}
+    record = json.load(file)
+  if record["metric"] is None:
+    raise ValueError(f"eval.every_checkpoint measures the selection score against success, but "
+                     f"{phase_dir} has no scores ({record['reason']}); use it with CQL methods")
+  scored = {entry["step"]: entry["score"] for entry in record["checkpoints"]}
   if len(scored) < 2:
     raise ValueError(f"eval.every_checkpoint needs at least 2 scored checkpoints in "
                      f"{phase_dir}, found {len(scored)} (run launch.select_checkpoint first)")

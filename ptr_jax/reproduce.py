@@ -2,7 +2,7 @@
 selection and simulated evaluation, then one markdown report with a bar chart and the training
 curves.
 
-    report = reproduce.run_table(table_config, workdir)   # table_config: ptr_sim.py:table
+    rows = reproduce.run_table(table_config, workdir)   # table_config: ptr_sim.py:table
 
 Layout: <workdir>/<method>/seed_<seed>/ is one experiment workdir (pretrain/, finetune/, with
 selection.json and eval.json inside); <workdir>/report.md and report.png aggregate them. A

@@ -25,8 +25,9 @@ target-only training are "pretrain" with tau < 1.
 
 Resuming. If `workdir` holds a checkpoint, the run continues from the latest one: state, data
 sampler positions and step; the same command therefore ends, on CPU with a fixed seed, with the
-parameters of an uninterrupted run. The resumed config must match the checkpoint's except for
-the loop lengths and logging (`RESUMABLE_KEYS`).
+parameters of an uninterrupted run. The resumed config's seed, agent and this phase's entry must
+match the checkpoint's, except for the loop lengths and logging (`RESUMABLE_KEYS`); the data are
+checked by their fingerprint, and the other entries (data paths, eval, mesh, log) may change.
 
 Non-finite values. Every step records, on device, the first step at which each metric became
 NaN or Inf; log and checkpoint steps check the record, so a broken run raises

@@ -304,6 +304,12 @@ def test_an_experiment_runs_from_its_config(tmp_path):
   for name in (metrics_writer.JSONL_FILE, selection.SELECTION_FILE, selection.PLOT_FILE,
                evaluation.EVAL_FILE):
     assert os.path.exists(os.path.join(workdir, "finetune", name)), name
+  # A run without selection scores (what a BC run's selection.json holds) is refused by name.
+  with open(os.path.join(workdir, "finetune", selection.SELECTION_FILE), "w") as file:
+    json.dump({"metric": None, "selected_step": 8, "selected_score": None, "checkpoints": [],
+               "reason": "bc agents have no critic"}, file)
+  with pytest.raises(ValueError, match="has no scores .bc agents have no critic.; use it with CQL"):
+    evaluation.add_selection_vs_success(config, workdir)
 
 
 def test_tensorboard_events_read_back_with_tensorflow(tmp_path):

@@ -1,9 +1,10 @@
 """The PTR critic: image encoder + an MLP decoder that sees the action at every layer.
 
 `CriticEnsemble` stacks `num_qs` critics along a leading axis with `nn.vmap` (split param rngs), so
-Q has shape (num_qs, batch) and the ensemble min is `min(axis=0)`. The encoder is inside the
-vmap by default (independent encoders, as the paper states); `share_encoder=True` keeps one encoder
-outside the vmap and vmaps only the decoder heads (the authors' layout).
+Q has shape (num_qs, batch) and the ensemble min is `min(axis=0)`. By default the encoder and the
+decoder head are each vmapped (independent encoders, as the paper states; the same as vmapping
+`Critic`, encoder and head together); `share_encoder=True` keeps one encoder outside the vmap and
+vmaps only the decoder heads (the authors' layout).
 
 Encoding and decoding are separate methods so that an update step encodes each image once and
 evaluates many actions on the same embedding (tile embeddings, never images).
