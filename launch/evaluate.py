@@ -4,7 +4,8 @@ r"""Evaluates a run's selected checkpoint in the simulator (success rate with a 
       [--config.eval.num_episodes=100 --config.eval.backend=mjx]
 
 Uses the checkpoint that launch.select_checkpoint chose (else the last one) of <workdir>/finetune
-(else <workdir>/pretrain); writes eval.json and rollout GIFs there and prints the record.
+(else <workdir>/pretrain); writes eval.json (the full record) and rollout GIFs there and prints
+its summary (method, suite, seed, step, selection score, success rate).
 """
 
 import json

@@ -121,7 +121,7 @@ def _event(wall_time: float, step: int, *, file_version: str | None = None,
 
 
 class TensorBoardWriter:
-  """Scalars to `<logdir>/events.out.tfevents.<time>.<host>`, one Event per write."""
+  """Scalars to `<logdir>/events.out.tfevents.<time>.<host>.<pid>`, one Event per write."""
 
   def __init__(self, logdir: str):
     os.makedirs(logdir, exist_ok=True)

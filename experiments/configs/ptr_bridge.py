@@ -4,7 +4,8 @@ Arg: "<method>[,<scenario>][,smoke]", method one of `methods.METHODS` (default p
   pnp_heldout_toykitchen6  (default) pre-train on bridge pick-and-place with every toykitchen6
                            scene held out; fine-tune on the target demos of new tasks there
   door                     pre-train on all of bridge; fine-tune on door-opening demos
-Both need the data on disk (RLDS/TFDS, read with TensorFlow on a CPU host into memory):
+Both need the data on disk (RLDS/TFDS, read with TensorFlow: the target in memory, the prior
+streamed, see below):
 
   python -m launch.validate_data --data_dir=/data/tfds --dataset=bridge_dataset
   python -m launch.pretrain --config=experiments/configs/ptr_bridge.py:ptr \

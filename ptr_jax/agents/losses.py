@@ -1,6 +1,8 @@
 """Loss functions of PTR and its baselines, as pure functions of arrays.
 
-Q arrays carry the critic ensemble on axis 0: (num_qs, ...). Each function returns (loss, info).
+Q arrays carry the critic ensemble on axis 0: (num_qs, ...). The losses return a scalar, except
+`critic_loss`, which returns (loss, info); `td_target` and `advantage_weights` return arrays and
+`cql_gap` returns (gaps, ood).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """The bridge_dataset 1.0.0 RLDS layout, described without TensorFlow.
 
 A layout is a flat mapping from feature path ("steps/observation/image_0") to a `FeatureSpec`.
-`expected_layout` gives the published layout (image size configurable, because our simulated
-datasets store 64x64 or 128x128 frames in the same layout); `rlds_io.features_layout` flattens
+`expected_layout` gives the published layout (image size configurable: simulated datasets are
+written at 256x256 like bridge by default, or smaller with `generate_data --stored_image_size`); `rlds_io.features_layout` flattens
 what a TFDS builder actually stores into the same form, and `compare_layouts` lists the
 differences as readable problems. The writer builds its TFDS features from this description, so
 the reader, the writer and the validator cannot disagree about the layout.

@@ -1,7 +1,8 @@
 """A TF-free, in-memory PTR dataset: decoded frames and labelled transitions as numpy arrays.
 
-This is the path every GPU experiment uses (the GPU machines have no TensorFlow): simulator
-episodes go straight in (`from_episodes`), or an RLDS dataset is read once on a TF machine
+This is the path of the simulated experiments and of every run on a machine without TensorFlow
+(the GPU machines here; the full-scale bridge configs stream their prior with tf.data instead,
+`pipeline.RldsTransitionSource`): simulator episodes go straight in (`from_episodes`), or an RLDS dataset is read once on a TF machine
 (`from_rlds`, which imports TensorFlow lazily). Labels come from `labels.label_episode`, the code
 the tf.data pipeline calls, so both paths yield the same transitions as the same `Batch`.
 
