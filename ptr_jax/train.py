@@ -661,14 +661,18 @@ def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = No
   if target is not None:
     target = with_vocabulary(target, vocab)
     fingerprint["target"] = fingerprint_dataset(target)
+  stream_seed = config.seed
   if multi_host:
     records = parallel.host_share(records, [record.length for record in records])
     prior_rows = parallel.share_of(prior_rows, jax.process_index(), jax.process_count())
+    # Each host shuffles on a stream of its own, as its in-memory samplers draw (seeded_sampler).
+    stream_seed = int(
+        np.random.SeedSequence([config.seed, jax.process_index()]).generate_state(1)[0])
   source = pipeline.RldsTransitionSource(
       index, records, vocab, transitions, pipeline.PipelineConfig(
           batch_size=max(1, prior_rows), shuffle_buffer=data_config.shuffle_buffer,
           num_threads=data_config.num_threads, ram_budget_gb=data_config.ram_budget_gb,
-          seed=config.seed))
+          seed=stream_seed))
   target_sampler = None
   if target is not None:
     target_sampler = seeded_sampler(parallel.process_share(target) if multi_host else target,
