@@ -54,8 +54,8 @@ def _wrap(angle: float) -> float:
 class PickPlaceDemonstrator:
   """Solves a task (one or several object -> container moves, in order) for one environment.
 
-  Call `act(state, object_poses, solved)` once per control step; `done` turns True a few steps after the
-  task first succeeds (`post_success_steps`), which is where a bridge-like episode ends.
+  Call `act(state, object_poses, solved)` once per control step; `done` turns True a few steps after
+  the task first succeeds (`post_success_steps`), which is where a bridge-like episode ends.
   """
 
   def __init__(self, setup: tasks_lib.TaskSetup, rng: np.random.Generator,

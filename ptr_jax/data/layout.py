@@ -2,10 +2,10 @@
 
 A layout is a flat mapping from feature path ("steps/observation/image_0") to a `FeatureSpec`.
 `expected_layout` gives the published layout (image size configurable: simulated datasets are
-written at 256x256 like bridge by default, or smaller with `generate_data --stored_image_size`); `rlds_io.features_layout` flattens
-what a TFDS builder actually stores into the same form, and `compare_layouts` lists the
-differences as readable problems. The writer builds its TFDS features from this description, so
-the reader, the writer and the validator cannot disagree about the layout.
+written at 256x256 like bridge by default, or smaller with `generate_data --stored_image_size`);
+`rlds_io.features_layout` flattens what a TFDS builder actually stores into the same form, and
+`compare_layouts` lists the differences as readable problems. The writer builds its TFDS features
+from this description, so the reader, the writer and the validator cannot disagree about the layout.
 """
 
 from __future__ import annotations

@@ -1,10 +1,11 @@
 """A TF-free, in-memory PTR dataset: decoded frames and labelled transitions as numpy arrays.
 
-This is the path of the simulated experiments and of every run on a machine without TensorFlow
-(the GPU machines here; the full-scale bridge configs stream their prior with tf.data instead,
-`pipeline.RldsTransitionSource`): simulator episodes go straight in (`from_episodes`), or an RLDS dataset is read once on a TF machine
-(`from_rlds`, which imports TensorFlow lazily). Labels come from `labels.label_episode`, the code
-the tf.data pipeline calls, so both paths yield the same transitions as the same `Batch`.
+This is the path of the simulated experiments and of every run on a machine without TensorFlow (the
+GPU machines here; the full-scale bridge configs stream their prior with tf.data instead,
+`pipeline.RldsTransitionSource`): simulator episodes go straight in (`from_episodes`), or an RLDS
+dataset is read once on a TF machine (`from_rlds`, which imports TensorFlow lazily). Labels come
+from `labels.label_episode`, the code the tf.data pipeline calls, so both paths yield the same
+transitions as the same `Batch`.
 
 Frames are stored once per step; s' is an index into the same frame array, so the memory cost is
 one frame per step (128x128x3 uint8 = 48 KiB).
