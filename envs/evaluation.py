@@ -14,6 +14,7 @@ from typing import Callable
 
 import imageio
 import numpy as np
+import tqdm
 from PIL import Image, ImageDraw
 
 from envs import demonstrator as demonstrator_lib
@@ -85,10 +86,11 @@ def eval_initial_states(setup: tasks_lib.TaskSetup, num_episodes: int,
 
 
 def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, batch_size,
-              num_videos, on_reset=None):
+              num_videos, on_reset=None, progress: bool = False):
   """Runs episodes in batches of `batch_size` (the last batch padded so MJX compiles once).
   act(observation, solved (N,)) -> raw actions (N, 7). Returns successes, returns, first
-  success steps, and frames (T, H, W, 3) of the first `num_videos` episodes."""
+  success steps, and frames (T, H, W, 3) of the first `num_videos` episodes. progress: a bar
+  over the control steps of all batches."""
   total = len(initial_states)
   batch_size = min(batch_size, total)
   successes = np.zeros(total, bool)
@@ -96,6 +98,8 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
   first_success = np.full(total, -1)
   videos = []
   env = vector_env.VectorEnv(setup, batch_size, backend=backend, image_size=image_size)
+  bar = tqdm.tqdm(total=math.ceil(total / batch_size) * max_steps, disable=not progress,
+                  desc=f"evaluate {total} episodes", unit="step", dynamic_ncols=True)
   try:
     for start in range(0, total, batch_size):
       chunk = list(initial_states[start:start + batch_size])
@@ -114,11 +118,14 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
                                          first_success[window])
         solved |= now
         returns[window] += rewards[:real]
+        bar.update(1)
         if keep:
           frames.append(observation.images[:keep])
       successes[start:start + real] = solved[:real]
+      bar.set_postfix(successes=int(successes.sum()))
       videos += [np.stack([f[i] for f in frames]) for i in range(keep)]
   finally:
+    bar.close()
     env.close()
   return successes, returns, first_success, videos
 
@@ -140,14 +147,15 @@ def _stem(task: str, backend: str) -> str:
 def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
              num_episodes: int, seed: int, backend: str = "mujoco", image_size: int = 64,
              video_dir: str | None = None, num_videos: int = 4, batch_size: int | None = None,
-             max_steps: int | None = None,
-             action_bounds: ActionBounds = ActionBounds()) -> EvalResult:
+             max_steps: int | None = None, action_bounds: ActionBounds = ActionBounds(),
+             progress: bool = True) -> EvalResult:
   """Rolls out `policy_fn` on the fixed initial states of `task` in `suite`.
 
   policy_fn(images (N, H, W, 3) uint8, states (N, 7) float32) -> actions (N, 7) in [-1, 1]
   (normalised with `action_bounds`; out-of-range values are clipped). batch_size: environments
   run at once (default 16 for "mujoco", 64 for "mjx"). max_steps: default `suite.max_steps(task)`.
   video_dir: when set, GIFs of the first `num_videos` episodes are written there.
+  progress: a progress bar over the control steps.
   """
   suite = suites_lib.get_suite(suite) if isinstance(suite, str) else suite
   if num_episodes < 1:
@@ -168,7 +176,7 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
       setup, initial_states, act, backend=backend, image_size=image_size,
       max_steps=max_steps or suite.max_steps(task),
       batch_size=batch_size or DEFAULT_BATCH[backend],
-      num_videos=num_videos if video_dir else 0)
+      num_videos=num_videos if video_dir else 0, progress=progress)
   paths = _save_videos(videos, video_dir, _stem(task, backend)) if video_dir else []
   return EvalResult(suite.name, task, backend, successes, returns, first, paths)
 
@@ -176,7 +184,7 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
 def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episodes: int,
                           seed: int, backend: str = "mujoco", batch_size: int | None = None,
                           image_size: int | None = None, video_dir: str | None = None,
-                          num_videos: int = 4) -> EvalResult:
+                          num_videos: int = 4, progress: bool = True) -> EvalResult:
   """The scripted demonstrator on the evaluation initial states (the back-end parity check).
 
   Each episode's demonstrator noise comes from (seed, episode index), so both back ends face the
@@ -200,7 +208,7 @@ def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episo
       setup, initial_states, act, backend=backend,
       image_size=image_size or (64 if video_dir else None),
       max_steps=suite.max_steps(task), batch_size=batch_size or DEFAULT_BATCH[backend],
-      num_videos=num_videos if video_dir else 0, on_reset=on_reset)
+      num_videos=num_videos if video_dir else 0, on_reset=on_reset, progress=progress)
   paths = _save_videos(videos, video_dir, _stem(task, backend) + "_demo") if video_dir else []
   return EvalResult(suite.name, task, backend, successes, returns, first, paths)
 

@@ -35,7 +35,8 @@ def selected_step(phase_dir: str) -> tuple[int, float | None]:
   return step, None
 
 
-def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool) -> dict:
+def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool,
+                        progress: bool = True) -> dict:
   """{"tasks": [EvalResult.to_dict() per task], "success_rate": mean over tasks} of one
   checkpoint's deterministic policy."""
   import envs  # pylint: disable=import-outside-toplevel  (MuJoCo, only when evaluating)
@@ -51,7 +52,7 @@ def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool) -> d
         video_dir=os.path.join(phase_dir, "videos") if videos and eval_config.num_videos else None,
         num_videos=eval_config.num_videos, max_steps=eval_config.max_steps or None,
         batch_size=eval_config.get("batch_size") or None,
-        action_bounds=policy.action_bounds)
+        action_bounds=policy.action_bounds, progress=progress)
     results.append(result.to_dict())
   return {"tasks": results,
           "success_rate": sum(result["success_rate"] for result in results) / len(results)}
@@ -66,7 +67,8 @@ def _evaluated_phase_dir(workdir: str) -> str:
   return phase_dir
 
 
-def _selection_vs_success(config, phase_dir: str, selected: int, selected_rate: float) -> dict:
+def _selection_vs_success(config, phase_dir: str, selected: int, selected_rate: float,
+                          progress: bool) -> dict:
   """Scores, success rates and Spearman's rho over every scored checkpoint of phase_dir; the
   selected checkpoint's success rate is given (already measured), the others are evaluated."""
   with open(os.path.join(phase_dir, selection.SELECTION_FILE), encoding="utf-8") as file:
@@ -80,7 +82,8 @@ def _selection_vs_success(config, phase_dir: str, selected: int, selected_rate: 
                      f"{phase_dir}, found {len(scored)} (run launch.select_checkpoint first)")
   steps = sorted(scored)
   rates = [selected_rate if other == selected else
-           evaluate_checkpoint(config, phase_dir, other, videos=False)["success_rate"]
+           evaluate_checkpoint(config, phase_dir, other, videos=False,
+                               progress=progress)["success_rate"]
            for other in steps]
   scores = [scored[other] for other in steps]
   # Undefined (None) when every checkpoint has the same success rate, e.g. all fail.
@@ -94,7 +97,7 @@ def _write(phase_dir: str, record: dict) -> None:
     json.dump(record, file, indent=1)
 
 
-def run(config, workdir: str) -> dict:
+def run(config, workdir: str, *, progress: bool = True) -> dict:
   """Evaluates the experiment in `workdir` (its finetune phase if present, else pretrain) and
   returns the eval.json record: per task the success rate with its Wilson 95% interval.
 
@@ -108,16 +111,16 @@ def run(config, workdir: str) -> dict:
   start = time.perf_counter()
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
             "step": step, "selection_score": score,
-            **evaluate_checkpoint(config, phase_dir, step, videos=True)}
+            **evaluate_checkpoint(config, phase_dir, step, videos=True, progress=progress)}
   if config.eval.every_checkpoint:
     record["selection_vs_success"] = _selection_vs_success(config, phase_dir, step,
-                                                           record["success_rate"])
+                                                           record["success_rate"], progress)
   record["eval_seconds"] = time.perf_counter() - start
   _write(phase_dir, record)
   return record
 
 
-def add_selection_vs_success(config, workdir: str) -> dict:
+def add_selection_vs_success(config, workdir: str, *, progress: bool = True) -> dict:
   """For a run already evaluated (its eval.json exists) without every_checkpoint: evaluates its
   other scored checkpoints, adds "selection_vs_success" to eval.json and returns it (as `run`
   computes it; the selected checkpoint is not evaluated again)."""
@@ -125,6 +128,6 @@ def add_selection_vs_success(config, workdir: str) -> dict:
   with open(os.path.join(phase_dir, EVAL_FILE), encoding="utf-8") as file:
     record = json.load(file)
   record["selection_vs_success"] = _selection_vs_success(config, phase_dir, record["step"],
-                                                         record["success_rate"])
+                                                         record["success_rate"], progress)
   _write(phase_dir, record)
   return record["selection_vs_success"]

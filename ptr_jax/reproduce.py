@@ -71,8 +71,8 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
     train_share = (time.perf_counter() - start) / len(todo)
     for index in todo:
       config, start = configs[index], time.perf_counter()
-      selection.run(config, workdirs[index])
-      record = evaluation.run(config, workdirs[index])
+      selection.run(config, workdirs[index], progress=progress)
+      record = evaluation.run(config, workdirs[index], progress=progress)
       # Of this invocation (resumes add up).
       record["wall_seconds"] = train_share + time.perf_counter() - start
       record["seeds_trained_together"] = len(todo)
@@ -87,7 +87,8 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
     with open(path, encoding="utf-8") as file:
       record = json.load(file)
     if config.eval.every_checkpoint and "selection_vs_success" not in record:
-      record["selection_vs_success"] = evaluation.add_selection_vs_success(config, workdir)
+      record["selection_vs_success"] = evaluation.add_selection_vs_success(
+          config, workdir, progress=progress)
       with open(path, "w", encoding="utf-8") as file:
         json.dump(record, file, indent=1)
     records.append(record)

@@ -37,6 +37,7 @@ from typing import Sequence
 
 import jax
 import numpy as np
+import tqdm
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -144,11 +145,13 @@ def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
 
 
 def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
-                      steps: Sequence[int] | None = None) -> list[CheckpointScore]:
+                      steps: Sequence[int] | None = None,
+                      progress: bool = False) -> list[CheckpointScore]:
   """The selection score of every checkpoint in `workdir` (or of `steps`), ascending steps.
 
   trajectories: held-out target episodes, each a Batch of its T steps in time order
   (`InMemoryDataset.trajectories()`), with one-hot tasks of the checkpoint's vocabulary size.
+  progress: a progress bar over the checkpoints.
   """
   steps = list(steps) if steps is not None else checkpoints.all_steps(workdir)
   if not steps:
@@ -162,7 +165,8 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   template = checkpoints.abstract_state(agent_config, vocab_size=vocab_size,
                                         image_size=int(metadata["image_size"]))
   scores = []
-  for step in sorted(steps):
+  for step in tqdm.tqdm(sorted(steps), desc="score checkpoints", disable=not progress,
+                        dynamic_ncols=True):
     state, _, _ = checkpoints.restore(workdir, template, step=step)
     curves = q_curves(state, trajectories, agent_config=agent_config)
     score, per_trajectory = selection_score(curves)
@@ -233,7 +237,7 @@ def write_selection(out_dir: str, scores: Sequence[CheckpointScore],
   return record
 
 
-def run(config, workdir: str) -> dict:
+def run(config, workdir: str, *, progress: bool = True) -> dict:
   """What `launch.select_checkpoint` calls: score every checkpoint of the experiment's last
   phase (<workdir>/finetune if it exists, else <workdir>/pretrain) on the held-out target
   episodes the config names, write selection.json and q_curves.png beside the checkpoints and
@@ -257,5 +261,5 @@ def run(config, workdir: str) -> dict:
                      "config.data.heldout_path or config.data.heldout_fraction > 0")
   vocab = TaskVocabulary.from_dict(checkpoints.restore_metadata(phase_dir, steps[-1])["vocab"])
   heldout = train.with_vocabulary(heldout, vocab)
-  scores = score_checkpoints(phase_dir, heldout.trajectories(), steps=steps)
+  scores = score_checkpoints(phase_dir, heldout.trajectories(), steps=steps, progress=progress)
   return write_selection(phase_dir, scores, select_best(scores))
