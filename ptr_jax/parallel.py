@@ -20,8 +20,10 @@ per device by hand.
 Several hosts: call `initialize_distributed(config.mesh)` before any other jax call; every host runs
 the same program; the mesh spans all global devices; each host reads only its share of the data
 (`host_share`, `process_share`, `host_mixer`) and `shard_batch` assembles the global batch from the
-hosts' shares. The device-resident path (`shard_transitions`, `sample_sharded_batch`) splits a
-prior dataset over the devices so that data too large for one card fits on several.
+hosts' shares; a checkpoint keeps every host's sampler positions (`checkpoint_data_state`,
+`host_data_state`), so a run resumed on as many hosts draws what the interrupted one would have. The
+device-resident path (`shard_transitions`, `sample_sharded_batch`) splits a prior dataset over the
+devices so that data too large for one card fits on several.
 
 Why the state is replicated and not sharded: the whole state of the largest PTR learner (ResNet-50
 at 128x128: 84M parameters, target critics and Adam moments) is 1.1 GiB (ResNet-34: 0.97 GiB),
