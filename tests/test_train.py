@@ -83,6 +83,8 @@ def params_of(state):
 
 def test_killed_run_resumes_to_the_same_parameters(tmp_path, pretrained):
   workdir = str(tmp_path)
+  compiled = train.compiled_update(experiment_config().agent)
+  variants = compiled._cache_size()  # other modules may have compiled other shapes (vocabularies)
   with pytest.raises(KeyboardInterrupt):
     train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
                 writer=KillAtStep(4), progress=False)
@@ -98,8 +100,8 @@ def test_killed_run_resumes_to_the_same_parameters(tmp_path, pretrained):
   _, _, resumed_data = checkpoints.restore(workdir)
   _, _, reference_data = checkpoints.restore(pretrained.workdir)
   assert resumed_data == reference_data
-  # Every run in this module used one compiled update.
-  assert train.compiled_update(experiment_config().agent)._cache_size() == 1
+  # The killed and the resumed run reused the uninterrupted run's compiled update.
+  assert compiled._cache_size() == variants
 
 
 def test_metrics_are_prefixed_and_written_as_jsonl_and_tensorboard(pretrained):
