@@ -58,15 +58,6 @@ def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool,
           "success_rate": sum(result["success_rate"] for result in results) / len(results)}
 
 
-def _evaluated_phase_dir(workdir: str) -> str:
-  """The phase that evaluation reads: finetune when it has checkpoints, else pretrain."""
-  from ptr_jax import train  # pylint: disable=import-outside-toplevel
-  phase_dir = train.phase_workdir(workdir, "finetune")
-  if not checkpoints.all_steps(phase_dir):
-    phase_dir = train.phase_workdir(workdir, "pretrain")
-  return phase_dir
-
-
 def _selection_vs_success(config, phase_dir: str, selected: int, selected_rate: float,
                           progress: bool) -> dict:
   """Scores, success rates and Spearman's rho over every scored checkpoint of phase_dir; the
@@ -106,7 +97,8 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   how well the selection metric predicts simulated success (None when either is the same at
   every checkpoint, e.g. when every checkpoint fails).
   """
-  phase_dir = _evaluated_phase_dir(workdir)
+  from ptr_jax import train  # pylint: disable=import-outside-toplevel
+  phase_dir = train.last_phase_workdir(workdir)
   step, score = selected_step(phase_dir)
   start = time.perf_counter()
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
@@ -124,7 +116,8 @@ def add_selection_vs_success(config, workdir: str, *, progress: bool = True) -> 
   """For a run already evaluated (its eval.json exists) without every_checkpoint: evaluates its
   other scored checkpoints, adds "selection_vs_success" to eval.json and returns it (as `run`
   computes it; the selected checkpoint is not evaluated again)."""
-  phase_dir = _evaluated_phase_dir(workdir)
+  from ptr_jax import train  # pylint: disable=import-outside-toplevel
+  phase_dir = train.last_phase_workdir(workdir)
   with open(os.path.join(phase_dir, EVAL_FILE), encoding="utf-8") as file:
     record = json.load(file)
   record["selection_vs_success"] = _selection_vs_success(config, phase_dir, record["step"],

@@ -243,9 +243,7 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   episodes the config names, write selection.json and q_curves.png beside the checkpoints and
   return the record. BC agents have no critic: their last checkpoint is selected, unscored."""
   from ptr_jax import train  # pylint: disable=import-outside-toplevel
-  phase_dir = train.phase_workdir(workdir, "finetune")
-  if not checkpoints.all_steps(phase_dir):
-    phase_dir = train.phase_workdir(workdir, "pretrain")
+  phase_dir = train.last_phase_workdir(workdir)
   steps = checkpoints.all_steps(phase_dir)
   if not steps:
     raise FileNotFoundError(f"no checkpoints under {workdir}/finetune or {workdir}/pretrain")

@@ -701,6 +701,13 @@ def phase_workdir(workdir: str, phase: str) -> str:
   return os.path.join(workdir, phase)
 
 
+def last_phase_workdir(workdir: str) -> str:
+  """The phase that selection and evaluation read: <workdir>/finetune when it holds
+  checkpoints, else <workdir>/pretrain (single-phase methods)."""
+  finetune = phase_workdir(workdir, "finetune")
+  return finetune if checkpoints.all_steps(finetune) else phase_workdir(workdir, "pretrain")
+
+
 def run(config, workdir: str, phase: str, *, writer: MetricsWriter | None = None,
         progress: bool = True) -> TrainResult:
   """What `launch.pretrain` / `launch.finetune` call: load the data the config names, build the
