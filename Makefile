@@ -23,8 +23,12 @@ $(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 	$(VPY) -m pip install -q -c constraints.txt -e ".[tf,test]"
 	touch $(STAMP)
 
+# Two pytest workers (pytest-xdist): XLA's CPU compiles are single-threaded, so two processes
+# keep both cores busy; TEST_WORKERS=0 runs the suite in one process.
+TEST_WORKERS ?= 2
+
 test: $(STAMP) system-deps
-	MUJOCO_GL=egl JAX_PLATFORMS=cpu $(VPY) -m pytest
+	MUJOCO_GL=egl JAX_PLATFORMS=cpu $(VPY) -m pytest -n $(TEST_WORKERS) --dist worksteal
 
 quickstart: $(STAMP) system-deps
 	MUJOCO_GL=egl JAX_PLATFORMS=cpu $(VPY) -m launch.quickstart --workdir=runs/quickstart
