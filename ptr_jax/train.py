@@ -580,6 +580,13 @@ def load_datasets(data_config, *, include_prior: bool = True
   def load(path: str | None, role: str) -> InMemoryDataset | None:
     if not path:
       return None
+    if not os.path.exists(path):
+      hint = ("`python -m launch.generate_data` writes the simulated datasets (README, 'Training, "
+              "selection and evaluation'), and the sim configs read them from --config.data_dir"
+              if data_config.format == "npz" else
+              "data.prior_path / target_path name bridge-layout RLDS datasets "
+              "'<tfds data_dir>/<name>' (README, 'Data')")
+      raise FileNotFoundError(f"dataset {path!r} does not exist: {hint}")
     if data_config.format == "npz":
       from envs.generation import load_episodes  # pylint: disable=import-outside-toplevel
       return InMemoryDataset.from_episodes(load_episodes(path), config=transitions)

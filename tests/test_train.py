@@ -286,6 +286,17 @@ def test_action_bounds_come_from_the_data_config_and_reach_the_checkpoint(tmp_pa
   assert (policy.action_bounds.low, policy.action_bounds.high) == wide
 
 
+def test_missing_data_is_named_with_how_to_make_it(tmp_path):
+  config, _ = sim_experiment_config(tmp_path)
+  config.data.target_path = str(tmp_path / "nowhere.npz")
+  with pytest.raises(FileNotFoundError, match=r"nowhere\.npz' does not exist: `python -m "
+                     r"launch\.generate_data`.*--config\.data_dir"):
+    train.load_datasets(config.data)
+  config.data.format = "rlds"
+  with pytest.raises(FileNotFoundError, match="nowhere.npz' does not exist: data.prior_path"):
+    train.load_datasets(config.data, include_prior=False)
+
+
 def test_an_experiment_runs_from_its_config(tmp_path):
   """pretrain -> finetune -> select -> evaluate, as the launchers run them."""
   from ptr_jax import evaluation, selection
