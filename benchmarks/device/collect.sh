@@ -1,12 +1,20 @@
-# Here, after table calls: unpack every <method>.tgz that the calls brought back (the folders
-# given as arguments, e.g. each reply's files_at) into W (default runs/gpu_table) and write the
-# table's report from the finished runs. TABLE as in table.sh.
+# Here, after table calls: keep every <method>.tgz that the calls brought back (the folders given
+# as arguments, e.g. each reply's files_at) in the tracked benchmarks/results/gpu_table, unpack
+# all the kept ones into W (default runs/gpu_table) and write the table's report from the
+# finished runs. TABLE as in table.sh.
 #   bash benchmarks/device/collect.sh /work/.device/12 /work/.device/13
+# The reply folders do not outlive a session, so commit benchmarks/results/gpu_table: a later
+# session's calls add the methods still missing (a later <method>.tgz replaces an earlier one,
+# so give the arguments oldest first) and the report covers them all.
+# (awbc needs the ptr checkpoints, which stay on the device machine: run it in the session that
+# trains ptr.)
 W=${W:-runs/gpu_table}
-mkdir -p $W
+KEPT=${KEPT:-benchmarks/results/gpu_table}
+mkdir -p $W $KEPT
 for dir in "$@"; do
-  for f in $dir/*.tgz; do tar xzf $f -C $W; done
+  for f in $dir/*.tgz; do cp $f $KEPT/; done
 done
+for f in $KEPT/*.tgz; do tar xzf $f -C $W; done
 python -m launch.reproduce --config=experiments/configs/ptr_sim.py:${TABLE:-table} --workdir=$W \
   --report_only ${REPORT_FLAGS:-} 2>&1 | grep '^{'
 echo "report: $W/report.md"
