@@ -12,9 +12,9 @@ W=${W:-runs/gpu_table}
 KEPT=${KEPT:-benchmarks/results/gpu_table}
 mkdir -p $W $KEPT
 for dir in "$@"; do
-  for f in $dir/*.tgz; do cp $f $KEPT/; done
+  for f in $dir/*.tgz; do [ -f "$f" ] && cp "$f" $KEPT/; done
 done
-for f in $KEPT/*.tgz; do tar xzf $f -C $W; done
+for f in $KEPT/*.tgz; do [ -f "$f" ] && tar xzf "$f" -C $W; done
 python -m launch.reproduce --config=experiments/configs/ptr_sim.py:${TABLE:-table} --workdir=$W \
-  --report_only ${REPORT_FLAGS:-} 2>&1 | grep '^{'
+  --report_only ${REPORT_FLAGS:-} 2>&1 | grep '^{\|Error'
 echo "report: $W/report.md"
