@@ -147,6 +147,23 @@ def uses_prior_data(method: str) -> bool:
   return _SWITCHES[method][1] != "target"
 
 
+def data_labels(num_placeholders: int) -> dict:
+  """The data config fields every experiment shares: reward labelling (DESIGN section 2: the
+  last 3 steps of a demo are successes, r' = 11 * r - 1), the action bounds and the target task
+  slots."""
+  return dict(
+      camera="image_0",
+      reward_steps=3,
+      reward_scale=11.0,
+      reward_shift=-1.0,
+      # Raw action bounds mapped to [-1, 1] (the WidowX 250's; data outside them is refused).
+      action_low=WIDOWX.low,
+      action_high=WIDOWX.high,
+      num_placeholders=num_placeholders,  # reserved one-hot slots for the target tasks
+      target_aliases={},      # target task -> existing task, to re-target an id instead
+  )
+
+
 def log_config() -> ml_collections.ConfigDict:
   """Trackers: JSONL and TensorBoard always; wandb when a project is named."""
   return ml_collections.ConfigDict(dict(wandb_project="", wandb_name=""))

@@ -72,15 +72,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       split_seed=0,
       image_size=32 if smoke else 128,
       stored_image_size=256,  # frame size in the RLDS files (bridge: 256x256 JPEGs)
-      camera="image_0",
-      reward_steps=3,
-      reward_scale=11.0,
-      reward_shift=-1.0,
-      # Raw action bounds mapped to [-1, 1] (the WidowX 250's; data outside them is refused).
-      action_low=methods.WIDOWX.low,
-      action_high=methods.WIDOWX.high,
-      num_placeholders=4,    # reserved one-hot slots for the target tasks
-      target_aliases={},     # target task -> existing task, to re-target an id instead
+      **methods.data_labels(num_placeholders=4),
       prior_filter=_prior_filter(scenario),
       target_filter={},
       # Stream the prior with tf.data instead of holding it in memory (~100 GiB at 128x128);

@@ -119,15 +119,7 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
       heldout_fraction=0.0,   # held-out share of the target demos; used only without heldout_path
       split_seed=0,
       image_size=64,
-      camera="image_0",
-      reward_steps=3,
-      reward_scale=11.0,
-      reward_shift=-1.0,
-      # Raw action bounds mapped to [-1, 1] (the WidowX 250's; data outside them is refused).
-      action_low=methods.WIDOWX.low,
-      action_high=methods.WIDOWX.high,
-      num_placeholders=TARGET_TASKS_PER_SUITE.get(suite, 1),
-      target_aliases={},      # target task -> existing task, to re-target an id instead
+      **methods.data_labels(num_placeholders=TARGET_TASKS_PER_SUITE.get(suite, 1)),
   ))
   if methods.uses_prior_data(method):
     config.data.prior_path = data_dir + f"/{prior_name}{suffix}.npz"
