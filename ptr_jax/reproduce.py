@@ -136,6 +136,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_score": float(np.mean(scores)) if scores else None,
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
+        "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
         "devices": sorted({run.get("device", "unknown") for run in runs}),
         "train_steps": sorted({_steps_text(run.get("train_steps")) for run in runs})})
   return rows
@@ -153,13 +154,15 @@ def _percent(value: float) -> str:
 
 
 def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
-                 paper: dict | None = None, missing: Sequence[str] = (),
-                 curves_file: str | None = None, selection_file: str | None = None) -> str:
-  """<workdir>/report.md (the table, the device and the date) and report.png (bar chart), with
-  the training-curves figure `curves_file` and the selection-vs-success figure `selection_file`
-  (both in workdir) linked when given. The device is the one
-  each method-seed ran on (its run.json), so a report aggregated elsewhere names the machine
-  that did the work."""
+                 paper: dict | None = None, target_tasks: Sequence[str] = (),
+                 missing: Sequence[str] = (), curves_file: str | None = None,
+                 selection_file: str | None = None) -> str:
+  """<workdir>/report.md (the table, the tasks evaluated, the device and the date) and report.png
+  (bar chart), with the training-curves figure `curves_file` and the selection-vs-success figure
+  `selection_file` (both in workdir) linked when given. The device is the one each method-seed
+  ran on (its run.json), so a report aggregated elsewhere names the machine that did the work.
+  target_tasks: the suite's target tasks; a row evaluated on other tasks (`eval.tasks`) is marked
+  as not comparable with the paper's numbers, which are shown only if some row is."""
   device = ", ".join(sorted({d for row in rows for d in row.get("devices", ())})) or "unknown"
   lines = [f"# {title}", "",
            f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
@@ -170,9 +173,12 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
+  other_tasks = [row["method"] for row in rows
+                 if target_tasks and row.get("tasks") and list(row["tasks"]) != list(target_tasks)]
   for row in rows:
     low, high = row["pooled_wilson_95"]
-    lines.append(f"| {row['method']} | {len(row['seeds'])} | {_percent(row['success_rate'])} +- "
+    mark = " *" if row["method"] in other_tasks else ""
+    lines.append(f"| {row['method']}{mark} | {len(row['seeds'])} | {_percent(row['success_rate'])} +- "
                  f"{_percent(row['ci95_half_width'])} | [{100 * low:.1f}, {100 * high:.1f}] | "
                  f"{row['episodes']} | {number(row['selection_score'])} | "
                  f"{number(row['selection_vs_success'])} | "
@@ -180,7 +186,13 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"{row['wall_seconds'] / 60:.1f} min |")
   if missing:
     lines += ["", "Not finished (not in the table): " + ", ".join(missing) + "."]
-  if paper:
+  if target_tasks:
+    lines += ["", "The suite's target tasks: " + "; ".join(target_tasks) + "."]
+  for method in other_tasks:
+    row = next(row for row in rows if row["method"] == method)
+    lines += ["", f"\\* {method} was evaluated on other tasks (`eval.tasks`): "
+              + "; ".join(row["tasks"]) + ". Not comparable with the paper's numbers."]
+  if paper and len(other_tasks) < len(rows):
     lines += ["", "Paper (Table 7, simulated bin-sort, success % +- 95% CI): " + ", ".join(
         f"{method} {mean:.2f} +- {half:.2f}" for method, (mean, half) in paper.items())]
   lines += ["", f"![success rates]({CHART_FILE})"]
@@ -312,8 +324,10 @@ def _report(table_config, workdir: str, records: Sequence[dict],
   rows = aggregate(records)
   curves = plot_training_curves(workdir, records)
   selection_plot = plot_selection_vs_success(workdir, records)
+  from envs import suites  # pylint: disable=import-outside-toplevel
   write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
-               scale=table_config.scale, paper=dict(table_config.paper), missing=missing,
+               scale=table_config.scale, paper=dict(table_config.paper),
+               target_tasks=suites.get_suite(table_config.suite).target_tasks, missing=missing,
                curves_file=curves and os.path.basename(curves),
                selection_file=selection_plot and os.path.basename(selection_plot))
   return rows

@@ -344,9 +344,9 @@ def test_tensorboard_events_read_back_with_tensorflow(tmp_path):
 def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   from ptr_jax import reproduce
 
-  def record(method, seed, successes, score):
+  def record(method, seed, successes, score, task="sort both"):
     return {"method": method, "seed": seed, "success_rate": successes / 10,
-            "tasks": [{"success_rate": successes / 10, "num_episodes": 10}],
+            "tasks": [{"task": task, "success_rate": successes / 10, "num_episodes": 10}],
             "selection_score": score, "wall_seconds": 60.0}
   records = [record("ptr", 0, 3, 0.5), record("ptr", 1, 5, 0.7), record("ptr", 2, 4, 0.6),
              record("bc_finetune", 0, 1, None)]
@@ -364,7 +364,22 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   text = open(path).read()
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   assert "| 0.600 | n/a |" in text  # selection score; no every-checkpoint evaluation
+  assert "The suite's target tasks" not in text  # no target tasks given
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
+  # A method evaluated on other tasks than the suite's target is marked, and the paper's numbers
+  # are left out when no row is comparable with them.
+  text = open(reproduce.write_report(rows, str(tmp_path), title="t", scale="s", paper={
+      "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
+  assert "| ptr | 3 |" in text and "ptr 17.41 +- 1.77" in text and "* " not in text
+  other = reproduce.aggregate([record("bc_zero_shot", 0, 2, None, task="red cube left")])
+  assert other[0]["tasks"] == ["red cube left"]
+  text = open(reproduce.write_report(rows + other, str(tmp_path), title="t", scale="s", paper={
+      "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
+  assert "| bc_zero_shot * | 1 |" in text and "ptr 17.41 +- 1.77" in text
+  assert "bc_zero_shot was evaluated on other tasks (`eval.tasks`): red cube left." in text
+  text = open(reproduce.write_report(other, str(tmp_path), title="t", scale="s", paper={
+      "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
+  assert "Paper" not in text and "The suite's target tasks: sort both." in text
   assert reproduce.plot_selection_vs_success(str(tmp_path), records) is None
   # rho(score, success) is the mean over the seeds where it is defined, and drawn per seed.
   for run, rho in zip(records[:3], (0.5, None, 0.1)):
@@ -392,10 +407,12 @@ def test_table_methods_and_step_counts_come_from_the_command_line():
 
 
 def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
+  from envs import suites
   from experiments.configs import ptr_sim
   from ptr_jax import reproduce
   table = ptr_sim.get_config("table")
   table.methods, table.seeds = ("ptr", "bc_finetune"), (0, 1)
+  (bin_sort,) = suites.get_suite("bin_sort").target_tasks
   with pytest.raises(FileNotFoundError, match="no finished method-seed"):
     reproduce.report_table(table, str(tmp_path))
   for method, seed, successes in (("ptr", 0, 3), ("bc_finetune", 1, 1)):
@@ -403,7 +420,7 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
     run_dir.mkdir(parents=True)
     (run_dir / reproduce.RUN_FILE).write_text(json.dumps({
         "method": method, "seed": seed, "success_rate": successes / 50,
-        "tasks": [{"success_rate": successes / 50, "num_episodes": 50}],
+        "tasks": [{"task": bin_sort, "success_rate": successes / 50, "num_episodes": 50}],
         "selection_score": None, "wall_seconds": 100.0, "device": "NVIDIA H200",
         "train_steps": {"pretrain": 6000, "finetune": 3000}}))
   rows, missing = reproduce.report_table(table, str(tmp_path))
@@ -412,6 +429,7 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert "Device: NVIDIA H200." in text and "ptr/seed_1, bc_finetune/seed_0" in text
   assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
+  assert f"The suite's target tasks: {bin_sort}." in text and "ptr 17.41" in text
   assert reproduce.CURVES_FILE not in text  # the runs logged no training metrics
   assert reproduce.SELECTION_PLOT_FILE not in text  # nor were evaluated at every checkpoint
   ptr_run = tmp_path / "ptr" / "seed_0" / reproduce.RUN_FILE
