@@ -9,6 +9,7 @@ Re-running the same command skips finished method-seeds and resumes interrupted 
 """
 
 import json
+import math
 
 from absl import app, flags
 
@@ -33,8 +34,9 @@ def main(argv):
       print(json.dumps({"missing": missing}))
   else:
     rows = reproduce.run_table(_CONFIG.value, _WORKDIR.value)
-  for row in rows:
-    print(json.dumps(row))
+  for row in rows:  # one JSON line per method; an undefined interval (one seed) is null
+    print(json.dumps({key: None if isinstance(value, float) and math.isnan(value) else value
+                      for key, value in row.items()}, allow_nan=False))
 
 
 if __name__ == "__main__":

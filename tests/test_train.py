@@ -441,6 +441,19 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
   assert "| 1.000 | 6000 + 3000 |" in text  # rho(score, success) of the one measured seed
+  # The launcher prints strict JSON lines: one seed's undefined interval is null, not NaN.
+  repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  result = subprocess.run(
+      [sys.executable, "-m", "launch.reproduce", "--config=experiments/configs/ptr_sim.py:table",
+       f"--workdir={tmp_path}", "--config.methods=ptr,bc_finetune", "--config.seeds=(0,1)",
+       "--report_only"], cwd=repo, env={**os.environ, "PYTHONPATH": repo, "JAX_PLATFORMS": "cpu"},
+      capture_output=True, text=True, timeout=300)
+  assert result.returncode == 0, result.stderr[-3000:]
+  lines = [json.loads(line, parse_constant=lambda constant: pytest.fail(f"{constant} printed"))
+           for line in result.stdout.splitlines() if line.startswith("{")]
+  assert lines[0] == {"missing": ["ptr/seed_1", "bc_finetune/seed_0"]}
+  assert [line["method"] for line in lines[1:]] == ["ptr", "bc_finetune"]
+  assert lines[1]["ci95_half_width"] is None and lines[1]["success_rate"] == pytest.approx(0.06)
 
 
 def test_report_plots_training_curves_across_both_phases(tmp_path):
