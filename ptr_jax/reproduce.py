@@ -157,7 +157,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  paper: dict | None = None, target_tasks: Sequence[str] = (),
                  missing: Sequence[str] = (), curves_file: str | None = None,
                  selection_file: str | None = None) -> str:
-  """<workdir>/report.md (the table, the tasks evaluated, the device and the date) and report.png
+  """<workdir>/report.md (the table, the target tasks, the device and the date) and report.png
   (bar chart), with the training-curves figure `curves_file` and the selection-vs-success figure
   `selection_file` (both in workdir) linked when given. The device is the one each method-seed
   ran on (its run.json), so a report aggregated elsewhere names the machine that did the work.
@@ -178,8 +178,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   for row in rows:
     low, high = row["pooled_wilson_95"]
     mark = " *" if row["method"] in other_tasks else ""
-    lines.append(f"| {row['method']}{mark} | {len(row['seeds'])} | {_percent(row['success_rate'])} +- "
-                 f"{_percent(row['ci95_half_width'])} | [{100 * low:.1f}, {100 * high:.1f}] | "
+    lines.append(f"| {row['method']}{mark} | {len(row['seeds'])} | "
+                 f"{_percent(row['success_rate'])} +- {_percent(row['ci95_half_width'])} | "
+                 f"[{100 * low:.1f}, {100 * high:.1f}] | "
                  f"{row['episodes']} | {number(row['selection_score'])} | "
                  f"{number(row['selection_vs_success'])} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
