@@ -173,11 +173,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
-  other_tasks = [row["method"] for row in rows
+  other_tasks = [row for row in rows
                  if target_tasks and row.get("tasks") and list(row["tasks"]) != list(target_tasks)]
   for row in rows:
     low, high = row["pooled_wilson_95"]
-    mark = " *" if row["method"] in other_tasks else ""
+    mark = " *" if row in other_tasks else ""
     lines.append(f"| {row['method']}{mark} | {len(row['seeds'])} | "
                  f"{_percent(row['success_rate'])} +- {_percent(row['ci95_half_width'])} | "
                  f"[{100 * low:.1f}, {100 * high:.1f}] | "
@@ -189,9 +189,8 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
     lines += ["", "Not finished (not in the table): " + ", ".join(missing) + "."]
   if target_tasks:
     lines += ["", "The suite's target tasks: " + "; ".join(target_tasks) + "."]
-  for method in other_tasks:
-    row = next(row for row in rows if row["method"] == method)
-    lines += ["", f"\\* {method} was evaluated on other tasks (`eval.tasks`): "
+  for row in other_tasks:
+    lines += ["", f"\\* {row['method']} was evaluated on other tasks (`eval.tasks`): "
               + "; ".join(row["tasks"]) + ". Not comparable with the paper's numbers."]
   if paper and len(other_tasks) < len(rows):
     lines += ["", "Paper (Table 7, simulated bin-sort, success % +- 95% CI): " + ", ".join(

@@ -21,6 +21,7 @@ BATCH_SIZE = 8
 PRIOR_TASKS = ("put_spoon_in_pot", "open_drawer")
 TARGET_TASK = "put_carrot_on_plate"
 TRANSITIONS = TransitionConfig(image_size=IMAGE_SIZE)
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def episodes(tasks, first_id: int, length: int = 7, instruction: str = ""):
@@ -211,9 +212,8 @@ def test_in_memory_path_imports_no_tensorflow():
       "                                  data.vocab).next()",
       "assert batch.images.shape == (8, 16, 16, 3) and metrics['data/prior_count'] == 4",
   ])
-  repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  env = {**os.environ, "PYTHONPATH": repo, "JAX_PLATFORMS": "cpu"}
-  result = subprocess.run([sys.executable, "-c", code], cwd=repo, env=env, capture_output=True,
+  env = {**os.environ, "PYTHONPATH": REPO_ROOT, "JAX_PLATFORMS": "cpu"}
+  result = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, env=env, capture_output=True,
                           text=True, timeout=120)
   assert result.returncode == 0, result.stderr[-3000:]
 
@@ -442,11 +442,11 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
   assert "| 1.000 | 6000 + 3000 |" in text  # rho(score, success) of the one measured seed
   # The launcher prints strict JSON lines: one seed's undefined interval is null, not NaN.
-  repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   result = subprocess.run(
       [sys.executable, "-m", "launch.reproduce", "--config=experiments/configs/ptr_sim.py:table",
        f"--workdir={tmp_path}", "--config.methods=ptr,bc_finetune", "--config.seeds=(0,1)",
-       "--report_only"], cwd=repo, env={**os.environ, "PYTHONPATH": repo, "JAX_PLATFORMS": "cpu"},
+       "--report_only"], cwd=REPO_ROOT,
+      env={**os.environ, "PYTHONPATH": REPO_ROOT, "JAX_PLATFORMS": "cpu"},
       capture_output=True, text=True, timeout=300)
   assert result.returncode == 0, result.stderr[-3000:]
   lines = [json.loads(line, parse_constant=lambda constant: pytest.fail(f"{constant} printed"))
