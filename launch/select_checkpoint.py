@@ -4,9 +4,10 @@ r"""Scores every checkpoint of a run on held-out target trajectories and selects
       --workdir=runs/ptr_s0
 
 The score is the mean Spearman rank correlation of min_i Q_i(s_t, a_t) with t over the held-out
-target episodes (`ptr_jax.selection`). Reads <workdir>/finetune (else <workdir>/pretrain) and
-writes selection.json and q_curves.png there; prints the selected step and its score. BC runs
-have no critic: their last checkpoint is selected.
+target episodes (`ptr_jax.selection`); BC runs, which have no critic, score minus the held-out
+action MSE of their policy (config.selection.bc_metric: heldout_action_mse, or last). Reads
+<workdir>/finetune (else <workdir>/pretrain) and writes selection.json and q_curves.png (BC:
+action_mse.png) there; prints the selected step and its score.
 """
 
 import json

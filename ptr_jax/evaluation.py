@@ -24,15 +24,21 @@ EVAL_FILE = "eval.json"
 
 def selected_step(phase_dir: str) -> tuple[int, float | None]:
   """(step, selection score) from <phase_dir>/selection.json, else (latest step, None)."""
-  path = os.path.join(phase_dir, selection.SELECTION_FILE)
-  if os.path.exists(path):
-    with open(path, encoding="utf-8") as file:
-      record = json.load(file)
+  record = _selection_record(phase_dir)
+  if record is not None:
     return int(record["selected_step"]), record["selected_score"]
   step = checkpoints.latest_step(phase_dir)
   if step is None:
     raise FileNotFoundError(f"no checkpoint in {checkpoints.checkpoint_dir(phase_dir)}")
   return step, None
+
+
+def _selection_record(phase_dir: str) -> dict | None:
+  path = os.path.join(phase_dir, selection.SELECTION_FILE)
+  if not os.path.exists(path):
+    return None
+  with open(path, encoding="utf-8") as file:
+    return json.load(file)
 
 
 def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool,
@@ -62,11 +68,14 @@ def _selection_vs_success(config, phase_dir: str, selected: int, selected_rate: 
                           progress: bool) -> dict:
   """Scores, success rates and Spearman's rho over every scored checkpoint of phase_dir; the
   selected checkpoint's success rate is given (already measured), the others are evaluated."""
-  with open(os.path.join(phase_dir, selection.SELECTION_FILE), encoding="utf-8") as file:
-    record = json.load(file)
+  record = _selection_record(phase_dir)
+  if record is None:
+    raise FileNotFoundError(f"eval.every_checkpoint needs {phase_dir}/{selection.SELECTION_FILE}"
+                            " (run launch.select_checkpoint first)")
   if record["metric"] is None:
     raise ValueError(f"eval.every_checkpoint measures the selection score against success, but "
-                     f"{phase_dir} has no scores ({record['reason']}); use it with CQL methods")
+                     f"{phase_dir} has no scores ({record['reason']}); score the checkpoints "
+                     f"(config.selection.bc_metric='heldout_action_mse' for BC runs)")
   scored = {entry["step"]: entry["score"] for entry in record["checkpoints"]}
   if len(scored) < 2:
     raise ValueError(f"eval.every_checkpoint needs at least 2 scored checkpoints in "
@@ -101,8 +110,10 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   phase_dir = train.last_phase_workdir(workdir)
   step, score = selected_step(phase_dir)
   start = time.perf_counter()
+  # The held-out action MSE of the selected checkpoint (selection.json; absent when unscored).
+  heldout_mse = (_selection_record(phase_dir) or {}).get("selected_action_mse")
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
-            "step": step, "selection_score": score,
+            "step": step, "selection_score": score, "heldout_action_mse": heldout_mse,
             **evaluate_checkpoint(config, phase_dir, step, videos=True, progress=progress)}
   if config.eval.every_checkpoint:
     record["selection_vs_success"] = _selection_vs_success(config, phase_dir, step,

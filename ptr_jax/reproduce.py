@@ -14,9 +14,9 @@ method's seeds train together as one seed-vmapped update (`run_method_seeds`).
 
 Per method the report gives the mean success rate over seeds with a 95% t-interval over seeds
 (the paper's "95% CI"), the pooled Wilson interval over all episodes, the selection score of the
-chosen checkpoints, Spearman's rho between selection score and success over checkpoints (when
-the runs set eval.every_checkpoint, also drawn in selection_vs_success.png), and the wall time
-of a method-seed.
+chosen checkpoints and their held-out action MSE, Spearman's rho between selection score and
+success over checkpoints (when the runs set eval.every_checkpoint, also drawn in
+selection_vs_success.png), and the wall time of a method-seed.
 """
 
 from __future__ import annotations
@@ -127,6 +127,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
                     for run in runs for task in run["tasks"])
     episodes = sum(task["num_episodes"] for run in runs for task in run["tasks"])
     scores = [run["selection_score"] for run in runs if run["selection_score"] is not None]
+    errors = [run["heldout_action_mse"] for run in runs
+              if run.get("heldout_action_mse") is not None]
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
                   if (run.get("selection_vs_success") or {}).get("spearman") is not None]
     rows.append({
@@ -135,6 +137,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "pooled_wilson_95": wilson_interval(successes, episodes), "episodes": episodes,
         "selection_score": float(np.mean(scores)) if scores else None,
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
+        "heldout_action_mse": float(np.mean(errors)) if errors else None,
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
         "devices": sorted({run.get("device", "unknown") for run in runs}),
@@ -167,9 +170,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   lines = [f"# {title}", "",
            f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
-           "| episodes | selection score | rho(score, success) | training steps "
-           "| wall time / seed |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "| episodes | selection score | rho(score, success) | held-out action MSE "
+           "| training steps | wall time / seed |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
@@ -183,8 +186,14 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"[{100 * low:.1f}, {100 * high:.1f}] | "
                  f"{row['episodes']} | {number(row['selection_score'])} | "
                  f"{number(row['selection_vs_success'])} | "
+                 f"{number(row.get('heldout_action_mse'))} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
                  f"{row['wall_seconds'] / 60:.1f} min |")
+  lines += ["", "Selection score (of the selected checkpoints, mean over seeds): for CQL "
+            "methods the mean Spearman rho between Q(s_t, a_t) and t over held-out target "
+            "demos; for BC methods minus their held-out action MSE (the paper's BC selection). "
+            "Held-out action MSE: the selected policy's deterministic actions against the "
+            "demonstrated ones (normalised to [-1, 1]) on those demos."]
   if missing:
     lines += ["", "Not finished (not in the table): " + ", ".join(missing) + "."]
   if target_tasks:
@@ -311,7 +320,7 @@ def plot_selection_vs_success(workdir: str, records: Sequence[dict]) -> str | No
       index = measured["steps"].index(record["step"])
       ax.plot(measured["scores"][index], 100 * measured["success_rates"][index], "o", ms=9,
               mfc="none", color=line.get_color())
-  ax.set_xlabel("selection score (Q vs time rank correlation)")
+  ax.set_xlabel("selection score (CQL: rho(Q, t); BC: -held-out action MSE)", fontsize=8)
   ax.set_ylabel("success rate (%)")
   ax.legend(fontsize=6)
   path = os.path.join(workdir, SELECTION_PLOT_FILE)

@@ -22,6 +22,14 @@ dominated by the terminal reward spike), and TD error on held-out data (low for 
 fits the data yet ranks states wrongly). `spearman` is also what relates the score to simulated
 success across checkpoints.
 
+BC agents have no critic. As the paper selects its BC checkpoints (App. D, following Ebert et
+al. and Emmons et al.), they are scored by the mean squared error of the deterministic policy's
+actions against the demonstrated ones on the same held-out trajectories (normalised [-1, 1]
+actions, mean over steps and action dimensions, then over trajectories), negated so that a
+higher score is better for every agent: score(checkpoint) = -MSE. That held-out action MSE is
+also recorded for CQL checkpoints, where it is a diagnostic of the actor, not the criterion.
+`config.selection.bc_metric = "last"` selects a BC run's last checkpoint instead.
+
     scores = selection.score_checkpoints(finetune_workdir, heldout.trajectories())
     best = selection.select_best(scores)
     selection.plot_q_curves(scores, "q_curves.png", selected_step=best.step)
@@ -42,6 +50,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ptr_jax import checkpoints
+from ptr_jax import agents
 from ptr_jax.agents import cql
 from ptr_jax.agents.common import AgentState
 from ptr_jax.data.vocab import TaskVocabulary
@@ -49,6 +58,11 @@ from ptr_jax.types import Batch
 
 SELECTION_FILE = "selection.json"
 PLOT_FILE = "q_curves.png"
+MSE_PLOT_FILE = "action_mse.png"
+METRICS = {"cql": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out trajectories",
+           "bc": "minus the mean squared error of the deterministic policy's normalised actions "
+                 "on held-out trajectories"}
+BC_METRICS = ("heldout_action_mse", "last")
 
 
 def ranks(values: np.ndarray) -> np.ndarray:
@@ -97,38 +111,46 @@ def selection_score(q_curves: Sequence[np.ndarray]) -> tuple[float, list[float]]
 
 @dataclasses.dataclass
 class CheckpointScore:
-  """step: the checkpoint; score: mean rho over trajectories; per_trajectory: each rho;
-  q_curves: each trajectory's Q-values (T_i,), min over the ensemble."""
+  """step: the checkpoint; score: the selection score (CQL: mean rho, BC: -MSE); per_trajectory:
+  each trajectory's score; q_curves: each trajectory's Q-values (T_i,), min over the ensemble
+  (empty for BC); action_mse: the held-out action MSE (mean over trajectories)."""
 
   step: int
   score: float
   per_trajectory: list[float]
   q_curves: list[np.ndarray]
+  action_mse: float | None = None
 
   def to_json(self) -> dict:
     return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
-            "q_curves": [curve.tolist() for curve in self.q_curves]}
+            "q_curves": [curve.tolist() for curve in self.q_curves],
+            "action_mse": self.action_mse}
 
 
 @functools.lru_cache(maxsize=None)
-def _compiled_q_values(config_json: str):
+def _compiled_measure(config_json: str, measure: str):
+  """jit of (state, images, states, tasks, actions) -> (B,) per-step values: "q", the ensemble
+  minimum of Q(s, a); "action_mse", the deterministic policy's squared action error."""
   config = checkpoints.config_from_json(json.loads(config_json))
-  return jax.jit(functools.partial(cql.q_values, config=config))
+  if measure == "q":
+    def fn(state, images, states, tasks, actions):
+      return cql.q_values(state, images, states, tasks, actions, config=config).min(axis=0)
+  else:
+    sample_actions = agents.get_agent(config.kind).sample_actions
+    def fn(state, images, states, tasks, actions):
+      predicted = sample_actions(state, images, states, tasks, config=config)
+      return ((predicted - actions) ** 2).mean(axis=-1)
+  return jax.jit(fn)
 
 
-def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
-             chunk_size: int = 256) -> list[np.ndarray]:
-  """min over the ensemble of Q(s_t, a_t) for every step of every trajectory: (T_i,) arrays.
-
-  All rows are scored in fixed chunks of `chunk_size` (the last one padded), so the critic
-  compiles once whatever the trajectory lengths.
-  """
-  if agent_config.kind != "cql":
-    raise ValueError(f"checkpoint selection needs a critic; a {agent_config.kind!r} agent has "
-                     "none (BC runs use their last checkpoint)")
+def _per_step(measure: str, state: AgentState, trajectories: Sequence[Batch], *, agent_config,
+              chunk_size: int) -> list[np.ndarray]:
+  """`measure` at every step of every trajectory: (T_i,) arrays. All rows go through in fixed
+  chunks of `chunk_size` (the last one padded), so the function compiles once whatever the
+  trajectory lengths."""
   if not trajectories:
-    raise ValueError("q_curves: no held-out trajectories")
-  q_fn = _compiled_q_values(agent_config.to_json_best_effort(sort_keys=True))
+    raise ValueError(f"{measure}: no held-out trajectories")
+  fn = _compiled_measure(agent_config.to_json_best_effort(sort_keys=True), measure)
   fields = [np.concatenate([getattr(trajectory, name) for trajectory in trajectories])
             for name in ("images", "states", "tasks", "actions")]
   total = fields[0].shape[0]
@@ -138,16 +160,34 @@ def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
   values = []
   for start in range(0, padded, chunk_size):
     chunk = [jax.device_put(field[start:start + chunk_size]) for field in fields]
-    values.append(q_fn(state, *chunk).min(axis=0))
+    values.append(fn(state, *chunk))
   values = np.concatenate(jax.device_get(values))[:total]
   lengths = [trajectory.rewards.shape[0] for trajectory in trajectories]
   return np.split(values, np.cumsum(lengths)[:-1])
 
 
+def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
+             chunk_size: int = 256) -> list[np.ndarray]:
+  """min over the ensemble of Q(s_t, a_t) for every step of every trajectory: (T_i,) arrays."""
+  if agent_config.kind != "cql":
+    raise ValueError(f"q_curves needs a critic; a {agent_config.kind!r} agent has none (BC "
+                     "checkpoints are scored by their held-out action MSE, `action_errors`)")
+  return _per_step("q", state, trajectories, agent_config=agent_config, chunk_size=chunk_size)
+
+
+def action_errors(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
+                  chunk_size: int = 256) -> list[np.ndarray]:
+  """The deterministic policy's squared action error, mean over the action dimensions, at every
+  step of every trajectory: (T_i,) arrays, in the normalised [-1, 1] action space."""
+  return _per_step("action_mse", state, trajectories, agent_config=agent_config,
+                   chunk_size=chunk_size)
+
+
 def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
                       steps: Sequence[int] | None = None,
                       progress: bool = False) -> list[CheckpointScore]:
-  """The selection score of every checkpoint in `workdir` (or of `steps`), ascending steps.
+  """The selection score of every checkpoint in `workdir` (or of `steps`), ascending steps:
+  the Q-rank score for CQL checkpoints, minus the held-out action MSE for BC ones.
 
   trajectories: held-out target episodes, each a Batch of its T steps in time order
   (`InMemoryDataset.trajectories()`), with one-hot tasks of the checkpoint's vocabulary size.
@@ -168,9 +208,16 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   for step in tqdm.tqdm(sorted(steps), desc="score checkpoints", disable=not progress,
                         dynamic_ncols=True):
     state, _, _ = checkpoints.restore(workdir, template, step=step)
-    curves = q_curves(state, trajectories, agent_config=agent_config)
-    score, per_trajectory = selection_score(curves)
-    scores.append(CheckpointScore(step, score, per_trajectory, curves))
+    errors = [float(error.mean()) for error in
+              action_errors(state, trajectories, agent_config=agent_config)]
+    action_mse = float(np.mean(errors))
+    if agent_config.kind == "cql":
+      curves = q_curves(state, trajectories, agent_config=agent_config)
+      score, per_trajectory = selection_score(curves)
+      scores.append(CheckpointScore(step, score, per_trajectory, curves, action_mse))
+    else:
+      scores.append(CheckpointScore(step, -action_mse, [-error for error in errors], [],
+                                    action_mse))
   return scores
 
 
@@ -223,41 +270,83 @@ def plot_q_curves(scores: Sequence[CheckpointScore], path: str, *,
   return path
 
 
-def write_selection(out_dir: str, scores: Sequence[CheckpointScore],
-                    best: CheckpointScore) -> dict:
-  """Writes <out_dir>/selection.json (every score, the selected step) and <out_dir>/q_curves.png;
-  returns the JSON record."""
-  record = {"metric": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out trajectories",
-            "selected_step": best.step, "selected_score": best.score,
+def plot_action_mse(scores: Sequence[CheckpointScore], path: str, *,
+                    selected_step: int | None = None) -> str:
+  """PNG of the held-out action MSE of every checkpoint (what BC checkpoints are selected by,
+  the lowest wins), the selected one ringed. Returns `path`."""
+  if not scores:
+    raise ValueError("plot_action_mse: no checkpoint scores")
+  figure = Figure(figsize=(4.6, 3.2), constrained_layout=True)
+  FigureCanvasAgg(figure)
+  ax = figure.subplots()
+  ax.plot([score.step for score in scores], [score.action_mse for score in scores], "o-")
+  for score in scores:
+    if score.step == selected_step:
+      ax.plot([score.step], [score.action_mse], "o", markersize=12, markerfacecolor="none",
+              markeredgecolor="tab:red", label=f"selected: step {score.step}")
+      ax.legend(fontsize=8)
+  ax.set_xlabel("step", fontsize=8)
+  ax.set_ylabel("held-out action MSE (normalised)", fontsize=8)
+  ax.set_title("BC checkpoint selection: action MSE on held-out target demos", fontsize=9)
+  ax.tick_params(labelsize=7)
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  figure.savefig(path, dpi=110)
+  return path
+
+
+def write_selection(out_dir: str, scores: Sequence[CheckpointScore], best: CheckpointScore,
+                    *, kind: str = "cql") -> dict:
+  """Writes <out_dir>/selection.json (every score, the selected step and its held-out action
+  MSE) and the plot (CQL, `kind` "cql": q_curves.png; BC: action_mse.png); returns the JSON
+  record."""
+  if kind not in METRICS:
+    raise ValueError(f"write_selection: unknown agent kind {kind!r}; expected one of "
+                     f"{sorted(METRICS)}")
+  record = {"metric": METRICS[kind], "selected_step": best.step, "selected_score": best.score,
+            "selected_action_mse": best.action_mse,
             "checkpoints": [score.to_json() for score in scores]}
   os.makedirs(out_dir, exist_ok=True)
   with open(os.path.join(out_dir, SELECTION_FILE), "w", encoding="utf-8") as file:
     json.dump(record, file, indent=1)
-  plot_q_curves(scores, os.path.join(out_dir, PLOT_FILE), selected_step=best.step)
+  if kind == "cql":
+    plot_q_curves(scores, os.path.join(out_dir, PLOT_FILE), selected_step=best.step)
+  else:
+    plot_action_mse(scores, os.path.join(out_dir, MSE_PLOT_FILE), selected_step=best.step)
   return record
 
 
 def run(config, workdir: str, *, progress: bool = True) -> dict:
   """What `launch.select_checkpoint` calls: score every checkpoint of the experiment's last
   phase (<workdir>/finetune if it exists, else <workdir>/pretrain) on the held-out target
-  episodes the config names, write selection.json and q_curves.png beside the checkpoints and
-  return the record. BC agents have no critic: their last checkpoint is selected, unscored."""
+  episodes the config names, write selection.json and its plot beside the checkpoints and
+  return the record. CQL checkpoints are scored by their Q curves, BC ones by their held-out
+  action MSE; with config.selection.bc_metric "last" a BC run's last checkpoint is selected,
+  unscored."""
   from ptr_jax import train  # pylint: disable=import-outside-toplevel
   phase_dir = train.last_phase_workdir(workdir)
   steps = checkpoints.all_steps(phase_dir)
   if not steps:
     raise FileNotFoundError(f"no checkpoints under {workdir}/finetune or {workdir}/pretrain")
-  if config.agent.kind != "cql":
+  kind = config.agent.kind
+  bc_metric = config.get("selection", {}).get("bc_metric", BC_METRICS[0])
+  if bc_metric not in BC_METRICS:
+    raise ValueError(f"config.selection.bc_metric is {bc_metric!r}; expected one of "
+                     f"{list(BC_METRICS)}")
+  if kind != "cql" and bc_metric == "last":
     record = {"metric": None, "selected_step": steps[-1], "selected_score": None,
-              "checkpoints": [], "reason": f"{config.agent.kind} agents have no critic"}
+              "selected_action_mse": None, "checkpoints": [],
+              "reason": "config.selection.bc_metric is 'last'"}
     with open(os.path.join(phase_dir, SELECTION_FILE), "w", encoding="utf-8") as file:
       json.dump(record, file, indent=1)
     return record
   _, _, heldout = train.load_datasets(config.data, include_prior=False)
   if heldout is None:
     raise ValueError("checkpoint selection needs held-out target episodes: set "
-                     "config.data.heldout_path or config.data.heldout_fraction > 0")
+                     "config.data.heldout_path or config.data.heldout_fraction > 0"
+                     + ("" if kind == "cql" else
+                        " (or config.selection.bc_metric='last' for the last checkpoint)"))
   vocab = TaskVocabulary.from_dict(checkpoints.restore_metadata(phase_dir, steps[-1])["vocab"])
   heldout = train.with_vocabulary(heldout, vocab)
   scores = score_checkpoints(phase_dir, heldout.trajectories(), steps=steps, progress=progress)
-  return write_selection(phase_dir, scores, select_best(scores))
+  return write_selection(phase_dir, scores, select_best(scores),
+                         kind="cql" if kind == "cql" else "bc")

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from ptr_jax import checkpoints, selection
-from ptr_jax.agents import cql
+from ptr_jax.agents import bc, cql
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
 from ptr_jax.types import ActionBounds
-from tests.conftest import IMAGE_SIZE, tiny_cql_config
+from tests.conftest import IMAGE_SIZE, tiny_bc_config, tiny_cql_config
 from tests.data.toy_bridge import make_episode
 
 
@@ -46,26 +46,40 @@ def test_selection_score_averages_trajectories_and_selects_the_best():
     selection.trajectory_score(np.array([0.0, np.nan]))
 
 
-def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
-  config = tiny_cql_config()
+def _heldout_and_checkpoints(tmp_path, agent, config, subtree: str, scales):
+  """Two held-out trajectories (5 and 9 steps) and one checkpoint per scale, whose `subtree`
+  parameters are the initial ones times the scale; returns (trajectories, {step: state})."""
   vocab = TaskVocabulary.build(["open drawer"], num_placeholders=2)
-  transitions = TransitionConfig(image_size=IMAGE_SIZE)
   heldout = InMemoryDataset.from_episodes(
       [make_episode(i, "bridge_data_v2", "toykitchen2", "open_drawer", "", length,
                     image_size=IMAGE_SIZE) for i, length in ((0, 5), (1, 9))],
-      vocab=vocab, config=transitions)
-  state = cql.create(config, jax.random.key(0),
-                     checkpoints.example_batch(config, vocab_size=vocab.size,
-                                               image_size=IMAGE_SIZE))
+      vocab=vocab, config=TransitionConfig(image_size=IMAGE_SIZE))
+  state = agent.create(config, jax.random.key(0),
+                       checkpoints.example_batch(config, vocab_size=vocab.size,
+                                                 image_size=IMAGE_SIZE))
   metadata = {"agent_config": checkpoints.config_to_json(config), "vocab": vocab.to_dict(),
               "action_bounds": checkpoints.action_bounds_to_json(ActionBounds()),
               "image_size": IMAGE_SIZE}
-  for step, scale in ((5, 1.0), (10, -1.0)):
-    scaled = state.replace(params={**state.params, "critic": jax.tree.map(
-        lambda leaf, s=scale: leaf * s, state.params["critic"])})
-    checkpoints.save(tmp_path, scaled, step=step, metadata=metadata, data_state=None)
+  states = {}
+  for step, scale in scales:
+    states[step] = state.replace(params={**state.params, subtree: jax.tree.map(
+        lambda leaf, s=scale: leaf * s, state.params[subtree])})
+    checkpoints.save(tmp_path, states[step], step=step, metadata=metadata, data_state=None)
+  return heldout.trajectories(), states
 
-  trajectories = heldout.trajectories()
+
+def _action_mse(agent, state, trajectories, config) -> float:
+  """The held-out action MSE computed directly: per trajectory, then the mean."""
+  return float(np.mean([np.mean((np.asarray(agent.sample_actions(
+      state, t.images, t.states, t.tasks, config=config)) - t.actions) ** 2)
+                        for t in trajectories]))
+
+
+def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
+  config = tiny_cql_config()
+  trajectories, states = _heldout_and_checkpoints(tmp_path, cql, config, "critic",
+                                                  ((5, 1.0), (10, -1.0)))
+  state = states[5]
   scores = selection.score_checkpoints(str(tmp_path), trajectories)
   assert [score.step for score in scores] == [5, 10]
   assert [curve.shape for curve in scores[0].q_curves] == [(5,), (9,)]
@@ -77,13 +91,45 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   for score in scores:
     assert -1.0 <= score.score <= 1.0
     assert score.score == pytest.approx(selection.selection_score(score.q_curves)[0])
+  # The actor's held-out action MSE is recorded beside the Q score (the critic scaling leaves
+  # the policy as it was).
+  expected_mse = _action_mse(cql, state, trajectories, config)
+  assert [score.action_mse for score in scores] == pytest.approx([expected_mse] * 2, rel=1e-5)
 
   best = selection.select_best(scores)
   record = selection.write_selection(str(tmp_path / "selection"), scores, best)
   with open(tmp_path / "selection" / selection.SELECTION_FILE) as file:
-    assert json.load(file)["selected_step"] == best.step == record["selected_step"]
+    stored = json.load(file)
+  assert stored["selected_step"] == best.step == record["selected_step"]
+  assert stored["metric"] == selection.METRICS["cql"]
+  assert stored["selected_action_mse"] == pytest.approx(expected_mse, rel=1e-5)
   with open(tmp_path / "selection" / selection.PLOT_FILE, "rb") as file:
     assert file.read(8) == b"\x89PNG\r\n\x1a\n"
 
   with pytest.raises(ValueError, match="needs a critic"):
     selection.q_curves(state, trajectories, agent_config=tiny_cql_config(**{"kind": "bc"}))
+
+
+@pytest.mark.parametrize("policy_kind", ["deterministic", "autoregressive"])
+def test_bc_checkpoints_are_selected_by_their_heldout_action_mse(tmp_path, policy_kind):
+  """The paper's BC selection: the lowest action MSE on held-out demos, as -MSE scores."""
+  config = tiny_bc_config(policy_kind)
+  trajectories, states = _heldout_and_checkpoints(tmp_path, bc, config, "policy",
+                                                  ((4, 1.0), (8, 0.0), (12, 3.0)))
+  scores = selection.score_checkpoints(str(tmp_path), trajectories)
+  expected = {step: _action_mse(bc, state, trajectories, config) for step, state in states.items()}
+  assert len(set(np.round(list(expected.values()), 6))) == 3  # the checkpoints differ
+  for score in scores:
+    assert score.action_mse == pytest.approx(expected[score.step], rel=1e-5)
+    assert score.score == pytest.approx(-score.action_mse)
+    assert np.mean(score.per_trajectory) == pytest.approx(score.score)
+    assert score.q_curves == []
+  best = selection.select_best(scores)
+  assert best.step == min(expected, key=expected.get)
+  record = selection.write_selection(str(tmp_path / "selection"), scores, best, kind="bc")
+  assert record["metric"] == selection.METRICS["bc"] and record["selected_step"] == best.step
+  with open(tmp_path / "selection" / selection.MSE_PLOT_FILE, "rb") as file:
+    assert file.read(8) == b"\x89PNG\r\n\x1a\n"
+  assert not (tmp_path / "selection" / selection.PLOT_FILE).exists()
+  with pytest.raises(ValueError, match="unknown agent kind 'sac'"):
+    selection.write_selection(str(tmp_path / "selection"), scores, best, kind="sac")

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from ptr_jax import checkpoints, metrics_writer, train
-from ptr_jax.data import InMemoryDataset, TransitionConfig
-from tests.conftest import IMAGE_SIZE, tiny_cql_config
+from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
+from tests.conftest import IMAGE_SIZE, tiny_bc_config, tiny_cql_config
 from tests.data.toy_bridge import make_episode
 
 BATCH_SIZE = 8
@@ -306,9 +306,11 @@ def test_an_experiment_runs_from_its_config(tmp_path):
   assert train.run(config, workdir, "finetune", progress=False).step == 8
   record = selection.run(config, workdir)
   assert record["selected_step"] in (6, 8)
+  assert all(entry["action_mse"] > 0 for entry in record["checkpoints"])
   config.eval.update(num_episodes=1, max_steps=2, num_videos=1, every_checkpoint=True)
   result = evaluation.run(config, workdir)
   assert result["step"] == record["selected_step"] and result["tasks"][0]["task"] == bin_sort
+  assert result["heldout_action_mse"] == record["selected_action_mse"]
   assert 0.0 <= result["success_rate"] <= 1.0 and len(result["tasks"][0]["video_paths"]) == 1
   assert result["selection_vs_success"]["steps"] == [6, 8]
   # 2-step episodes cannot sort both objects: rho over all-failing checkpoints is undefined.
@@ -317,12 +319,52 @@ def test_an_experiment_runs_from_its_config(tmp_path):
   for name in (metrics_writer.JSONL_FILE, selection.SELECTION_FILE, selection.PLOT_FILE,
                evaluation.EVAL_FILE):
     assert os.path.exists(os.path.join(workdir, "finetune", name)), name
-  # A run without selection scores (what a BC run's selection.json holds) is refused by name.
+  # A run without selection scores (a BC run with selection.bc_metric "last") is refused.
   with open(os.path.join(workdir, "finetune", selection.SELECTION_FILE), "w") as file:
     json.dump({"metric": None, "selected_step": 8, "selected_score": None, "checkpoints": [],
-               "reason": "bc agents have no critic"}, file)
-  with pytest.raises(ValueError, match="has no scores .bc agents have no critic.; use it with CQL"):
+               "reason": "config.selection.bc_metric is 'last'"}, file)
+  with pytest.raises(ValueError, match="has no scores .config.selection.bc_metric is 'last'.; "
+                     "score the checkpoints"):
     evaluation.add_selection_vs_success(config, workdir)
+
+
+def test_bc_runs_are_selected_by_heldout_action_mse_or_last(tmp_path):
+  from ptr_jax import selection
+  from ptr_jax.agents import bc
+  config, _ = sim_experiment_config(tmp_path)
+  config.agent = tiny_bc_config()
+  workdir = str(tmp_path / "bc")
+  train.run(config, workdir, "pretrain", progress=False)
+  train.run(config, workdir, "finetune", progress=False)
+  record = selection.run(config, workdir)
+  assert record["metric"] == selection.METRICS["bc"]
+  assert [entry["step"] for entry in record["checkpoints"]] == [6, 8]
+  # Each checkpoint's score is minus its policy's action MSE on the held-out demos.
+  heldout = train.load_datasets(config.data, include_prior=False)[2]
+  phase_dir = train.phase_workdir(workdir, "finetune")
+  vocab = TaskVocabulary.from_dict(checkpoints.restore_metadata(phase_dir, 8)["vocab"])
+  trajectories = train.with_vocabulary(heldout, vocab).trajectories()
+  template = checkpoints.abstract_state(config.agent, vocab_size=vocab.size,
+                                        image_size=IMAGE_SIZE)
+  for entry in record["checkpoints"]:
+    state, _, _ = checkpoints.restore(phase_dir, template, step=entry["step"])
+    expected = np.mean([np.mean((np.asarray(bc.sample_actions(
+        state, t.images, t.states, t.tasks, config=config.agent)) - t.actions) ** 2)
+                        for t in trajectories])
+    assert entry["action_mse"] == pytest.approx(expected, rel=1e-5)
+    assert entry["score"] == pytest.approx(-expected, rel=1e-5)
+  best = max(record["checkpoints"], key=lambda entry: (entry["score"], entry["step"]))
+  assert record["selected_step"] == best["step"]
+  assert os.path.exists(os.path.join(phase_dir, selection.MSE_PLOT_FILE))
+  config.selection.bc_metric = "last"
+  assert selection.run(config, workdir)["selected_step"] == 8
+  config.selection.bc_metric = "mse"
+  with pytest.raises(ValueError, match="bc_metric is 'mse'; expected one of"):
+    selection.run(config, workdir)
+  config.selection.bc_metric = "heldout_action_mse"
+  config.data.heldout_path = None
+  with pytest.raises(ValueError, match="held-out target episodes.*bc_metric='last'"):
+    selection.run(config, workdir)
 
 
 def test_tensorboard_events_read_back_with_tensorflow(tmp_path):
@@ -344,12 +386,12 @@ def test_tensorboard_events_read_back_with_tensorflow(tmp_path):
 def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   from ptr_jax import reproduce
 
-  def record(method, seed, successes, score, task="sort both"):
+  def record(method, seed, successes, score, task="sort both", mse=None):
     return {"method": method, "seed": seed, "success_rate": successes / 10,
             "tasks": [{"task": task, "success_rate": successes / 10, "num_episodes": 10}],
-            "selection_score": score, "wall_seconds": 60.0}
-  records = [record("ptr", 0, 3, 0.5), record("ptr", 1, 5, 0.7), record("ptr", 2, 4, 0.6),
-             record("bc_finetune", 0, 1, None)]
+            "selection_score": score, "heldout_action_mse": mse, "wall_seconds": 60.0}
+  records = [record("ptr", 0, 3, 0.5, mse=0.2), record("ptr", 1, 5, 0.7, mse=0.4),
+             record("ptr", 2, 4, 0.6), record("bc_finetune", 0, 1, None)]
   rows = reproduce.aggregate(records)
   assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
   ptr, bc = rows
@@ -359,11 +401,14 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   low, high = ptr["pooled_wilson_95"]
   assert low < 0.4 < high and ptr["selection_score"] == pytest.approx(0.6)
   assert np.isnan(bc["ci95_half_width"]) and bc["selection_score"] is None
+  # The held-out action MSE: the mean over the seeds that recorded one.
+  assert ptr["heldout_action_mse"] == pytest.approx(0.3) and bc["heldout_action_mse"] is None
   path = reproduce.write_report(rows, str(tmp_path), title="test table", scale="unit test",
                                 paper={"ptr": (17.41, 1.77)})
   text = open(path).read()
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
-  assert "| 0.600 | n/a |" in text  # selection score; no every-checkpoint evaluation
+  # Selection score, no every-checkpoint evaluation, held-out action MSE.
+  assert "| 0.600 | n/a | 0.300 |" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
   # A method evaluated on other tasks than the suite's target is marked, and the paper's numbers
@@ -440,7 +485,8 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   reproduce.report_table(table, str(tmp_path))
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
-  assert "| 1.000 | 6000 + 3000 |" in text  # rho(score, success) of the one measured seed
+  # rho(score, success) of the one measured seed; no held-out action MSE in these records.
+  assert "| 1.000 | n/a | 6000 + 3000 |" in text
   # The launcher prints strict JSON lines: one seed's undefined interval is null, not NaN.
   result = subprocess.run(
       [sys.executable, "-m", "launch.reproduce", "--config=experiments/configs/ptr_sim.py:table",

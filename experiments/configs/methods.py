@@ -87,7 +87,8 @@ def experiment_config(method: str, *, cql_agent: ml_collections.ConfigDict, arch
                       pretrain_steps: int, finetune_steps: int, batch_size: int, tau: float,
                       log_every: int, pretrain_checkpoint_every: int,
                       finetune_checkpoint_every: int) -> ml_collections.ConfigDict:
-  """seed, method, agent, pretrain, finetune, mesh (and awbc_workdir) for one method."""
+  """seed, method, agent, pretrain, finetune, selection, mesh (and awbc_workdir) for one
+  method."""
   if method not in _SWITCHES:
     raise ValueError(f"unknown method {method!r}; expected one of {list(METHODS)}")
   _, schedule, two_phase = _SWITCHES[method]
@@ -108,6 +109,9 @@ def experiment_config(method: str, *, cql_agent: ml_collections.ConfigDict, arch
   # Another run's phase workdir to fine-tune from (default: <workdir>/pretrain).
   config.finetune.init_workdir = ml_collections.config_dict.placeholder(str)
   config.awbc_workdir = ml_collections.config_dict.placeholder(str)  # AW-BC: <PTR run>/finetune
+  # Checkpoint selection (ptr_jax.selection): CQL runs by their Q curves on the held-out target
+  # demos; BC runs by their held-out action MSE (the paper's App. D) or "last".
+  config.selection = ml_collections.ConfigDict(dict(bc_metric="heldout_action_mse"))
   config.mesh = mesh_config()
   return config
 
