@@ -138,6 +138,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_score": float(np.mean(scores)) if scores else None,
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         "heldout_action_mse": float(np.mean(errors)) if errors else None,
+        "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
         "devices": sorted({run.get("device", "unknown") for run in runs}),
@@ -194,6 +195,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "demos; for BC methods minus their held-out action MSE (the paper's BC selection). "
             "Held-out action MSE: the selected policy's deterministic actions against the "
             "demonstrated ones (normalised to [-1, 1]) on those demos."]
+  selected = [f"{row['method']} " + ", ".join("n/a" if step is None else str(step)
+                                             for step in row["selected_steps"])
+              for row in rows if row.get("selected_steps")]
+  if selected:
+    lines += ["", "Selected checkpoints (step, per seed): " + "; ".join(selected) + "."]
   if missing:
     lines += ["", "Not finished (not in the table): " + ", ".join(missing) + "."]
   if target_tasks:

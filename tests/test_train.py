@@ -403,6 +403,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert np.isnan(bc["ci95_half_width"]) and bc["selection_score"] is None
   # The held-out action MSE: the mean over the seeds that recorded one.
   assert ptr["heldout_action_mse"] == pytest.approx(0.3) and bc["heldout_action_mse"] is None
+  assert ptr["selected_steps"] == [None] * 3  # these records name no step
   path = reproduce.write_report(rows, str(tmp_path), title="test table", scale="unit test",
                                 paper={"ptr": (17.41, 1.77)})
   text = open(path).read()
@@ -431,6 +432,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
     run.update(step=20, selection_vs_success={
         "steps": [10, 20], "scores": [0.2, 0.4], "success_rates": [0.1, 0.3], "spearman": rho})
   assert reproduce.aggregate(records)[0]["selection_vs_success"] == pytest.approx(0.3)
+  assert reproduce.aggregate(records)[0]["selected_steps"] == [20, 20, 20]
   plot = reproduce.plot_selection_vs_success(str(tmp_path), records)
   assert plot == str(tmp_path / reproduce.SELECTION_PLOT_FILE) and os.path.getsize(plot) > 0
 
@@ -473,6 +475,7 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   assert missing == ["ptr/seed_1", "bc_finetune/seed_0"]
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert "Device: NVIDIA H200." in text and "ptr/seed_1, bc_finetune/seed_0" in text
+  assert "Selected checkpoints (step, per seed): ptr n/a; bc_finetune n/a." in text
   assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
   assert f"The suite's target tasks: {bin_sort}." in text and "ptr 17.41" in text
   assert reproduce.CURVES_FILE not in text  # the runs logged no training metrics
@@ -487,6 +490,7 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
   # rho(score, success) of the one measured seed; no held-out action MSE in these records.
   assert "| 1.000 | n/a | 6000 + 3000 |" in text
+  assert "Selected checkpoints (step, per seed): ptr 3000; bc_finetune n/a." in text
   # The launcher prints strict JSON lines: one seed's undefined interval is null, not NaN.
   result = subprocess.run(
       [sys.executable, "-m", "launch.reproduce", "--config=experiments/configs/ptr_sim.py:table",
