@@ -49,8 +49,7 @@ import tqdm
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from ptr_jax import checkpoints
-from ptr_jax import agents
+from ptr_jax import agents, checkpoints
 from ptr_jax.agents import cql
 from ptr_jax.agents.common import AgentState
 from ptr_jax.data.vocab import TaskVocabulary
