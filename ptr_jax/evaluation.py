@@ -24,13 +24,19 @@ EVAL_FILE = "eval.json"
 
 def selected_step(phase_dir: str) -> tuple[int, float | None]:
   """(step, selection score) from <phase_dir>/selection.json, else (latest step, None)."""
+  return _selected(phase_dir)[:2]
+
+
+def _selected(phase_dir: str) -> tuple[int, float | None, float | None]:
+  """`selected_step` plus the selected checkpoint's held-out action MSE (None when unscored)."""
   record = _selection_record(phase_dir)
   if record is not None:
-    return int(record["selected_step"]), record["selected_score"]
+    return (int(record["selected_step"]), record["selected_score"],
+            record.get("selected_action_mse"))
   step = checkpoints.latest_step(phase_dir)
   if step is None:
     raise FileNotFoundError(f"no checkpoint in {checkpoints.checkpoint_dir(phase_dir)}")
-  return step, None
+  return step, None, None
 
 
 def _selection_record(phase_dir: str) -> dict | None:
@@ -108,10 +114,8 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   """
   from ptr_jax import train  # pylint: disable=import-outside-toplevel
   phase_dir = train.last_phase_workdir(workdir)
-  step, score = selected_step(phase_dir)
+  step, score, heldout_mse = _selected(phase_dir)
   start = time.perf_counter()
-  # The held-out action MSE of the selected checkpoint (selection.json; absent when unscored).
-  heldout_mse = (_selection_record(phase_dir) or {}).get("selected_action_mse")
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
             "step": step, "selection_score": score, "heldout_action_mse": heldout_mse,
             **evaluate_checkpoint(config, phase_dir, step, videos=True, progress=progress)}

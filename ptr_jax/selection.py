@@ -127,42 +127,55 @@ class CheckpointScore:
 
 
 @functools.lru_cache(maxsize=None)
-def _compiled_measure(config_json: str, measure: str):
-  """jit of (state, images, states, tasks, actions) -> (B,) per-step values: "q", the ensemble
-  minimum of Q(s, a); "action_mse", the deterministic policy's squared action error."""
+def _compiled_measures(config_json: str, measures: tuple[str, ...]):
+  """jit of (state, images, states, tasks, actions) -> {measure: (B,) per-step values} for the
+  `measures` asked: "q", the ensemble minimum of Q(s, a); "action_mse", the deterministic
+  policy's squared action error, mean over the action dimensions."""
   config = checkpoints.config_from_json(json.loads(config_json))
-  if measure == "q":
-    def fn(state, images, states, tasks, actions):
-      return cql.q_values(state, images, states, tasks, actions, config=config).min(axis=0)
-  else:
-    sample_actions = agents.get_agent(config.kind).sample_actions
-    def fn(state, images, states, tasks, actions):
+  sample_actions = agents.get_agent(config.kind).sample_actions
+
+  def fn(state, images, states, tasks, actions):
+    values = {}
+    if "q" in measures:
+      values["q"] = cql.q_values(state, images, states, tasks, actions, config=config).min(axis=0)
+    if "action_mse" in measures:
       predicted = sample_actions(state, images, states, tasks, config=config)
-      return ((predicted - actions) ** 2).mean(axis=-1)
+      values["action_mse"] = ((predicted - actions) ** 2).mean(axis=-1)
+    return values
   return jax.jit(fn)
 
 
-def _per_step(measure: str, state: AgentState, trajectories: Sequence[Batch], *, agent_config,
-              chunk_size: int) -> list[np.ndarray]:
-  """`measure` at every step of every trajectory: (T_i,) arrays. All rows go through in fixed
-  chunks of `chunk_size` (the last one padded), so the function compiles once whatever the
-  trajectory lengths."""
-  if not trajectories:
-    raise ValueError(f"{measure}: no held-out trajectories")
-  fn = _compiled_measure(agent_config.to_json_best_effort(sort_keys=True), measure)
-  fields = [np.concatenate([getattr(trajectory, name) for trajectory in trajectories])
-            for name in ("images", "states", "tasks", "actions")]
-  total = fields[0].shape[0]
-  padded = -(-total // chunk_size) * chunk_size
-  fields = [np.concatenate([field, np.repeat(field[-1:], padded - total, axis=0)])
-            for field in fields]
-  values = []
-  for start in range(0, padded, chunk_size):
-    chunk = [jax.device_put(field[start:start + chunk_size]) for field in fields]
-    values.append(fn(state, *chunk))
-  values = np.concatenate(jax.device_get(values))[:total]
-  lengths = [trajectory.rewards.shape[0] for trajectory in trajectories]
-  return np.split(values, np.cumsum(lengths)[:-1])
+@dataclasses.dataclass
+class _Heldout:
+  """Held-out trajectories as fixed chunks of `chunk_size` rows on the device (the last one
+  padded), so the measures compile once whatever the trajectory lengths and every checkpoint
+  reuses one host-to-device copy; lengths: each trajectory's T_i."""
+
+  chunks: list[tuple[jax.Array, ...]]
+  lengths: list[int]
+
+  @classmethod
+  def put(cls, trajectories: Sequence[Batch], chunk_size: int = 256) -> "_Heldout":
+    if not trajectories:
+      raise ValueError("checkpoint selection: no held-out trajectories")
+    fields = [np.concatenate([getattr(trajectory, name) for trajectory in trajectories])
+              for name in ("images", "states", "tasks", "actions")]
+    total = fields[0].shape[0]
+    padded = -(-total // chunk_size) * chunk_size
+    fields = [np.concatenate([field, np.repeat(field[-1:], padded - total, axis=0)])
+              for field in fields]
+    chunks = [tuple(jax.device_put(field[start:start + chunk_size]) for field in fields)
+              for start in range(0, padded, chunk_size)]
+    return cls(chunks, [trajectory.rewards.shape[0] for trajectory in trajectories])
+
+  def measure(self, state: AgentState, agent_config,
+              measures: tuple[str, ...]) -> dict[str, list[np.ndarray]]:
+    """{measure: (T_i,) arrays, one per trajectory} of `state`."""
+    fn = _compiled_measures(agent_config.to_json_best_effort(sort_keys=True), measures)
+    values = jax.device_get([fn(state, *chunk) for chunk in self.chunks])
+    split_at = np.cumsum(self.lengths)[:-1]
+    return {name: np.split(np.concatenate([chunk[name] for chunk in values])[:sum(self.lengths)],
+                           split_at) for name in measures}
 
 
 def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
@@ -171,15 +184,15 @@ def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
   if agent_config.kind != "cql":
     raise ValueError(f"q_curves needs a critic; a {agent_config.kind!r} agent has none (BC "
                      "checkpoints are scored by their held-out action MSE, `action_errors`)")
-  return _per_step("q", state, trajectories, agent_config=agent_config, chunk_size=chunk_size)
+  return _Heldout.put(trajectories, chunk_size).measure(state, agent_config, ("q",))["q"]
 
 
 def action_errors(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
                   chunk_size: int = 256) -> list[np.ndarray]:
   """The deterministic policy's squared action error, mean over the action dimensions, at every
   step of every trajectory: (T_i,) arrays, in the normalised [-1, 1] action space."""
-  return _per_step("action_mse", state, trajectories, agent_config=agent_config,
-                   chunk_size=chunk_size)
+  return _Heldout.put(trajectories, chunk_size).measure(
+      state, agent_config, ("action_mse",))["action_mse"]
 
 
 def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
@@ -203,17 +216,18 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
                      f"tasks, the checkpoints a vocabulary of {vocab_size}")
   template = checkpoints.abstract_state(agent_config, vocab_size=vocab_size,
                                         image_size=int(metadata["image_size"]))
+  heldout = _Heldout.put(trajectories)
+  measures = ("q", "action_mse") if agent_config.kind == "cql" else ("action_mse",)
   scores = []
   for step in tqdm.tqdm(sorted(steps), desc="score checkpoints", disable=not progress,
                         dynamic_ncols=True):
     state, _, _ = checkpoints.restore(workdir, template, step=step)
-    errors = [float(error.mean()) for error in
-              action_errors(state, trajectories, agent_config=agent_config)]
+    measured = heldout.measure(state, agent_config, measures)
+    errors = [float(error.mean()) for error in measured["action_mse"]]
     action_mse = float(np.mean(errors))
     if agent_config.kind == "cql":
-      curves = q_curves(state, trajectories, agent_config=agent_config)
-      score, per_trajectory = selection_score(curves)
-      scores.append(CheckpointScore(step, score, per_trajectory, curves, action_mse))
+      score, per_trajectory = selection_score(measured["q"])
+      scores.append(CheckpointScore(step, score, per_trajectory, measured["q"], action_mse))
     else:
       scores.append(CheckpointScore(step, -action_mse, [-error for error in errors], [],
                                     action_mse))
@@ -347,5 +361,4 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   vocab = TaskVocabulary.from_dict(checkpoints.restore_metadata(phase_dir, steps[-1])["vocab"])
   heldout = train.with_vocabulary(heldout, vocab)
   scores = score_checkpoints(phase_dir, heldout.trajectories(), steps=steps, progress=progress)
-  return write_selection(phase_dir, scores, select_best(scores),
-                         kind="cql" if kind == "cql" else "bc")
+  return write_selection(phase_dir, scores, select_best(scores), kind=kind)
