@@ -191,26 +191,31 @@ def test_shared_encoder_and_batchnorm_variants_train(batch):
   assert not _tree_equal(new_state.batch_stats["policy"], state.batch_stats["policy"])
 
 
-def _toy_bandit(batch_size=16, image_size=8):
-  """One state, one-step episodes: the data holds a good action (reward 1) and a bad one (0).
-  The one image is textured: on a constant image GroupNorm divides rounding noise by ~0."""
-  good, bad = np.full(7, 0.5, np.float32), np.full(7, -0.5, np.float32)
-  actions = np.stack([good if i % 2 == 0 else bad for i in range(batch_size)])
-  rewards = (np.arange(batch_size) % 2 == 0).astype(np.float32)
-  image = np.random.default_rng(0).integers(0, 256, (image_size, image_size, 3), dtype=np.uint8)
-  images = np.repeat(image[None], batch_size, axis=0)
-  return Batch(images=images, states=np.zeros((batch_size, 7), np.float32), actions=actions,
-               rewards=rewards, masks=np.zeros(batch_size, np.float32), next_images=images,
-               next_states=np.zeros((batch_size, 7), np.float32),
-               tasks=np.eye(3, dtype=np.float32)[np.zeros(batch_size, int)]), good, bad
+def _toy_bandit(image_size=8, copies=8):
+  """Two states (two textured images), one-step episodes: the data holds the actions u and v
+  in both, u rewarded (1) in state 0 and v in state 1, the other one not (0). The gripper
+  dimension is +-1, saturated as in the demonstrations. (Textured images: on a constant image
+  GroupNorm divides rounding noise by ~0.)"""
+  u = np.array([0.5] * 6 + [1.0], np.float32)
+  v = np.array([-0.5] * 6 + [-1.0], np.float32)
+  frames = np.random.default_rng(0).integers(0, 256, (2, image_size, image_size, 3),
+                                             dtype=np.uint8)
+  state = np.tile([0, 0, 1, 1], copies)
+  actions = np.tile(np.stack([u, v, v, u]), (copies, 1))
+  rewards = np.tile(np.array([1, 0, 1, 0], np.float32), copies)
+  n = state.size
+  return Batch(images=frames[state], states=np.zeros((n, 7), np.float32), actions=actions,
+               rewards=rewards, masks=np.zeros(n, np.float32), next_images=frames[state],
+               next_states=np.zeros((n, 7), np.float32),
+               tasks=np.eye(3, dtype=np.float32)[np.zeros(n, int)]), frames, (u, v)
 
 
 def test_cql_learns_toy_bandit():
-  """CQL must rank both data actions far above out-of-distribution ones, and its greedy policy
-  must pick the rewarded one. (Between the two data actions the ranking is not asserted: the
-  policy's samples sit on the rewarded action, so the CQL term pushes its Q down too, and the
-  order flips with the seed.)"""
-  batch, good, bad = _toy_bandit()
+  """In each state CQL must rank both data actions far above out-of-distribution ones, and its
+  greedy policy must pick that state's rewarded action, gripper sign included. (Between the two
+  data actions the Q ranking is not asserted: the policy's samples sit on the rewarded action,
+  so the CQL term pushes its Q down too, and the order flips with the seed.)"""
+  batch, frames, (u, v) = _toy_bandit()
   config = tiny_cql_config(**{"cql.alpha": 1.0, "augment.enabled": False, "init_temperature": 0.1,
                               "optim.policy_lr": 1e-3, "optim.critic_lr": 1e-3,
                               "optim.temperature_lr": 3e-3})
@@ -219,16 +224,18 @@ def test_cql_learns_toy_bandit():
   for _ in range(500):
     state, metrics = update(state, batch)
   assert np.isfinite(float(metrics["critic_loss"]))
-  rows = lambda x, n: np.repeat(x[:1], n, axis=0)
-  probe = lambda actions: np.asarray(cql.q_values(
-      state, rows(batch.images, len(actions)), rows(batch.states, len(actions)),
-      rows(batch.tasks, len(actions)), jnp.asarray(actions), config=config)).min(axis=0)
+  zeros, task = np.zeros((1, 7), np.float32), batch.tasks[:1]
   ood = np.random.default_rng(0).uniform(-1, 1, (64, 7)).astype(np.float32)
-  q_good, q_bad = probe(good[None])[0], probe(bad[None])[0]
-  assert min(q_good, q_bad) > np.percentile(probe(ood), 90) + 5.0
-  greedy = np.asarray(cql.sample_actions(state, batch.images[:1], batch.states[:1],
-                                         batch.tasks[:1], config=config))[0]
-  assert np.linalg.norm(greedy - good) < 0.5 * np.linalg.norm(greedy - bad)
+  for frame, (rewarded, other) in zip(frames, [(u, v), (v, u)]):
+    n = len(ood) + 2
+    q = np.asarray(cql.q_values(
+        state, np.repeat(frame[None], n, axis=0), np.repeat(zeros, n, axis=0),
+        np.repeat(task, n, axis=0), jnp.asarray(np.concatenate([[rewarded, other], ood])),
+        config=config)).min(axis=0)
+    assert min(q[:2]) > np.percentile(q[2:], 90) + 5.0
+    greedy = np.asarray(cql.sample_actions(state, frame[None], zeros, task, config=config))[0]
+    assert np.linalg.norm(greedy - rewarded) < 0.5 * np.linalg.norm(greedy - other)
+    assert np.sign(greedy[-1]) == rewarded[-1]
 
 
 def test_cql_bootstraps_to_the_chain_values():
