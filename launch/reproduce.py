@@ -2,7 +2,7 @@ r"""Runs a whole results table (methods x seeds: pre-train, fine-tune, select, e
 writes <workdir>/report.md with a bar chart.
 
   python -m launch.reproduce --config=experiments/configs/ptr_sim.py:table --workdir=runs/table \
-      [--config.seeds=(0,1,2) --config.methods=(ptr,bc_finetune) --config.num_episodes=100]
+      [--config.seeds="(0,1,2)" --config.methods=ptr,bc_finetune --config.num_episodes=100]
 
 Re-running the same command skips finished method-seeds and resumes interrupted ones;
 --report_only trains nothing and reports the finished ones (runs copied from other machines).

@@ -348,20 +348,26 @@ def _report(table_config, workdir: str, records: Sequence[dict],
   return rows
 
 
+def seed_config(table_config, workdir: str, method: str, seed: int):
+  """The experiment config of one method-seed of the table. AW-BC without an awbc_workdir of its
+  own weights with the table's PTR run of the same seed, so its frozen networks are the table's
+  PTR agent, with any `--config.runs.ptr.agent...` overrides."""
+  config = table_config.runs[method].copy_and_resolve_references()
+  config.seed = seed
+  if config.agent.kind == "bc" and config.agent.awbc.enabled and not config.awbc_workdir:
+    config.awbc_workdir = train.phase_workdir(_seed_dir(workdir, "ptr", seed), "finetune")
+    config.agent.awbc.agent = table_config.runs.ptr.agent.copy_and_resolve_references()
+  return config
+
+
 def run_table(table_config, workdir: str, *, progress: bool = True) -> list[dict]:
   """Runs table_config.methods (empty: every entry of table_config.runs) for every seed of
   table_config.seeds, writes the report and returns its rows. table_config.vmap_seeds trains a
   method's seeds together (`run_method_seeds`), one seed after the other otherwise."""
   records = []
   for method in _table_methods(table_config):
-    configs, run_dirs = [], []
-    for seed in table_config.seeds:
-      config = table_config.runs[method].copy_and_resolve_references()
-      config.seed = seed
-      run_dirs.append(_seed_dir(workdir, method, seed))
-      if config.agent.kind == "bc" and config.agent.awbc.enabled and not config.awbc_workdir:
-        config.awbc_workdir = train.phase_workdir(_seed_dir(workdir, "ptr", seed), "finetune")
-      configs.append(config)
+    configs = [seed_config(table_config, workdir, method, seed) for seed in table_config.seeds]
+    run_dirs = [_seed_dir(workdir, method, seed) for seed in table_config.seeds]
     if table_config.get("vmap_seeds"):
       records += run_method_seeds(configs, run_dirs, progress=progress)
     else:

@@ -453,6 +453,21 @@ def test_table_methods_and_step_counts_come_from_the_command_line():
   assert joint.pretrain.num_steps == 9000 and not joint.finetune.enabled
 
 
+def test_table_awbc_weights_with_the_tables_ptr_run_and_agent():
+  from experiments.configs import ptr_sim
+  from ptr_jax import reproduce
+  table = ptr_sim.get_config("table")
+  table.runs.ptr.agent.critic.share_encoder = False  # a PTR override AW-BC must follow
+  awbc = reproduce.seed_config(table, "runs/t", "awbc", 2)
+  assert awbc.seed == 2 and awbc.awbc_workdir == os.path.join("runs/t", "ptr", "seed_2",
+                                                              "finetune")
+  assert awbc.agent.awbc.agent.to_json() == table.runs.ptr.agent.to_json()
+  table.runs.awbc.awbc_workdir = "elsewhere/finetune"  # a PTR run of the user's: left as given
+  own = reproduce.seed_config(table, "runs/t", "awbc", 0)
+  assert own.awbc_workdir == "elsewhere/finetune" and own.agent.awbc.agent.critic.share_encoder
+  assert reproduce.seed_config(table, "runs/t", "ptr", 1).seed == 1
+
+
 def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   from envs import suites
   from experiments.configs import ptr_sim

@@ -22,7 +22,7 @@ with overrides such as --config.seed=1 or --config.finetune.tau=0.7. AW-BC needs
 PTR run: --config=...:awbc --config.awbc_workdir=runs/ptr_s0/finetune. The whole table:
 
   python -m launch.reproduce --config=experiments/configs/ptr_sim.py:table --workdir=runs/table
-      [--config.seeds=(0,1,2) --config.methods=(ptr,bc_finetune) --config.data_dir=... \
+      [--config.seeds="(0,1,2)" --config.methods=ptr,bc_finetune --config.data_dir=... \
        --config.num_episodes=100 --config.pretrain_steps=12000 --config.finetune_steps=6000 \
        --config.runs.ptr.finetune.tau=0.8]
 
