@@ -43,6 +43,14 @@ def tiny_bc_config(kind: str = "deterministic"):
   return config
 
 
+def heldout_action_mse(agent, state, trajectories, config) -> float:
+  """The held-out action MSE computed directly (the reference for ptr_jax.selection's): the
+  policy's deterministic actions against the data's, per trajectory, then the mean."""
+  return float(np.mean([np.mean((np.asarray(agent.sample_actions(
+      state, t.images, t.states, t.tasks, config=config)) - t.actions) ** 2)
+                        for t in trajectories]))
+
+
 def random_batch(seed: int = 0, batch_size: int = 8, image_size: int = IMAGE_SIZE,
                  num_tasks: int = NUM_TASKS) -> Batch:
   rng = np.random.default_rng(seed)

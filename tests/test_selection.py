@@ -10,7 +10,7 @@ from ptr_jax import checkpoints, selection
 from ptr_jax.agents import bc, cql
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
 from ptr_jax.types import ActionBounds
-from tests.conftest import IMAGE_SIZE, tiny_bc_config, tiny_cql_config
+from tests.conftest import IMAGE_SIZE, heldout_action_mse, tiny_bc_config, tiny_cql_config
 from tests.data.toy_bridge import make_episode
 
 
@@ -68,13 +68,6 @@ def _heldout_and_checkpoints(tmp_path, agent, config, subtree: str, scales):
   return heldout.trajectories(), states
 
 
-def _action_mse(agent, state, trajectories, config) -> float:
-  """The held-out action MSE computed directly: per trajectory, then the mean."""
-  return float(np.mean([np.mean((np.asarray(agent.sample_actions(
-      state, t.images, t.states, t.tasks, config=config)) - t.actions) ** 2)
-                        for t in trajectories]))
-
-
 def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   config = tiny_cql_config()
   trajectories, states = _heldout_and_checkpoints(tmp_path, cql, config, "critic",
@@ -93,7 +86,7 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
     assert score.score == pytest.approx(selection.selection_score(score.q_curves)[0])
   # The actor's held-out action MSE is recorded beside the Q score (the critic scaling leaves
   # the policy as it was).
-  expected_mse = _action_mse(cql, state, trajectories, config)
+  expected_mse = heldout_action_mse(cql, state, trajectories, config)
   assert [score.action_mse for score in scores] == pytest.approx([expected_mse] * 2, rel=1e-5)
 
   best = selection.select_best(scores)
@@ -117,7 +110,7 @@ def test_bc_checkpoints_are_selected_by_their_heldout_action_mse(tmp_path, polic
   trajectories, states = _heldout_and_checkpoints(tmp_path, bc, config, "policy",
                                                   ((4, 1.0), (8, 0.0), (12, 3.0)))
   scores = selection.score_checkpoints(str(tmp_path), trajectories)
-  expected = {step: _action_mse(bc, state, trajectories, config) for step, state in states.items()}
+  expected = {step: heldout_action_mse(bc, state, trajectories, config) for step, state in states.items()}
   assert len(set(np.round(list(expected.values()), 6))) == 3  # the checkpoints differ
   for score in scores:
     assert score.action_mse == pytest.approx(expected[score.step], rel=1e-5)

@@ -14,7 +14,7 @@ import pytest
 
 from ptr_jax import checkpoints, metrics_writer, train
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
-from tests.conftest import IMAGE_SIZE, tiny_bc_config, tiny_cql_config
+from tests.conftest import IMAGE_SIZE, heldout_action_mse, tiny_bc_config, tiny_cql_config
 from tests.data.toy_bridge import make_episode
 
 BATCH_SIZE = 8
@@ -348,9 +348,7 @@ def test_bc_runs_are_selected_by_heldout_action_mse_or_last(tmp_path):
                                         image_size=IMAGE_SIZE)
   for entry in record["checkpoints"]:
     state, _, _ = checkpoints.restore(phase_dir, template, step=entry["step"])
-    expected = np.mean([np.mean((np.asarray(bc.sample_actions(
-        state, t.images, t.states, t.tasks, config=config.agent)) - t.actions) ** 2)
-                        for t in trajectories])
+    expected = heldout_action_mse(bc, state, trajectories, config.agent)
     assert entry["action_mse"] == pytest.approx(expected, rel=1e-5)
     assert entry["score"] == pytest.approx(-expected, rel=1e-5)
   best = max(record["checkpoints"], key=lambda entry: (entry["score"], entry["step"]))
