@@ -110,7 +110,8 @@ def test_bc_checkpoints_are_selected_by_their_heldout_action_mse(tmp_path, polic
   trajectories, states = _heldout_and_checkpoints(tmp_path, bc, config, "policy",
                                                   ((4, 1.0), (8, 0.0), (12, 3.0)))
   scores = selection.score_checkpoints(str(tmp_path), trajectories)
-  expected = {step: heldout_action_mse(bc, state, trajectories, config) for step, state in states.items()}
+  expected = {step: heldout_action_mse(bc, state, trajectories, config)
+              for step, state in states.items()}
   assert len(set(np.round(list(expected.values()), 6))) == 3  # the checkpoints differ
   for score in scores:
     assert score.action_mse == pytest.approx(expected[score.step], rel=1e-5)
