@@ -220,7 +220,7 @@ def test_cql_learns_toy_bandit():
                               "optim.policy_lr": 1e-3, "optim.critic_lr": 1e-3,
                               "optim.temperature_lr": 3e-3})
   state = cql.create(config, jax.random.key(0), batch)
-  update = jitted_update(cql, config, donate=True)
+  update = jitted_update(cql, config, donate=True, long_run=True)
   for _ in range(500):
     state, metrics = update(state, batch)
   assert np.isfinite(float(metrics["critic_loss"]))
@@ -262,7 +262,7 @@ def test_cql_bootstraps_to_the_chain_values():
   config = tiny_cql_config(**{"cql.alpha": 0.0, "augment.enabled": False, "discount": gamma,
                               "target_update_rate": 0.05, "optim.critic_lr": 3e-3})
   state = cql.create(config, jax.random.key(0), chain_batch(0))
-  update = jitted_update(cql, config, donate=True)
+  update = jitted_update(cql, config, donate=True, long_run=True)
   for seed in range(300):
     state, _ = update(state, chain_batch(seed))
   probe = chain_batch(10_000)  # actions never trained on
