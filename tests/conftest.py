@@ -6,9 +6,9 @@ import os
 # XLA's CPU compiles dominate this suite (tiny networks, short runs): LLVM optimisation level 0
 # cuts them by about a third and the whole suite from 12 to 8 minutes on 2 cores (2026-12-19).
 # Set before jax starts a backend; the subprocess tests inherit it.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                             " --xla_backend_optimization_level=0").strip()
+_xla_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _xla_flags:
+  os.environ["XLA_FLAGS"] = f"{_xla_flags} --xla_backend_optimization_level=0".strip()
 
 import jax
 
