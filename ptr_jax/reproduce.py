@@ -8,7 +8,8 @@ Layout: <workdir>/<method>/seed_<seed>/ is one experiment workdir (pretrain/, fi
 selection.json and eval.json inside); <workdir>/report.md and report.png aggregate them. A
 finished method-seed (its run.json exists) is not run again, and an interrupted one resumes from
 its checkpoints, so re-running the command completes the table. <workdir>/training.png plots
-each method's training curves (CURVE_METRICS) over both phases. AW-BC seeds use the PTR run of
+each method's training curves (CURVE_METRICS) over both phases, and <workdir>/rollouts.png
+frames of each method's first evaluation episode. AW-BC seeds use the PTR run of
 the same seed as their frozen critic, so PTR runs first. With table_config.vmap_seeds a
 method's seeds train together as one seed-vmapped update (`run_method_seeds`).
 
@@ -41,6 +42,8 @@ REPORT_FILE = "report.md"
 CHART_FILE = "report.png"
 CURVES_FILE = "training.png"
 SELECTION_PLOT_FILE = "selection_vs_success.png"
+ROLLOUTS_FILE = "rollouts.png"
+ROLLOUT_FRAMES = 10  # frames per method in rollouts.png, evenly spaced over the episode
 # The training curves of the report: a CQL method's Q(s, a_data) and a BC method's loss.
 CURVE_METRICS = (("train/q_data", "CQL: mean Q(s, a_data)"), ("train/bc_loss", "BC: loss"))
 
@@ -58,23 +61,21 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
   exists are read, not run; a finished seed whose config asks for eval.every_checkpoint and
   whose record lacks it has its other scored checkpoints evaluated (no training) and its
   run.json updated, so the selection-vs-success measurement can follow a table on the same
-  checkpoints. A seed's wall_seconds is its share of the joint training time plus its own
+  checkpoints. A seed's wall_seconds is its share of the joint training time (the phases' wall
+  time over every invocation that resumed them, as their checkpoints record it) plus its own
   selection and evaluation (not counting such a later evaluation)."""
   paths = [os.path.join(workdir, RUN_FILE) for workdir in workdirs]
   todo = [index for index, path in enumerate(paths) if not os.path.exists(path)]
   if todo:
     todo_configs, todo_dirs = [configs[i] for i in todo], [workdirs[i] for i in todo]
-    start = time.perf_counter()
-    train.run_seeds(todo_configs, todo_dirs, "pretrain", progress=progress)
-    if todo_configs[0].finetune.enabled:
-      train.run_seeds(todo_configs, todo_dirs, "finetune", progress=progress)
-    train_share = (time.perf_counter() - start) / len(todo)
+    phases = ["pretrain"] + (["finetune"] if todo_configs[0].finetune.enabled else [])
+    train_seconds = sum(train.run_seeds(todo_configs, todo_dirs, phase, progress=progress)[0]
+                        .train_seconds for phase in phases)
     for index in todo:
       config, start = configs[index], time.perf_counter()
       selection.run(config, workdirs[index], progress=progress)
       record = evaluation.run(config, workdirs[index], progress=progress)
-      # Of this invocation (resumes add up).
-      record["wall_seconds"] = train_share + time.perf_counter() - start
+      record["wall_seconds"] = train_seconds / len(todo) + time.perf_counter() - start
       record["seeds_trained_together"] = len(todo)
       record["device"] = jax.devices()[0].device_kind
       record["train_steps"] = {
@@ -160,11 +161,12 @@ def _percent(value: float) -> str:
 def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  paper: dict | None = None, target_tasks: Sequence[str] = (),
                  missing: Sequence[str] = (), curves_file: str | None = None,
-                 selection_file: str | None = None) -> str:
+                 selection_file: str | None = None, rollouts_file: str | None = None) -> str:
   """<workdir>/report.md (the table, the target tasks, the device and the date) and report.png
-  (bar chart), with the training-curves figure `curves_file` and the selection-vs-success figure
-  `selection_file` (both in workdir) linked when given. The device is the one each method-seed
-  ran on (its run.json), so a report aggregated elsewhere names the machine that did the work.
+  (bar chart), with the training-curves figure `curves_file`, the selection-vs-success figure
+  `selection_file` and the rollout frames `rollouts_file` (all in workdir) linked when given.
+  The device is the one each method-seed ran on (its run.json), so a report aggregated
+  elsewhere names the machine that did the work.
   target_tasks: the suite's target tasks; a row evaluated on other tasks (`eval.tasks`) is marked
   as not comparable with the paper's numbers, which are shown only if some row is."""
   device = ", ".join(sorted({d for row in rows for d in row.get("devices", ())})) or "unknown"
@@ -218,6 +220,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
     lines += ["", "Selection score against success at every scored checkpoint (one line per "
               "method-seed, the selected checkpoint ringed):", "",
               f"![selection vs success]({selection_file})"]
+  if rollouts_file:
+    lines += ["", "Rollouts (the first evaluation episode of each method's first seed; the "
+              "control step under each frame):", "", f"![rollouts]({rollouts_file})"]
   lines.append("")
   path = os.path.join(workdir, REPORT_FILE)
   with open(path, "w", encoding="utf-8") as file:
@@ -334,17 +339,68 @@ def plot_selection_vs_success(workdir: str, records: Sequence[dict]) -> str | No
   return path
 
 
+def rollout_frames(workdir: str, records: Sequence[dict],
+                   num_frames: int = ROLLOUT_FRAMES) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+  """{method: (steps, frames)}: `num_frames` evenly spaced frames (uint8, (n, H, W, 3)) of the
+  first rollout GIF of each method's lowest seed, and their control steps. A record names its
+  GIFs where they were written (maybe another machine): they are looked for under the
+  method-seed's directory in `workdir` first. Methods without a GIF are left out."""
+  import imageio.v3 as iio  # pylint: disable=import-outside-toplevel
+  rollouts = {}
+  for record in sorted(records, key=lambda record: record["seed"]):
+    if record["method"] in rollouts:
+      continue
+    videos = [video for task in record.get("tasks", ()) for video in task.get("video_paths", ())]
+    if not videos:
+      continue
+    phase, _, name = videos[0].split(os.sep)[-3:]  # <phase>/videos/<name>
+    local = os.path.join(_seed_dir(workdir, record["method"], record["seed"]), phase, "videos",
+                         name)
+    path = local if os.path.exists(local) else videos[0]
+    if not os.path.exists(path):
+      continue
+    frames = iio.imread(path)[..., :3]
+    steps = np.linspace(0, len(frames) - 1, min(num_frames, len(frames))).round().astype(int)
+    rollouts[record["method"]] = (steps, frames[steps])
+  return rollouts
+
+
+def plot_rollouts(workdir: str, records: Sequence[dict]) -> str | None:
+  """<workdir>/rollouts.png: a row of `rollout_frames` per method, labelled with the control
+  steps. None (no file) when no run wrote a GIF."""
+  rollouts = rollout_frames(workdir, records)
+  if not rollouts:
+    return None
+  width = max(frames.shape[0] for _, frames in rollouts.values())
+  figure = Figure(figsize=(1.0 + 0.9 * width, 0.25 + 0.95 * len(rollouts)),
+                  constrained_layout=True)
+  FigureCanvasAgg(figure)
+  for ax, (method, (steps, frames)) in zip(np.atleast_1d(figure.subplots(len(rollouts), 1)),
+                                           rollouts.items()):
+    ax.imshow(np.concatenate(list(frames), axis=1))
+    size = frames.shape[2]
+    ax.set_xticks(size * np.arange(len(steps)) + size / 2, [str(step) for step in steps],
+                  fontsize=6)
+    ax.set_yticks([])
+    ax.set_ylabel(method, fontsize=7, rotation=0, ha="right", va="center")
+  path = os.path.join(workdir, ROLLOUTS_FILE)
+  figure.savefig(path, dpi=110)
+  return path
+
+
 def _report(table_config, workdir: str, records: Sequence[dict],
             missing: Sequence[str] = ()) -> list[dict]:
   rows = aggregate(records)
   curves = plot_training_curves(workdir, records)
   selection_plot = plot_selection_vs_success(workdir, records)
+  rollouts = plot_rollouts(workdir, records)
   from envs import suites  # pylint: disable=import-outside-toplevel
   write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
                scale=table_config.scale, paper=dict(table_config.paper),
                target_tasks=suites.get_suite(table_config.suite).target_tasks, missing=missing,
                curves_file=curves and os.path.basename(curves),
-               selection_file=selection_plot and os.path.basename(selection_plot))
+               selection_file=selection_plot and os.path.basename(selection_plot),
+               rollouts_file=rollouts and os.path.basename(rollouts))
   return rows
 
 

@@ -222,12 +222,15 @@ class TrainData:
 @dataclasses.dataclass
 class TrainResult:
   """state: the final AgentState; step: its step; metrics: the last logged metrics (host
-  floats); workdir: where the checkpoints are."""
+  floats); workdir: where the checkpoints are; train_seconds: the phase's wall time so far, over
+  every invocation that resumed it (each adds its time up to its last checkpoint; runs trained
+  together as seeds share one clock)."""
 
   state: AgentState
   step: int
   metrics: dict[str, float]
   workdir: str
+  train_seconds: float = 0.0
 
 
 _COMPILED_UPDATES: dict[tuple[str, str, Mesh | None, int], Callable] = {}
@@ -320,8 +323,9 @@ def _metadata(config, phase: str, data: TrainData, init: dict | None) -> dict:
 def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_factory,
                    init_workdir: str | None, frozen_agent: AgentState | None,
                    mesh: Mesh | None):
-  """(state, mixer, init) for a fresh or resumed run; init = {"workdir", "step"} of the
-  checkpoint fine-tuning started from (None when pre-training). The state is on the first local
+  """(state, mixer, init, seconds) for a fresh or resumed run; init = {"workdir", "step"} of the
+  checkpoint fine-tuning started from (None when pre-training); seconds = the wall time that the
+  resumed checkpoint records for its phase (0 for a fresh one). The state is on the first local
   device, or replicated over `mesh` when one is given."""
   agent_config = config.agent
 
@@ -356,7 +360,7 @@ def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_fact
     else:
       mixer.set_state(host_state)
     logging.info("resuming %s from step %d in %s", phase, metadata["step"], workdir)
-    return state, mixer, init
+    return state, mixer, init, float(metadata.get("train_seconds", 0.0))
   if phase == "finetune":
     if init_workdir is None:
       raise ValueError("phase 'finetune' needs init_workdir: the pre-training run to continue")
@@ -373,7 +377,7 @@ def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_fact
     mixer = mixer_factory(init["step"])
     mixer.step = init["step"]  # the schedule counts global steps: tau applies from here on
     logging.info("fine-tuning from step %d of %s", init["step"], init_workdir)
-    return state, mixer, init
+    return state, mixer, init, 0.0
   agent = get_agent(agent_config.kind)
   batch = checkpoints.example_batch(agent_config, vocab_size=data.vocab.size,
                                     image_size=data.transitions.image_size)
@@ -381,10 +385,10 @@ def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_fact
   extra = (frozen_agent,) if agent_config.kind == "bc" and agent_config.awbc.enabled else ()
   state = agent.create(agent_config, rng, batch, *extra)
   if mesh is not None:
-    return parallel.put_state(state, mesh), mixer_factory(0), None
+    return parallel.put_state(state, mesh), mixer_factory(0), None, 0.0
   # Committed to the device a restore places it on, so fresh and resumed runs share one
   # compiled update (jit keys its cache on whether arguments are committed).
-  return jax.device_put(state, jax.local_devices()[0]), mixer_factory(0), None
+  return jax.device_put(state, jax.local_devices()[0]), mixer_factory(0), None, 0.0
 
 
 @dataclasses.dataclass
@@ -473,18 +477,24 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
       return BatchMixer(data.prior, data.target, schedule, phase_config.batch_size, data.vocab)
     return make
 
+  clock_start = time.perf_counter()
   initial = [_initial_state(run.config, run.workdir, phase, run.data, mixer_factory(run.data),
                             run.init_workdir, run.frozen_agent, mesh) for run in runs]
-  start_steps = {int(jax.device_get(state.step)) for state, _, _ in initial}
+  seconds_before = [seconds for *_, seconds in initial]
+
+  def train_seconds(index: int) -> float:  # the phase's wall time, earlier invocations included
+    return seconds_before[index] + time.perf_counter() - clock_start
+
+  start_steps = {int(jax.device_get(state.step)) for state, *_ in initial}
   if len(start_steps) > 1:
     raise ValueError(f"train_seeds: the runs are at different steps {sorted(start_steps)}; "
                      "resume them one by one with train() first")
   start_step = start_steps.pop()
-  mixers = [mixer for _, mixer, _ in initial]
-  inits = [init for _, _, init in initial]
+  mixers = [mixer for _, mixer, _, _ in initial]
+  inits = [init for _, _, init, _ in initial]
   end_step = (inits[0]["step"] if inits[0] else 0) + phase_config.num_steps
   metadata = [_metadata(run.config, phase, run.data, init) for run, init in zip(runs, inits)]
-  state = stack_trees([state for state, _, _ in initial]) if vmapped else initial[0][0]
+  state = stack_trees([state for state, *_ in initial]) if vmapped else initial[0][0]
   update = compiled_update(config.agent, mesh, state, num_seeds=len(runs) if vmapped else 0)
   max_to_keep = phase_config.max_to_keep or None
   first_bad_step = None
@@ -532,14 +542,15 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
       if save_now:
         for index, run in enumerate(runs):
           checkpoints.save(run.workdir, _seed(state, index) if vmapped else state, step=step,
-                           metadata=metadata[index],
+                           metadata={**metadata[index], "train_seconds": train_seconds(index)},
                            data_state=parallel.checkpoint_data_state(mixers[index].get_state()),
                            max_to_keep=max_to_keep)
   finally:
     bar.close()
   return [TrainResult(state=_seed(state, index) if vmapped else state,
                       step=max(start_step, end_step), metrics=last_metrics[index],
-                      workdir=run.workdir) for index, run in enumerate(runs)]
+                      workdir=run.workdir, train_seconds=train_seconds(index))
+          for index, run in enumerate(runs)]
 
 
 def _transition_config(data_config) -> TransitionConfig:

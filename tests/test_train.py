@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import jax
 import ml_collections
@@ -90,10 +91,16 @@ def test_killed_run_resumes_to_the_same_parameters(tmp_path, pretrained):
     train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
                 writer=KillAtStep(4), progress=False)
   assert checkpoints.latest_step(workdir) == 2  # the kill hit before step 4 was saved
+  seconds_at_kill = checkpoints.restore_metadata(workdir)["train_seconds"]
 
+  start = time.perf_counter()
   resumed = train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
                         writer=None, progress=False)
+  resume_seconds = time.perf_counter() - start
   assert resumed.step == 6 and int(resumed.state.step) == 6
+  # The phase's wall time adds the killed invocation's (to its last checkpoint) to this one's.
+  assert seconds_at_kill > 0
+  assert resume_seconds < resumed.train_seconds <= seconds_at_kill + resume_seconds
   for mine, theirs in zip(params_of(resumed.state), params_of(pretrained.state)):
     np.testing.assert_array_equal(mine, theirs)
   np.testing.assert_array_equal(jax.random.key_data(resumed.state.rng),
@@ -449,6 +456,8 @@ def test_table_methods_and_step_counts_come_from_the_command_line():
   assert (ptr.pretrain.num_steps, ptr.finetune.num_steps) == (6000, 3000)
   assert ptr.finetune.checkpoint_every == 3000 // ptr_sim.FINETUNE_CHECKPOINTS
   assert joint.pretrain.num_steps == 9000 and not joint.finetune.enabled
+  # A single-phase run saves as many checkpoints as fine-tuning does.
+  assert joint.pretrain.checkpoint_every == 9000 // ptr_sim.FINETUNE_CHECKPOINTS
 
 
 def test_table_awbc_weights_with_the_tables_ptr_run_and_agent():
@@ -544,6 +553,33 @@ def test_report_plots_training_curves_across_both_phases(tmp_path):
   assert os.path.getsize(tmp_path / reproduce.CURVES_FILE) > 0
   # Runs that logged none of the curve metrics give no figure.
   assert reproduce.plot_training_curves(str(tmp_path / "empty"), records[:1]) is None
+
+
+def test_report_rollouts_show_each_methods_first_seed_from_the_collected_gifs(tmp_path):
+  import imageio
+  from ptr_jax import reproduce
+  # GIFs whose frame t is filled with the value 10 t + seed: which frames and seeds were read
+  # shows in the pixels.
+  def record(method, seed, phase):
+    videos = tmp_path / method / f"seed_{seed}" / phase / "videos"
+    videos.mkdir(parents=True)
+    frames = [np.full((8, 8, 3), 10 * t + seed, np.uint8) for t in range(21)]
+    imageio.mimsave(videos / "task_000.gif", frames, duration=200, loop=0)
+    # As written on another machine, whose paths do not exist here.
+    device_path = f"/elsewhere/runs/{method}/{method}/seed_{seed}/{phase}/videos/task_000.gif"
+    return {"method": method, "seed": seed, "tasks": [{"task": "t", "video_paths": [device_path]}]}
+  records = [record("ptr", 1, "finetune"), record("ptr", 0, "finetune"),
+             record("bc_joint", 2, "pretrain"), {"method": "awbc", "seed": 0, "tasks": []}]
+  rollouts = reproduce.rollout_frames(str(tmp_path), records, num_frames=5)
+  assert list(rollouts) == ["ptr", "bc_joint"]  # awbc wrote no GIF
+  steps, frames = rollouts["ptr"]
+  np.testing.assert_array_equal(steps, [0, 5, 10, 15, 20])
+  assert frames.shape == (5, 8, 8, 3)
+  np.testing.assert_array_equal(frames[:, 0, 0, 0], 10 * steps)  # seed 0, the lowest
+  np.testing.assert_array_equal(rollouts["bc_joint"][1][:, 0, 0, 0], 10 * steps + 2)
+  path = reproduce.plot_rollouts(str(tmp_path), records)
+  assert path == str(tmp_path / reproduce.ROLLOUTS_FILE) and os.path.getsize(path) > 0
+  assert reproduce.plot_rollouts(str(tmp_path), records[3:]) is None
 
 
 def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path):

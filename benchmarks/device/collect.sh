@@ -1,7 +1,7 @@
 # Here, after table calls: keep every <method>.tgz that the calls brought back (the folders given
 # as arguments, e.g. each reply's files_at) in the tracked benchmarks/results/gpu_table, unpack
 # all the kept ones into W (default runs/gpu_table) and write the table's report from the
-# finished runs. TABLE as in table.sh.
+# finished runs (a copy of it and its figures goes to the kept folder). TABLE as in table.sh.
 #   bash benchmarks/device/collect.sh /work/.device/12 /work/.device/13
 # The reply folders do not outlive a session, so commit benchmarks/results/gpu_table: a later
 # session's calls add the methods still missing (a later <method>.tgz replaces an earlier one,
@@ -17,4 +17,6 @@ done
 for f in $KEPT/*.tgz; do [ -f "$f" ] && tar xzf "$f" -C $W; done
 python -m launch.reproduce --config=experiments/configs/ptr_sim.py:${TABLE:-table} --workdir=$W \
   --report_only ${REPORT_FLAGS:-} 2>&1 | grep '^{\|Error'
-echo "report: $W/report.md"
+# The report and its figures are kept beside the runs, for the README to show.
+cp $W/report.md $W/*.png $KEPT/
+echo "report: $W/report.md (and in $KEPT)"

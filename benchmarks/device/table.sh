@@ -7,7 +7,10 @@
 # The workdirs live in the git-ignored runs/device_table, which a warm machine keeps: a later call
 # resumes a method that ran out of time from its last checkpoint, reads finished method-seeds
 # instead of training them again, and gives awbc the PTR runs it needs (run awbc in a call after
-# the one that trained ptr).
+# the one that trained ptr). The disk (64 GiB) holds about four methods' checkpoints (a CQL
+# checkpoint is ~340 MiB; 3 seeds keep 12 each): once all seeds of a method have finished, its
+# checkpoints are deleted, except those of the methods in KEEP (default "ptr bc_finetune": AW-BC
+# reads PTR's, and the every-checkpoint evaluation of the selection score reads both).
 source benchmarks/device/sim_data.sh
 STEP_FLAGS=${STEPS:+--config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+}}
 METHOD_LIST=$(echo ${METHODS:-ptr} | tr ',' ' ')
@@ -29,5 +32,13 @@ for M in $METHOD_LIST; do
   cp /tmp/$M.log $OUT/
   echo "== $M"; F /tmp/$M.log | tr '\r' '\n' | grep -v "it/s\]$\|s/it\]$" | tail -5 | cut -c1-300
 done
+NSEEDS=$(echo "${SEEDS:-(0,1,2)}" | tr -cd '0-9,' | tr ',' '\n' | grep -c .)
+for M in $METHOD_LIST; do
+  DONE=$(find $W/$M -name run.json | wc -l)
+  if [ $DONE -ge $NSEEDS ] && ! echo " ${KEEP:-ptr bc_finetune} " | grep -q " $M "; then
+    find $W/$M -type d -name checkpoints -prune -exec rm -rf {} + && echo "$M: checkpoints deleted"
+  fi
+done
 find $W -name run.json
+df -h $W | tail -1
 du -sh $OUT/*  # one command per line: see sim_data.sh

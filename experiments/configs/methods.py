@@ -98,10 +98,13 @@ def experiment_config(method: str, *, cql_agent: ml_collections.ConfigDict, arch
   config.agent = agent_config(method, cql_agent, architecture)
   phase1_tau = {"prior": 1.0, "joint": tau, "target": 0.0}[schedule]
   phase1_steps = pretrain_steps if two_phase else pretrain_steps + finetune_steps
-  # Single-phase runs keep every checkpoint at the fine-tuning interval: they are selected from.
+  # Single-phase runs are selected from: they keep every checkpoint, as many as fine-tuning
+  # saves (spread over the longer run; a ResNet-18 CQL checkpoint is ~340 MiB, and the interval
+  # of fine-tuning would keep 3x as many, 30 GB for 3 seeds of the GPU table).
   config.pretrain = phase(
       phase1_steps, tau=phase1_tau, batch_size=batch_size, log_every=log_every,
-      checkpoint_every=pretrain_checkpoint_every if two_phase else finetune_checkpoint_every,
+      checkpoint_every=(pretrain_checkpoint_every if two_phase else
+                        finetune_checkpoint_every * phase1_steps // finetune_steps),
       max_to_keep=2 if two_phase else 0)
   config.finetune = phase(finetune_steps, tau=tau, batch_size=batch_size, log_every=log_every,
                           checkpoint_every=finetune_checkpoint_every, max_to_keep=0)
