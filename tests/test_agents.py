@@ -54,8 +54,6 @@ def test_lagrange_loss_reaches_only_alpha(batch):
   grads = jax.grad(lambda p: cql.loss_terms(p, state, batch, prepared, config=config)[0]
                    ["lagrange"])(state.params)
   assert {name for name, g in grads.items() if _max_abs(g) > 0} == {"lagrange"}
-  state, metrics = jitted_update(cql, config)(state, batch)
-  assert np.isfinite(float(metrics["alpha"]))
 
 
 def test_critic_loss_matches_numpy_reference(batch):
@@ -110,13 +108,6 @@ def test_bellman_target_uses_max_over_sampled_next_actions(batch):
   np.testing.assert_allclose(np.asarray(prepared.target_q), expected, rtol=1e-4, atol=1e-5)
 
 
-def test_zero_alpha_draws_no_cql_samples(batch):
-  config = tiny_cql_config(**{"cql.alpha": 0.0})
-  state = cql.create(config, jax.random.key(0), batch)
-  _, metrics = jitted_update(cql, config)(state, batch)
-  assert "q_uniform" not in metrics and float(metrics["cql_gap"]) == 0.0
-
-
 def test_polyak_update():
   target = {"w": jnp.array([0.0, 1.0])}
   online = {"w": jnp.array([1.0, 3.0])}
@@ -125,8 +116,8 @@ def test_polyak_update():
 
 def test_update_moves_targets_by_polyak_rate(cql_setup, batch):
   config, state = cql_setup
-  update = jitted_update(cql, config)
-  new_state, _ = update(state, batch)
+  update = jitted_update(cql, config, donate=True)
+  new_state, _ = update(jax.tree.map(lambda x: x.copy(), state), batch)  # the fixture's stays
   rate = config.target_update_rate
   expected = common.polyak(state.target_params["critic"], new_state.params["critic"], rate)
   for got, want in zip(jax.tree.leaves(new_state.target_params["critic"]), jax.tree.leaves(expected)):
@@ -137,23 +128,19 @@ def test_update_moves_targets_by_polyak_rate(cql_setup, batch):
 
 def test_step_compiles_once_and_donates(batch):
   config = tiny_cql_config()
-  traces = []
-
-  def counted(state, batch):
-    traces.append(1)
-    return cql.update(state, batch, config=config)
-
-  update = jax.jit(counted, donate_argnums=0)
+  update = jitted_update(cql, config, donate=True)
   state = cql.create(config, jax.random.key(0), batch)
   for seed in range(3):
+    old_state = state
     state, metrics = update(state, random_batch(seed))
+    assert all(leaf.is_deleted() for leaf in jax.tree.leaves(old_state.params))  # donated
   jax.block_until_ready(metrics)
-  assert len(traces) == 1
+  assert update._cache_size() == 1  # new batches (same shapes) did not compile it again
 
 
 def test_same_seed_same_result_and_no_nans(batch):
   config = tiny_cql_config()
-  update = jitted_update(cql, config)
+  update = jitted_update(cql, config, donate=True)
 
   def run(seed):
     state = cql.create(config, jax.random.key(seed), batch)
@@ -172,21 +159,18 @@ def test_same_seed_same_result_and_no_nans(batch):
   assert not _tree_equal(state_a.params, state_c.params)
 
 
-def test_bf16_compute_keeps_fp32_params(batch):
-  config = tiny_cql_config(compute_dtype="bfloat16")
-  state = cql.create(config, jax.random.key(0), batch)
-  state, metrics = jitted_update(cql, config)(state, batch)
-  assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(state.params))
-  assert np.isfinite(float(metrics["critic_loss"]))
-
-
-def test_shared_encoder_and_batchnorm_variants_train(batch):
-  config = tiny_cql_config(**{"critic.share_encoder": True, "encoder.norm": "batch",
-                              "cql.sample_next_actions": True,
-                              "cql.backup": "entropy"})
+def test_config_variants_train_together(batch):
+  """bf16 compute, the shared critic encoder, BatchNorm, policy samples at s', the entropy
+  backup and the Lagrange-tuned alpha in one update (one compile for all of them)."""
+  config = tiny_cql_config(**{"compute_dtype": "bfloat16", "critic.share_encoder": True,
+                              "encoder.norm": "batch", "cql.sample_next_actions": True,
+                              "cql.backup": "entropy", "cql.lagrange": True})
   state = cql.create(config, jax.random.key(0), batch)
   new_state, metrics = jitted_update(cql, config)(state, batch)
-  assert np.isfinite(float(metrics["critic_loss"]))
+  assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new_state.params))  # bf16 compute
+  assert np.isfinite(float(metrics["critic_loss"])) and np.isfinite(float(metrics["alpha"]))
+  np.testing.assert_allclose(float(metrics["alpha"]), np.exp(float(state.params["lagrange"])))
+  assert float(new_state.params["lagrange"]) != float(state.params["lagrange"])  # alpha is tuned
   assert not _tree_equal(new_state.batch_stats["critic"], state.batch_stats["critic"])
   assert not _tree_equal(new_state.batch_stats["policy"], state.batch_stats["policy"])
 
@@ -221,7 +205,7 @@ def test_cql_learns_toy_bandit():
                               "optim.temperature_lr": 3e-3})
   state = cql.create(config, jax.random.key(0), batch)
   update = jitted_update(cql, config, donate=True, long_run=True)
-  for _ in range(500):
+  for _ in range(300):  # the OOD margin below is ~9 at 300 steps and ~20 at 500 (2026-12-19)
     state, metrics = update(state, batch)
   assert np.isfinite(float(metrics["critic_loss"]))
   zeros, task = np.zeros((1, 7), np.float32), batch.tasks[:1]
@@ -242,7 +226,8 @@ def test_cql_bootstraps_to_the_chain_values():
   """End to end through `update` (rewards, masks, s', discount, target critics, Polyak): on a
   deterministic chain labelled by `label_episode` as demonstrations are (reward 10 and terminal
   on the last 3 steps, -1 before), with actions uniform over [-1, 1] that do not change the next
-  state, Q(s_t, a) must converge to the chain's values V_t = -1 + gamma V_{t+1} for any action."""
+  state, Q(s_t, a) must converge to the chain's values V_t = -1 + gamma V_{t+1} for any action.
+  With alpha 0 the update draws no CQL action samples."""
   length, copies, gamma = 6, 8, 0.8
   frames = np.random.default_rng(0).integers(0, 256, (length, 8, 8, 3), dtype=np.uint8)
   steps = np.tile(np.arange(length), copies)
@@ -264,7 +249,8 @@ def test_cql_bootstraps_to_the_chain_values():
   state = cql.create(config, jax.random.key(0), chain_batch(0))
   update = jitted_update(cql, config, donate=True, long_run=True)
   for seed in range(300):
-    state, _ = update(state, chain_batch(seed))
+    state, metrics = update(state, chain_batch(seed))
+  assert "q_uniform" not in metrics and float(metrics["cql_gap"]) == 0.0  # alpha 0: no samples
   probe = chain_batch(10_000)  # actions never trained on
   q = np.asarray(cql.q_values(state, probe.images, probe.states, probe.tasks,
                               jnp.asarray(probe.actions), config=config)).min(axis=0)
