@@ -70,7 +70,9 @@ def cql_agent(smoke: bool) -> ml_collections.ConfigDict:
 # one 10-minute GPU command. Calibrated on an H200 (2026-12-14), where the CQL step of this config
 # ran at ~20 steps/s in each of 3 PTR processes sharing the card (~60 steps/s together, with the
 # independent critic encoders used then): 18k steps take ~5 min at 60 steps/s, which leaves
-# ~3 min for compiling, data, selection and evaluation.
+# ~3 min for compiling, data, selection and evaluation. Measured on an H200 (2026-12-19, 3 seeds
+# vmapped per process, four method processes sharing the card): PTR 12-16 steps/s per process,
+# so these step counts take several 10-minute calls (benchmarks/device/table.sh resumes them).
 FULL_PRETRAIN_STEPS = 12_000
 FULL_FINETUNE_STEPS = 6_000
 FINETUNE_CHECKPOINTS = 10  # fine-tuning checkpoints scored for selection (full scale)
