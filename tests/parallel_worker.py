@@ -30,7 +30,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.configs import ptr_sim  # noqa: E402
 from ptr_jax import checkpoints, parallel, train  # noqa: E402
-from ptr_jax.agents import cql  # noqa: E402
 from ptr_jax.agents.augment import augment  # noqa: E402
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig  # noqa: E402
 from ptr_jax.types import ActionBounds  # noqa: E402
@@ -110,18 +109,12 @@ def check_update(workdir: str) -> dict:
   results = dict(restored_from_one_device=max_leaf_difference(one_device + ".npz", sharded),
                  restored_replicated=on_all_devices(sharded))
 
-  update = functools.partial(cql.update, config=config)
-  traces = []
-
-  def counted_update(state, batch):
-    traces.append(None)  # runs once per trace
-    return update(state, batch)
-
   compiles = []  # every XLA compilation in this process
   jax.monitoring.register_event_duration_secs_listener(
       lambda event, seconds, **kwargs: compiles.append(event)
       if event == "/jax/core/compile/backend_compile_duration" else None)
-  jitted = parallel.jit_update(counted_update, mesh, host_state)
+  # The trainer's step (parallel.jit_update on the mesh), which check_train's runs then reuse.
+  jitted = train.compiled_update(config, mesh, host_state)
   step_compiles, metrics_per_step = [], []  # compilations during each step call
 
   def step(state, global_batch):
@@ -144,7 +137,7 @@ def check_update(workdir: str) -> dict:
   # A state placed by put_state (not restored) reuses the executable and repeats step 1.
   again, metrics = step(parallel.put_state(host_state, mesh), parallel.shard_batch(batch(0), mesh))
   results.update(repeat_metrics={key: float(value) for key, value in metrics.items()},
-                 repeat_step=int(again.step), traces=len(traces), step_compiles=step_compiles)
+                 repeat_step=int(again.step), step_compiles=step_compiles)
   try:
     parallel.shard_batch(conftest.random_batch(batch_size=6), mesh)
     results["indivisible_batch_refused"] = False
