@@ -27,16 +27,18 @@ def selected_step(phase_dir: str) -> tuple[int, float | None]:
   return _selected(phase_dir)[:2]
 
 
-def _selected(phase_dir: str) -> tuple[int, float | None, float | None]:
-  """`selected_step` plus the selected checkpoint's held-out action MSE (None when unscored)."""
+def _selected(phase_dir: str) -> tuple[int, float | None, float | None, float | None]:
+  """`selected_step` plus the selected checkpoint's held-out action MSE and (CQL) the fraction of
+  held-out steps where its critic prefers the demonstrated action to the actor's (None when
+  unscored)."""
   record = _selection_record(phase_dir)
   if record is not None:
     return (int(record["selected_step"]), record["selected_score"],
-            record.get("selected_action_mse"))
+            record.get("selected_action_mse"), record.get("selected_critic_prefers_demo"))
   step = checkpoints.latest_step(phase_dir)
   if step is None:
     raise FileNotFoundError(f"no checkpoint in {checkpoints.checkpoint_dir(phase_dir)}")
-  return step, None, None
+  return step, None, None, None
 
 
 def _selection_record(phase_dir: str) -> dict | None:
@@ -114,10 +116,11 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   """
   from ptr_jax import train  # pylint: disable=import-outside-toplevel
   phase_dir = train.last_phase_workdir(workdir)
-  step, score, heldout_mse = _selected(phase_dir)
+  step, score, heldout_mse, prefers_demo = _selected(phase_dir)
   start = time.perf_counter()
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
             "step": step, "selection_score": score, "heldout_action_mse": heldout_mse,
+            "critic_prefers_demo": prefers_demo,
             **evaluate_checkpoint(config, phase_dir, step, videos=True, progress=progress)}
   if config.eval.every_checkpoint:
     record["selection_vs_success"] = _selection_vs_success(config, phase_dir, step,

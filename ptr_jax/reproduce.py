@@ -130,6 +130,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
     scores = [run["selection_score"] for run in runs if run["selection_score"] is not None]
     errors = [run["heldout_action_mse"] for run in runs
               if run.get("heldout_action_mse") is not None]
+    prefers_demo = [run["critic_prefers_demo"] for run in runs
+                    if run.get("critic_prefers_demo") is not None]
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
                   if (run.get("selection_vs_success") or {}).get("spearman") is not None]
     rows.append({
@@ -139,6 +141,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_score": float(np.mean(scores)) if scores else None,
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         "heldout_action_mse": float(np.mean(errors)) if errors else None,
+        "critic_prefers_demo": float(np.mean(prefers_demo)) if prefers_demo else None,
         "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
@@ -174,11 +177,14 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
            f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) | held-out action MSE "
-           "| training steps | wall time / seed |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+           "| critic prefers demo % | training steps | wall time / seed |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
+
+  def percent_or_na(value):
+    return "n/a" if value is None else f"{100 * value:.0f}"
   other_tasks = [row for row in rows
                  if target_tasks and row.get("tasks") and list(row["tasks"]) != list(target_tasks)]
   for row in rows:
@@ -190,13 +196,17 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"{row['episodes']} | {number(row['selection_score'])} | "
                  f"{number(row['selection_vs_success'])} | "
                  f"{number(row.get('heldout_action_mse'))} | "
+                 f"{percent_or_na(row.get('critic_prefers_demo'))} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
                  f"{row['wall_seconds'] / 60:.1f} min |")
   lines += ["", "Selection score (of the selected checkpoints, mean over seeds): for CQL "
             "methods the mean Spearman rho between Q(s_t, a_t) and t over held-out target "
             "demos; for BC methods minus their held-out action MSE (the paper's BC selection). "
             "Held-out action MSE: the selected policy's deterministic actions against the "
-            "demonstrated ones (normalised to [-1, 1]) on those demos."]
+            "demonstrated ones (normalised to [-1, 1]) on those demos. Critic prefers demo % "
+            "(CQL methods): the share of those demos' steps at which the selected critic "
+            "values the demonstrated action above its actor's deterministic one; high with a "
+            "poor action MSE, the actor falls short of what its critic ranks first."]
   selected = [f"{row['method']} " + ", ".join("n/a" if step is None else str(step)
                                              for step in row["selected_steps"])
               for row in rows if row.get("selected_steps")]

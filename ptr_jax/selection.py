@@ -112,25 +112,31 @@ def selection_score(q_curves: Sequence[np.ndarray]) -> tuple[float, list[float]]
 class CheckpointScore:
   """step: the checkpoint; score: the selection score (CQL: mean rho, BC: -MSE); per_trajectory:
   each trajectory's score; q_curves: each trajectory's Q-values (T_i,), min over the ensemble
-  (empty for BC); action_mse: the held-out action MSE (mean over trajectories)."""
+  (empty for BC); action_mse: the held-out action MSE (mean over trajectories);
+  critic_prefers_demo (CQL only): the fraction of held-out steps at which the critic values the
+  demonstrated action above the actor's deterministic one, Q(s, a_demo) > Q(s, a_actor). High
+  with a poor action MSE, the actor is not reaching what its critic ranks first; low, the critic
+  itself ranks the actor's actions above the demonstrations'."""
 
   step: int
   score: float
   per_trajectory: list[float]
   q_curves: list[np.ndarray]
   action_mse: float | None = None
+  critic_prefers_demo: float | None = None
 
   def to_json(self) -> dict:
     return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
             "q_curves": [curve.tolist() for curve in self.q_curves],
-            "action_mse": self.action_mse}
+            "action_mse": self.action_mse, "critic_prefers_demo": self.critic_prefers_demo}
 
 
 @functools.lru_cache(maxsize=None)
 def _compiled_measures(config_json: str, measures: tuple[str, ...]):
   """jit of (state, images, states, tasks, actions) -> {measure: (B,) per-step values} for the
   `measures` asked: "q", the ensemble minimum of Q(s, a); "action_mse", the deterministic
-  policy's squared action error, mean over the action dimensions."""
+  policy's squared action error, mean over the action dimensions; "q_actor", the ensemble minimum
+  of Q at the deterministic policy's action."""
   config = checkpoints.config_from_json(json.loads(config_json))
   sample_actions = agents.get_agent(config.kind).sample_actions
 
@@ -138,9 +144,13 @@ def _compiled_measures(config_json: str, measures: tuple[str, ...]):
     values = {}
     if "q" in measures:
       values["q"] = cql.q_values(state, images, states, tasks, actions, config=config).min(axis=0)
-    if "action_mse" in measures:
+    if "action_mse" in measures or "q_actor" in measures:
       predicted = sample_actions(state, images, states, tasks, config=config)
+    if "action_mse" in measures:
       values["action_mse"] = ((predicted - actions) ** 2).mean(axis=-1)
+    if "q_actor" in measures:
+      values["q_actor"] = cql.q_values(state, images, states, tasks, predicted,
+                                       config=config).min(axis=0)
     return values
   return jax.jit(fn)
 
@@ -217,7 +227,7 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   template = checkpoints.abstract_state(agent_config, vocab_size=vocab_size,
                                         image_size=int(metadata["image_size"]))
   heldout = _Heldout.put(trajectories)
-  measures = ("q", "action_mse") if agent_config.kind == "cql" else ("action_mse",)
+  measures = ("q", "action_mse", "q_actor") if agent_config.kind == "cql" else ("action_mse",)
   scores = []
   for step in tqdm.tqdm(sorted(steps), desc="score checkpoints", disable=not progress,
                         dynamic_ncols=True):
@@ -227,7 +237,10 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
     action_mse = float(np.mean(errors))
     if agent_config.kind == "cql":
       score, per_trajectory = selection_score(measured["q"])
-      scores.append(CheckpointScore(step, score, per_trajectory, measured["q"], action_mse))
+      prefers_demo = float(np.mean(np.concatenate(measured["q"])
+                                   > np.concatenate(measured["q_actor"])))
+      scores.append(CheckpointScore(step, score, per_trajectory, measured["q"], action_mse,
+                                    prefers_demo))
     else:
       scores.append(CheckpointScore(step, -action_mse, [-error for error in errors], [],
                                     action_mse))
@@ -317,6 +330,7 @@ def write_selection(out_dir: str, scores: Sequence[CheckpointScore], best: Check
                      f"{sorted(METRICS)}")
   record = {"metric": METRICS[kind], "selected_step": best.step, "selected_score": best.score,
             "selected_action_mse": best.action_mse,
+            "selected_critic_prefers_demo": best.critic_prefers_demo,
             "checkpoints": [score.to_json() for score in scores]}
   os.makedirs(out_dir, exist_ok=True)
   with open(os.path.join(out_dir, SELECTION_FILE), "w", encoding="utf-8") as file:
@@ -347,7 +361,8 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
                      f"{list(BC_METRICS)}")
   if kind != "cql" and bc_metric == "last":
     record = {"metric": None, "selected_step": steps[-1], "selected_score": None,
-              "selected_action_mse": None, "checkpoints": [],
+              "selected_action_mse": None, "selected_critic_prefers_demo": None,
+              "checkpoints": [],
               "reason": "config.selection.bc_metric is 'last'"}
     with open(os.path.join(phase_dir, SELECTION_FILE), "w", encoding="utf-8") as file:
       json.dump(record, file, indent=1)

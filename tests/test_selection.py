@@ -88,6 +88,20 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   # the policy as it was).
   expected_mse = heldout_action_mse(cql, state, trajectories, config)
   assert [score.action_mse for score in scores] == pytest.approx([expected_mse] * 2, rel=1e-5)
+  # And the share of steps at which the critic ranks the demonstrated action above the actor's.
+  fractions = []
+  for score in scores:
+    checkpoint = states[score.step]
+    demo_q, actor_q = [], []
+    for t in trajectories:
+      actor_actions = cql.sample_actions(checkpoint, t.images, t.states, t.tasks, config=config)
+      for q, actions in ((demo_q, t.actions), (actor_q, actor_actions)):
+        q.append(cql.q_values(checkpoint, t.images, t.states, t.tasks, actions,
+                              config=config).min(axis=0))
+    expected = np.mean(np.concatenate(demo_q) > np.concatenate(actor_q))
+    fractions.append(expected)
+    assert score.critic_prefers_demo == pytest.approx(expected)
+  assert any(0 < fraction < 1 for fraction in fractions)  # a mixed ranking: direction checked
 
   best = selection.select_best(scores)
   record = selection.write_selection(str(tmp_path / "selection"), scores, best)
@@ -96,6 +110,7 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   assert stored["selected_step"] == best.step == record["selected_step"]
   assert stored["metric"] == selection.METRICS["cql"]
   assert stored["selected_action_mse"] == pytest.approx(expected_mse, rel=1e-5)
+  assert stored["selected_critic_prefers_demo"] == best.critic_prefers_demo
   with open(tmp_path / "selection" / selection.PLOT_FILE, "rb") as file:
     assert file.read(8) == b"\x89PNG\r\n\x1a\n"
 

@@ -318,6 +318,8 @@ def test_an_experiment_runs_from_its_config(tmp_path):
   result = evaluation.run(config, workdir)
   assert result["step"] == record["selected_step"] and result["tasks"][0]["task"] == bin_sort
   assert result["heldout_action_mse"] == record["selected_action_mse"]
+  assert result["critic_prefers_demo"] == record["selected_critic_prefers_demo"]
+  assert 0.0 <= result["critic_prefers_demo"] <= 1.0
   assert 0.0 <= result["success_rate"] <= 1.0 and len(result["tasks"][0]["video_paths"]) == 1
   assert result["selection_vs_success"]["steps"] == [6, 8]
   # 2-step episodes cannot sort both objects: rho over all-failing checkpoints is undefined.
@@ -391,11 +393,13 @@ def test_tensorboard_events_read_back_with_tensorflow(tmp_path):
 def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   from ptr_jax import reproduce
 
-  def record(method, seed, successes, score, task="sort both", mse=None):
+  def record(method, seed, successes, score, task="sort both", mse=None, prefers=None):
     return {"method": method, "seed": seed, "success_rate": successes / 10,
             "tasks": [{"task": task, "success_rate": successes / 10, "num_episodes": 10}],
-            "selection_score": score, "heldout_action_mse": mse, "wall_seconds": 60.0}
-  records = [record("ptr", 0, 3, 0.5, mse=0.2), record("ptr", 1, 5, 0.7, mse=0.4),
+            "selection_score": score, "heldout_action_mse": mse, "critic_prefers_demo": prefers,
+            "wall_seconds": 60.0}
+  records = [record("ptr", 0, 3, 0.5, mse=0.2, prefers=0.9),
+             record("ptr", 1, 5, 0.7, mse=0.4, prefers=0.7),
              record("ptr", 2, 4, 0.6), record("bc_finetune", 0, 1, None)]
   rows = reproduce.aggregate(records)
   assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
@@ -408,13 +412,15 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert np.isnan(bc["ci95_half_width"]) and bc["selection_score"] is None
   # The held-out action MSE: the mean over the seeds that recorded one.
   assert ptr["heldout_action_mse"] == pytest.approx(0.3) and bc["heldout_action_mse"] is None
+  assert ptr["critic_prefers_demo"] == pytest.approx(0.8) and bc["critic_prefers_demo"] is None
   assert ptr["selected_steps"] == [None] * 3  # these records name no step
   path = reproduce.write_report(rows, str(tmp_path), title="test table", scale="unit test",
                                 paper={"ptr": (17.41, 1.77)})
   text = open(path).read()
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
-  # Selection score, no every-checkpoint evaluation, held-out action MSE.
-  assert "| 0.600 | n/a | 0.300 |" in text and "minus their held-out action MSE" in text
+  # Selection score, no every-checkpoint evaluation, held-out action MSE, critic preference.
+  assert "| 0.600 | n/a | 0.300 | 80 |" in text and "| n/a | n/a | n/a | n/a |" in text
+  assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
   # A method evaluated on other tasks than the suite's target is marked, and the paper's numbers
@@ -510,8 +516,8 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   reproduce.report_table(table, str(tmp_path))
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
-  # rho(score, success) of the one measured seed; no held-out action MSE in these records.
-  assert "| 1.000 | n/a | 6000 + 3000 |" in text
+  # rho(score, success) of the one measured seed; no held-out action MSE or critic preference.
+  assert "| 1.000 | n/a | n/a | 6000 + 3000 |" in text
   assert "Selected checkpoints (step, per seed): ptr 3000; bc_finetune n/a." in text
   # The launcher prints strict JSON lines: one seed's undefined interval is null, not NaN.
   result = subprocess.run(
