@@ -44,6 +44,7 @@ import os
 from typing import Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import tqdm
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -142,15 +143,16 @@ def _compiled_measures(config_json: str, measures: tuple[str, ...]):
 
   def fn(state, images, states, tasks, actions):
     values = {}
-    if "q" in measures:
-      values["q"] = cql.q_values(state, images, states, tasks, actions, config=config).min(axis=0)
     if "action_mse" in measures or "q_actor" in measures:
       predicted = sample_actions(state, images, states, tasks, config=config)
     if "action_mse" in measures:
       values["action_mse"] = ((predicted - actions) ** 2).mean(axis=-1)
-    if "q_actor" in measures:
-      values["q_actor"] = cql.q_values(state, images, states, tasks, predicted,
-                                       config=config).min(axis=0)
+    if "q_actor" in measures:  # both action sets on one encoding of the images
+      q = cql.q_values(state, images, states, tasks, jnp.stack([actions, predicted]),
+                       config=config).min(axis=0)
+      values["q"], values["q_actor"] = q[0], q[1]
+    elif "q" in measures:
+      values["q"] = cql.q_values(state, images, states, tasks, actions, config=config).min(axis=0)
     return values
   return jax.jit(fn)
 

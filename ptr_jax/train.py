@@ -478,23 +478,21 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
     return make
 
   clock_start = time.perf_counter()
-  initial = [_initial_state(run.config, run.workdir, phase, run.data, mixer_factory(run.data),
-                            run.init_workdir, run.frozen_agent, mesh) for run in runs]
-  seconds_before = [seconds for *_, seconds in initial]
+  states, mixers, inits, seconds_before = zip(*[
+      _initial_state(run.config, run.workdir, phase, run.data, mixer_factory(run.data),
+                     run.init_workdir, run.frozen_agent, mesh) for run in runs])
 
   def train_seconds(index: int) -> float:  # the phase's wall time, earlier invocations included
     return seconds_before[index] + time.perf_counter() - clock_start
 
-  start_steps = {int(jax.device_get(state.step)) for state, *_ in initial}
+  start_steps = {int(jax.device_get(state.step)) for state in states}
   if len(start_steps) > 1:
     raise ValueError(f"train_seeds: the runs are at different steps {sorted(start_steps)}; "
                      "resume them one by one with train() first")
   start_step = start_steps.pop()
-  mixers = [mixer for _, mixer, _, _ in initial]
-  inits = [init for _, _, init, _ in initial]
   end_step = (inits[0]["step"] if inits[0] else 0) + phase_config.num_steps
   metadata = [_metadata(run.config, phase, run.data, init) for run, init in zip(runs, inits)]
-  state = stack_trees([state for state, *_ in initial]) if vmapped else initial[0][0]
+  state = stack_trees(states) if vmapped else states[0]
   update = compiled_update(config.agent, mesh, state, num_seeds=len(runs) if vmapped else 0)
   max_to_keep = phase_config.max_to_keep or None
   first_bad_step = None

@@ -241,10 +241,16 @@ def sample_actions(state: AgentState, images, states, tasks, rng=None, *, config
 
 
 def q_values(state: AgentState, images, states, tasks, actions, *, config, target: bool = False):
-  """Q (num_qs, B) of given actions, no augmentation (checkpoint selection, AW-BC, analysis)."""
+  """Q (num_qs, B) of given (B, A) actions, no augmentation (checkpoint selection, AW-BC,
+  analysis); for S action sets (S, B, A), Q (num_qs, S, B) from one encoding of the images."""
   critic = common.make_critic(config, train=False)
   params = (state.target_params if target else state.params)["critic"]
   stats = (state.target_batch_stats if target else state.batch_stats)["critic"]
-  q, _ = common.apply(critic, params, stats, jnp.asarray(images, jnp.float32) / 255.0, tasks,
-                      actions, common.critic_states(config, states))
+  images = jnp.asarray(images, jnp.float32) / 255.0
+  if actions.ndim == 3:
+    embeddings, _ = common.apply(critic, params, stats, images, method=type(critic).encode)
+    return _decode(critic, params, stats, embeddings, tasks, actions,
+                   common.critic_states(config, states), config)
+  q, _ = common.apply(critic, params, stats, images, tasks, actions,
+                      common.critic_states(config, states))
   return q
