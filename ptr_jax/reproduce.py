@@ -44,8 +44,11 @@ CURVES_FILE = "training.png"
 SELECTION_PLOT_FILE = "selection_vs_success.png"
 ROLLOUTS_FILE = "rollouts.png"
 ROLLOUT_FRAMES = 10  # frames per method in rollouts.png, evenly spaced over the episode
-# The training curves of the report: a CQL method's Q(s, a_data) and a BC method's loss.
-CURVE_METRICS = (("train/q_data", "CQL: mean Q(s, a_data)"), ("train/bc_loss", "BC: loss"))
+# The training curves of the report: a CQL method's Q(s, a_data) and the share of its actor's
+# deterministic action dimensions at the bounds (saturated tanh), and a BC method's loss.
+CURVE_METRICS = (("train/q_data", "CQL: mean Q(s, a_data)"),
+                 ("train/actor_at_bound", "CQL: actor's actions at the bounds (share)"),
+                 ("train/bc_loss", "BC: loss"))
 
 
 def run_method_seed(config, workdir: str, *, progress: bool = True) -> dict:

@@ -126,6 +126,26 @@ def test_update_moves_targets_by_polyak_rate(cql_setup, batch):
   assert int(new_state.step) == 1
 
 
+def test_saturation_metrics_count_actions_at_the_bounds(cql_setup, batch):
+  """actor_at_bound: the share of tanh(mean) within 0.01 of +-1; data_at_bound: the batch's."""
+  config, state = cql_setup
+  update = jitted_update(cql, config, donate=True)
+  # The data's gripper at its bounds (1 of 7 dimensions), the other dimensions inside.
+  actions = np.full_like(batch.actions, 0.5)
+  actions[:, -1] = np.where(np.arange(actions.shape[0]) % 2, 1.0, -1.0)
+  batch = batch._replace(actions=actions)
+  for bias, expected in ((10.0, 1.0), (0.0, 0.0)):  # tanh(10) = 1 - 4e-9; tanh(0) = 0
+    params = dict(state.params)
+    mean_layer = params["policy"]["mean_layer"]
+    params["policy"] = {**params["policy"], "mean_layer": {
+        "kernel": jnp.zeros_like(mean_layer["kernel"]),
+        "bias": jnp.full_like(mean_layer["bias"], bias)}}
+    test_state = jax.tree.map(lambda x: x.copy(), state.replace(params=params))
+    _, metrics = update(test_state, batch)
+    assert float(metrics["actor_at_bound"]) == expected
+    np.testing.assert_allclose(float(metrics["data_at_bound"]), 1 / 7, rtol=1e-6)
+
+
 def test_step_compiles_once_and_donates(batch):
   config = tiny_cql_config()
   update = jitted_update(cql, config, donate=True)

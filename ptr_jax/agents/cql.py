@@ -26,6 +26,13 @@ from ptr_jax.networks import TanhGaussian
 from ptr_jax.types import Batch
 
 
+def _at_bound(actions, margin: float = 0.01):
+  """The share of action dimensions within `margin` of the [-1, 1] bounds: for the actor's
+  deterministic tanh(mean) a saturated policy, whose gradient through tanh vanishes, next to the
+  data's share (a binary gripper sits at the bounds by design)."""
+  return (jnp.abs(actions) > 1.0 - margin).mean()
+
+
 def _target_entropy(config, action_dim: int) -> float:
   return config.target_entropy or -float(action_dim)
 
@@ -194,7 +201,9 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
   metrics = dict(critic_loss=critic_loss, bellman_loss=critic_info["bellman"], cql_gap=gap.mean(),
                  actor_loss=terms["actor"], temperature_loss=terms["temperature"],
                  q_data=q_data.mean(), q_actor=q_actor.mean(), entropy=-log_probs.mean(),
-                 policy_std=jnp.exp(log_std).mean(), temperature=temperature, alpha=p.alpha,
+                 policy_std=jnp.exp(log_std).mean(),
+                 actor_at_bound=_at_bound(jnp.tanh(mean)), data_at_bound=_at_bound(batch.actions),
+                 temperature=temperature, alpha=p.alpha,
                  target_q=p.target_q.mean(), reward=batch.rewards.mean())
   if _cql_active(config):
     metrics.update(q_uniform=q_all[:, 1:1 + num_samples].mean(),
