@@ -464,6 +464,14 @@ def test_table_methods_and_step_counts_come_from_the_command_line():
   assert joint.pretrain.num_steps == 9000 and not joint.finetune.enabled
   # A single-phase run saves as many checkpoints as fine-tuning does.
   assert joint.pretrain.checkpoint_every == 9000 // ptr_sim.FINETUNE_CHECKPOINTS
+  # The step counts reach the methods at the small scales too, with the scale's cadence.
+  quickstart = ptr_sim.get_config("table,quickstart")
+  assert quickstart.runs.ptr.copy_and_resolve_references().finetune.num_steps == 200
+  quickstart.pretrain_steps, quickstart.finetune_steps = 1200, 800
+  ptr = quickstart.runs.ptr.copy_and_resolve_references()
+  assert (ptr.pretrain.num_steps, ptr.finetune.num_steps) == (1200, 800)
+  assert (ptr.pretrain.checkpoint_every, ptr.finetune.checkpoint_every) == (1200, 200)
+  assert quickstart.runs.bc_joint.copy_and_resolve_references().pretrain.num_steps == 2000
 
 
 def test_table_awbc_weights_with_the_tables_ptr_run_and_agent():

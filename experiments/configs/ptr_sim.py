@@ -78,35 +78,45 @@ FULL_FINETUNE_STEPS = 6_000
 FINETUNE_CHECKPOINTS = 10  # fine-tuning checkpoints scored for selection (full scale)
 
 
+# Each scale's phase lengths and, as divisors of them, its checkpoint cadence: (pretrain steps,
+# finetune steps, pretrain checkpoints, finetune checkpoints). A table's --config.pretrain_steps /
+# finetune_steps replace the first two at any scale; the cadence follows them.
+SCHEDULES = {"full": (FULL_PRETRAIN_STEPS, FULL_FINETUNE_STEPS, 4, FINETUNE_CHECKPOINTS),
+             "quickstart": (300, 200, 1, 4),
+             "smoke": (methods.SMOKE_SCHEDULE["pretrain_steps"],
+                       methods.SMOKE_SCHEDULE["finetune_steps"], 2, 2)}
+
+
 def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data",
                   num_episodes=None, quickstart: bool = False, pretrain_steps=None,
                   finetune_steps=None) -> ml_collections.ConfigDict:
   """One method's experiment config. data_dir / num_episodes / pretrain_steps / finetune_steps
-  may be FieldReferences that a table config shares between its methods (the step counts apply
-  at full scale; fine-tuning saves FINETUNE_CHECKPOINTS checkpoints). quickstart: smoke-sized
-  data, small networks and a few hundred steps (the `make quickstart` scale: minutes on 2 CPU
-  cores)."""
+  may be FieldReferences that a table config shares between its methods (None: the scale's
+  SCHEDULES entry; the checkpoint cadence is the scale's share of the step counts, and
+  single-phase methods train for their sum). quickstart: smoke-sized data, small networks and a
+  few hundred steps (the `make quickstart` scale: minutes on 2 CPU cores)."""
   agent = cql_agent(smoke)
+  scale = "quickstart" if quickstart else "smoke" if smoke else "full"
+  default_pretrain, default_finetune, pretrain_checkpoints, finetune_checkpoints = SCHEDULES[scale]
+  pretrain_steps = default_pretrain if pretrain_steps is None else pretrain_steps
+  finetune_steps = default_finetune if finetune_steps is None else finetune_steps
+  schedule = dict(pretrain_steps=pretrain_steps, finetune_steps=finetune_steps,
+                  pretrain_checkpoint_every=pretrain_steps // pretrain_checkpoints,
+                  finetune_checkpoint_every=finetune_steps // finetune_checkpoints)
   if quickstart:
     agent.encoder.num_filters = 16
     agent.encoder.embed_dim = 64
     agent.critic.hidden_dims = (128, 128)
     agent.policy.hidden_dims = (128, 128)
-    config = methods.experiment_config(
-        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=300,
-        finetune_steps=200, batch_size=32, tau=0.9, log_every=50, pretrain_checkpoint_every=300,
-        finetune_checkpoint_every=50)
-  elif smoke:
     config = methods.experiment_config(method, cql_agent=agent, architecture=ARCHITECTURE,
-                                       **methods.SMOKE_SCHEDULE)
-  else:
-    pretrain_steps = FULL_PRETRAIN_STEPS if pretrain_steps is None else pretrain_steps
-    finetune_steps = FULL_FINETUNE_STEPS if finetune_steps is None else finetune_steps
+                                       batch_size=32, tau=0.9, log_every=50, **schedule)
+  elif smoke:
     config = methods.experiment_config(
-        method, cql_agent=agent, architecture=ARCHITECTURE, pretrain_steps=pretrain_steps,
-        finetune_steps=finetune_steps, batch_size=64, tau=0.9, log_every=200,
-        pretrain_checkpoint_every=pretrain_steps // 4,
-        finetune_checkpoint_every=finetune_steps // FINETUNE_CHECKPOINTS)
+        method, cql_agent=agent, architecture=ARCHITECTURE,
+        **{**methods.SMOKE_SCHEDULE, **schedule})
+  else:
+    config = methods.experiment_config(method, cql_agent=agent, architecture=ARCHITECTURE,
+                                       batch_size=64, tau=0.9, log_every=200, **schedule)
   if smoke:
     methods.shrink_bc_policy(config, agent.policy.hidden_dims)
 
@@ -157,9 +167,11 @@ def table_config(suite: str, smoke: bool, quickstart: bool = False) -> ml_collec
   table.data_dir = ml_collections.FieldReference("runs/sim_data")
   table.num_episodes = ml_collections.FieldReference(
       20 if quickstart else 4 if smoke else 100)
-  # Full scale only: every method's phase lengths (single-phase methods train for the sum).
-  table.pretrain_steps = ml_collections.FieldReference(FULL_PRETRAIN_STEPS)
-  table.finetune_steps = ml_collections.FieldReference(FULL_FINETUNE_STEPS)
+  # Every method's phase lengths at this scale (single-phase methods train for the sum).
+  default_pretrain, default_finetune, _, _ = SCHEDULES[
+      "quickstart" if quickstart else "smoke" if smoke else "full"]
+  table.pretrain_steps = ml_collections.FieldReference(default_pretrain)
+  table.finetune_steps = ml_collections.FieldReference(default_finetune)
   table.runs = ml_collections.ConfigDict({
       method: method_config(method, suite, smoke, table.get_ref("data_dir"),
                             table.get_ref("num_episodes"), quickstart=quickstart,
