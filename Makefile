@@ -20,7 +20,11 @@ $(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 	@test -x "$(PYTHON)" || (echo "Python 3.12 not found at $(PYTHON); set PYTHON=/path/to/python3.12" && exit 1)
 	$(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
-	$(VPY) -m pip install -q -c constraints.txt -e ".[tf,test]"
+	# --no-compile: byte-compiling every installed file (TensorFlow's thousands) took half of
+	# the install; Python compiles only the modules a run imports, on first import (2-core CPU
+	# machine, 2026-12-20: install 184 -> 87 s, the first import of TF, jax, flax, orbax,
+	# mujoco and tfds 15 -> 44 s; NOTES.md, session 23).
+	$(VPY) -m pip install -q --no-compile -c constraints.txt -e ".[tf,test]"
 	touch $(STAMP)
 
 # Two pytest workers (pytest-xdist): XLA's CPU compiles are single-threaded, so two processes
