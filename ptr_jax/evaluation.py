@@ -27,18 +27,24 @@ def selected_step(phase_dir: str) -> tuple[int, float | None]:
   return _selected(phase_dir)[:2]
 
 
-def _selected(phase_dir: str) -> tuple[int, float | None, float | None, float | None]:
-  """`selected_step` plus the selected checkpoint's held-out action MSE and (CQL) the fraction of
-  held-out steps where its critic prefers the demonstrated action to the actor's (None when
-  unscored)."""
+# eval.json's names for the selected checkpoint's held-out measures in selection.json.
+_HELDOUT_MEASURES = {"heldout_action_mse": "selected_action_mse",
+                     "heldout_action_mse_per_dim": "selected_action_mse_per_dim",
+                     "critic_prefers_demo": "selected_critic_prefers_demo"}
+
+
+def _selected(phase_dir: str) -> tuple[int, float | None, dict]:
+  """`selected_step` plus the selected checkpoint's held-out measures: its action MSE, overall
+  and per action dimension, and (CQL) the fraction of held-out steps where its critic prefers
+  the demonstrated action to the actor's (None when unscored)."""
   record = _selection_record(phase_dir)
   if record is not None:
     return (int(record["selected_step"]), record["selected_score"],
-            record.get("selected_action_mse"), record.get("selected_critic_prefers_demo"))
+            {name: record.get(key) for name, key in _HELDOUT_MEASURES.items()})
   step = checkpoints.latest_step(phase_dir)
   if step is None:
     raise FileNotFoundError(f"no checkpoint in {checkpoints.checkpoint_dir(phase_dir)}")
-  return step, None, None, None
+  return step, None, dict.fromkeys(_HELDOUT_MEASURES)
 
 
 def _selection_record(phase_dir: str) -> dict | None:
@@ -116,11 +122,10 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   """
   from ptr_jax import train  # pylint: disable=import-outside-toplevel
   phase_dir = train.last_phase_workdir(workdir)
-  step, score, heldout_mse, prefers_demo = _selected(phase_dir)
+  step, score, heldout = _selected(phase_dir)
   start = time.perf_counter()
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
-            "step": step, "selection_score": score, "heldout_action_mse": heldout_mse,
-            "critic_prefers_demo": prefers_demo,
+            "step": step, "selection_score": score, **heldout,
             **evaluate_checkpoint(config, phase_dir, step, videos=True, progress=progress)}
   if config.eval.every_checkpoint:
     record["selection_vs_success"] = _selection_vs_success(config, phase_dir, step,

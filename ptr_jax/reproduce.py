@@ -133,6 +133,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
     scores = [run["selection_score"] for run in runs if run["selection_score"] is not None]
     errors = [run["heldout_action_mse"] for run in runs
               if run.get("heldout_action_mse") is not None]
+    per_dim = [run["heldout_action_mse_per_dim"] for run in runs
+               if run.get("heldout_action_mse_per_dim") is not None]
     prefers_demo = [run["critic_prefers_demo"] for run in runs
                     if run.get("critic_prefers_demo") is not None]
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
@@ -144,6 +146,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_score": float(np.mean(scores)) if scores else None,
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         "heldout_action_mse": float(np.mean(errors)) if errors else None,
+        "heldout_action_mse_per_dim": (np.mean(per_dim, axis=0).tolist() if per_dim else None),
         "critic_prefers_demo": float(np.mean(prefers_demo)) if prefers_demo else None,
         "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
@@ -179,8 +182,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   lines = [f"# {title}", "",
            f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
-           "| episodes | selection score | rho(score, success) | held-out action MSE "
-           "| critic prefers demo % | training steps | wall time / seed |",
+           "| episodes | selection score | rho(score, success) "
+           "| held-out action MSE (last dimension) | critic prefers demo % | training steps "
+           "| wall time / seed |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]
 
   def number(value):
@@ -188,6 +192,10 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
 
   def percent_or_na(value):
     return "n/a" if value is None else f"{100 * value:.0f}"
+
+  def mse(row):  # with the last dimension's (WidowX's gripper) in brackets when recorded
+    per_dim = row.get("heldout_action_mse_per_dim")
+    return number(row.get("heldout_action_mse")) + (f" ({per_dim[-1]:.2f})" if per_dim else "")
   other_tasks = [row for row in rows
                  if target_tasks and row.get("tasks") and list(row["tasks"]) != list(target_tasks)]
   for row in rows:
@@ -198,7 +206,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"[{100 * low:.1f}, {100 * high:.1f}] | "
                  f"{row['episodes']} | {number(row['selection_score'])} | "
                  f"{number(row['selection_vs_success'])} | "
-                 f"{number(row.get('heldout_action_mse'))} | "
+                 f"{mse(row)} | "
                  f"{percent_or_na(row.get('critic_prefers_demo'))} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
                  f"{row['wall_seconds'] / 60:.1f} min |")
@@ -206,7 +214,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "methods the mean Spearman rho between Q(s_t, a_t) and t over held-out target "
             "demos; for BC methods minus their held-out action MSE (the paper's BC selection). "
             "Held-out action MSE: the selected policy's deterministic actions against the "
-            "demonstrated ones (normalised to [-1, 1]) on those demos. Critic prefers demo % "
+            "demonstrated ones (normalised to [-1, 1]) on those demos, mean over the action "
+            "dimensions, and in brackets that of the last dimension alone (the gripper's +-1 "
+            "command on the WidowX: a wrong sign costs 4). Critic prefers demo % "
             "(CQL methods): the share of those demos' steps at which the selected critic "
             "values the demonstrated action above its actor's deterministic one; high with a "
             "poor action MSE, the actor falls short of what its critic ranks first."]

@@ -117,7 +117,9 @@ class CheckpointScore:
   critic_prefers_demo (CQL only): the fraction of held-out steps at which the critic values the
   demonstrated action above the actor's deterministic one, Q(s, a_demo) > Q(s, a_actor). High
   with a poor action MSE, the actor is not reaching what its critic ranks first; low, the critic
-  itself ranks the actor's actions above the demonstrations'."""
+  itself ranks the actor's actions above the demonstrations'. action_mse_per_dim: the held-out
+  MSE of each action dimension (mean over trajectories; their mean is action_mse), which tells
+  the arm's error from the gripper's (WidowX's last dimension, a +-1 command)."""
 
   step: int
   score: float
@@ -125,28 +127,30 @@ class CheckpointScore:
   q_curves: list[np.ndarray]
   action_mse: float | None = None
   critic_prefers_demo: float | None = None
+  action_mse_per_dim: list[float] | None = None
 
   def to_json(self) -> dict:
     return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
             "q_curves": [curve.tolist() for curve in self.q_curves],
-            "action_mse": self.action_mse, "critic_prefers_demo": self.critic_prefers_demo}
+            "action_mse": self.action_mse, "action_mse_per_dim": self.action_mse_per_dim,
+            "critic_prefers_demo": self.critic_prefers_demo}
 
 
 @functools.lru_cache(maxsize=None)
 def _compiled_measures(config_json: str, measures: tuple[str, ...]):
-  """jit of (state, images, states, tasks, actions) -> {measure: (B,) per-step values} for the
-  `measures` asked: "q", the ensemble minimum of Q(s, a); "action_mse", the deterministic
-  policy's squared action error, mean over the action dimensions; "q_actor", the ensemble minimum
-  of Q at the deterministic policy's action."""
+  """jit of (state, images, states, tasks, actions) -> {measure: per-step values} for the
+  `measures` asked: "q", the ensemble minimum of Q(s, a), (B,); "action_se", the deterministic
+  policy's squared action error per action dimension, (B, A); "q_actor", the ensemble minimum
+  of Q at the deterministic policy's action, (B,)."""
   config = checkpoints.config_from_json(json.loads(config_json))
   sample_actions = agents.get_agent(config.kind).sample_actions
 
   def fn(state, images, states, tasks, actions):
     values = {}
-    if "action_mse" in measures or "q_actor" in measures:
+    if "action_se" in measures or "q_actor" in measures:
       predicted = sample_actions(state, images, states, tasks, config=config)
-    if "action_mse" in measures:
-      values["action_mse"] = ((predicted - actions) ** 2).mean(axis=-1)
+    if "action_se" in measures:
+      values["action_se"] = (predicted - actions) ** 2
     if "q_actor" in measures:  # both action sets on one encoding of the images
       q = cql.q_values(state, images, states, tasks, jnp.stack([actions, predicted]),
                        config=config).min(axis=0)
@@ -182,7 +186,7 @@ class _Heldout:
 
   def measure(self, state: AgentState, agent_config,
               measures: tuple[str, ...]) -> dict[str, list[np.ndarray]]:
-    """{measure: (T_i,) arrays, one per trajectory} of `state`."""
+    """{measure: (T_i, ...) arrays, one per trajectory} of `state`."""
     fn = _compiled_measures(agent_config.to_json_best_effort(sort_keys=True), measures)
     values = jax.device_get([fn(state, *chunk) for chunk in self.chunks])
     split_at = np.cumsum(self.lengths)[:-1]
@@ -203,8 +207,8 @@ def action_errors(state: AgentState, trajectories: Sequence[Batch], *, agent_con
                   chunk_size: int = 256) -> list[np.ndarray]:
   """The deterministic policy's squared action error, mean over the action dimensions, at every
   step of every trajectory: (T_i,) arrays, in the normalised [-1, 1] action space."""
-  return _Heldout.put(trajectories, chunk_size).measure(
-      state, agent_config, ("action_mse",))["action_mse"]
+  return [errors.mean(axis=-1) for errors in _Heldout.put(trajectories, chunk_size).measure(
+      state, agent_config, ("action_se",))["action_se"]]
 
 
 def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
@@ -229,23 +233,24 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   template = checkpoints.abstract_state(agent_config, vocab_size=vocab_size,
                                         image_size=int(metadata["image_size"]))
   heldout = _Heldout.put(trajectories)
-  measures = ("q", "action_mse", "q_actor") if agent_config.kind == "cql" else ("action_mse",)
+  measures = ("q", "action_se", "q_actor") if agent_config.kind == "cql" else ("action_se",)
   scores = []
   for step in tqdm.tqdm(sorted(steps), desc="score checkpoints", disable=not progress,
                         dynamic_ncols=True):
     state, _, _ = checkpoints.restore(workdir, template, step=step)
     measured = heldout.measure(state, agent_config, measures)
-    errors = [float(error.mean()) for error in measured["action_mse"]]
-    action_mse = float(np.mean(errors))
+    per_dim = np.mean([errors.mean(axis=0) for errors in measured["action_se"]], axis=0)
+    errors = [float(error.mean()) for error in measured["action_se"]]
+    action_mse, per_dim = float(np.mean(errors)), [float(error) for error in per_dim]
     if agent_config.kind == "cql":
       score, per_trajectory = selection_score(measured["q"])
       prefers_demo = float(np.mean(np.concatenate(measured["q"])
                                    > np.concatenate(measured["q_actor"])))
       scores.append(CheckpointScore(step, score, per_trajectory, measured["q"], action_mse,
-                                    prefers_demo))
+                                    prefers_demo, per_dim))
     else:
       scores.append(CheckpointScore(step, -action_mse, [-error for error in errors], [],
-                                    action_mse))
+                                    action_mse, action_mse_per_dim=per_dim))
   return scores
 
 
@@ -332,6 +337,7 @@ def write_selection(out_dir: str, scores: Sequence[CheckpointScore], best: Check
                      f"{sorted(METRICS)}")
   record = {"metric": METRICS[kind], "selected_step": best.step, "selected_score": best.score,
             "selected_action_mse": best.action_mse,
+            "selected_action_mse_per_dim": best.action_mse_per_dim,
             "selected_critic_prefers_demo": best.critic_prefers_demo,
             "checkpoints": [score.to_json() for score in scores]}
   os.makedirs(out_dir, exist_ok=True)
@@ -363,7 +369,8 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
                      f"{list(BC_METRICS)}")
   if kind != "cql" and bc_metric == "last":
     record = {"metric": None, "selected_step": steps[-1], "selected_score": None,
-              "selected_action_mse": None, "selected_critic_prefers_demo": None,
+              "selected_action_mse": None, "selected_action_mse_per_dim": None,
+              "selected_critic_prefers_demo": None,
               "checkpoints": [],
               "reason": "config.selection.bc_metric is 'last'"}
     with open(os.path.join(phase_dir, SELECTION_FILE), "w", encoding="utf-8") as file:

@@ -88,6 +88,12 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   # the policy as it was).
   expected_mse = heldout_action_mse(cql, state, trajectories, config)
   assert [score.action_mse for score in scores] == pytest.approx([expected_mse] * 2, rel=1e-5)
+  # Per action dimension: the mean over trajectories of each dimension's squared error.
+  expected_per_dim = np.mean([((np.asarray(cql.sample_actions(
+      state, t.images, t.states, t.tasks, config=config)) - t.actions) ** 2).mean(axis=0)
+                              for t in trajectories], axis=0)
+  assert scores[0].action_mse_per_dim == pytest.approx(expected_per_dim, rel=1e-5)
+  assert np.mean(scores[0].action_mse_per_dim) == pytest.approx(scores[0].action_mse)
   # And the share of steps at which the critic ranks the demonstrated action above the actor's.
   fractions = []
   for score in scores:
@@ -111,6 +117,7 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   assert stored["metric"] == selection.METRICS["cql"]
   assert stored["selected_action_mse"] == pytest.approx(expected_mse, rel=1e-5)
   assert stored["selected_critic_prefers_demo"] == best.critic_prefers_demo
+  assert stored["selected_action_mse_per_dim"] == best.action_mse_per_dim
   with open(tmp_path / "selection" / selection.PLOT_FILE, "rb") as file:
     assert file.read(8) == b"\x89PNG\r\n\x1a\n"
 
