@@ -16,15 +16,18 @@ system-deps:
 	  else echo "install libegl1 libopengl0 libegl-mesa0 libgl1-mesa-dri for headless rendering"; exit 1; fi; \
 	fi
 
+# pip byte-compiles the installed files (TensorFlow's thousands) on one core: half of the install.
+# compileall does it on every core instead. (It must be done: these machines set
+# PYTHONDONTWRITEBYTECODE, so without .pyc files every process compiles what it imports, 44 s
+# instead of 15 s for TF, jax, flax, orbax, mujoco and tfds.) Files that do not compile (test
+# data in some packages) are left as they are. 2-core CPU machine, 2026-12-20: 184 s -> 87 +
+# 72 s (NOTES.md, session 23).
 $(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 	@test -x "$(PYTHON)" || (echo "Python 3.12 not found at $(PYTHON); set PYTHON=/path/to/python3.12" && exit 1)
 	$(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
-	# --no-compile: byte-compiling every installed file (TensorFlow's thousands) took half of
-	# the install; Python compiles only the modules a run imports, on first import (2-core CPU
-	# machine, 2026-12-20: install 184 -> 87 s, the first import of TF, jax, flax, orbax,
-	# mujoco and tfds 15 -> 44 s; NOTES.md, session 23).
 	$(VPY) -m pip install -q --no-compile -c constraints.txt -e ".[tf,test]"
+	-$(VPY) -m compileall -qq -j 0 $(VENV)/lib
 	touch $(STAMP)
 
 # Two pytest workers (pytest-xdist): XLA's CPU compiles are single-threaded, so two processes

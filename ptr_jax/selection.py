@@ -239,9 +239,9 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
                         dynamic_ncols=True):
     state, _, _ = checkpoints.restore(workdir, template, step=step)
     measured = heldout.measure(state, agent_config, measures)
-    per_dim = np.mean([errors.mean(axis=0) for errors in measured["action_se"]], axis=0)
     errors = [float(error.mean()) for error in measured["action_se"]]
-    action_mse, per_dim = float(np.mean(errors)), [float(error) for error in per_dim]
+    action_mse = float(np.mean(errors))
+    per_dim = np.mean([error.mean(axis=0) for error in measured["action_se"]], axis=0).tolist()
     if agent_config.kind == "cql":
       score, per_trajectory = selection_score(measured["q"])
       prefers_demo = float(np.mean(np.concatenate(measured["q"])
