@@ -27,10 +27,10 @@ def selected_step(phase_dir: str) -> tuple[int, float | None]:
   return _selected(phase_dir)[:2]
 
 
-# eval.json's names for the selected checkpoint's held-out measures in selection.json.
-_HELDOUT_MEASURES = {"heldout_action_mse": "selected_action_mse",
-                     "heldout_action_mse_per_dim": "selected_action_mse_per_dim",
-                     "critic_prefers_demo": "selected_critic_prefers_demo"}
+# eval.json's names for the selected checkpoint's held-out measures (selection.SELECTED_MEASURES).
+_HELDOUT_MEASURES = {"heldout_action_mse": "action_mse",
+                     "heldout_action_mse_per_dim": "action_mse_per_dim",
+                     "critic_prefers_demo": "critic_prefers_demo"}
 
 
 def _selected(phase_dir: str) -> tuple[int, float | None, dict]:
@@ -40,7 +40,7 @@ def _selected(phase_dir: str) -> tuple[int, float | None, dict]:
   record = _selection_record(phase_dir)
   if record is not None:
     return (int(record["selected_step"]), record["selected_score"],
-            {name: record.get(key) for name, key in _HELDOUT_MEASURES.items()})
+            {name: record.get(f"selected_{key}") for name, key in _HELDOUT_MEASURES.items()})
   step = checkpoints.latest_step(phase_dir)
   if step is None:
     raise FileNotFoundError(f"no checkpoint in {checkpoints.checkpoint_dir(phase_dir)}")

@@ -130,24 +130,21 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
     successes = sum(round(task["success_rate"] * task["num_episodes"])
                     for run in runs for task in run["tasks"])
     episodes = sum(task["num_episodes"] for run in runs for task in run["tasks"])
-    scores = [run["selection_score"] for run in runs if run["selection_score"] is not None]
-    errors = [run["heldout_action_mse"] for run in runs
-              if run.get("heldout_action_mse") is not None]
-    per_dim = [run["heldout_action_mse_per_dim"] for run in runs
-               if run.get("heldout_action_mse_per_dim") is not None]
-    prefers_demo = [run["critic_prefers_demo"] for run in runs
-                    if run.get("critic_prefers_demo") is not None]
+
+    def mean_recorded(key):  # over the seeds that recorded `key` (elementwise for lists)
+      values = [run[key] for run in runs if run.get(key) is not None]
+      return np.mean(values, axis=0).tolist() if values else None
+
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
                   if (run.get("selection_vs_success") or {}).get("spearman") is not None]
     rows.append({
         "method": method, "seeds": [run["seed"] for run in runs],
         "success_rate": float(rates.mean()), "ci95_half_width": half_width,
         "pooled_wilson_95": wilson_interval(successes, episodes), "episodes": episodes,
-        "selection_score": float(np.mean(scores)) if scores else None,
+        "selection_score": mean_recorded("selection_score"),
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
-        "heldout_action_mse": float(np.mean(errors)) if errors else None,
-        "heldout_action_mse_per_dim": (np.mean(per_dim, axis=0).tolist() if per_dim else None),
-        "critic_prefers_demo": float(np.mean(prefers_demo)) if prefers_demo else None,
+        **{key: mean_recorded(key) for key in ("heldout_action_mse", "heldout_action_mse_per_dim",
+                                                "critic_prefers_demo")},
         "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),

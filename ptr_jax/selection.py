@@ -63,6 +63,8 @@ METRICS = {"cql": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out traje
            "bc": "minus the mean squared error of the deterministic policy's normalised actions "
                  "on held-out trajectories"}
 BC_METRICS = ("heldout_action_mse", "last")
+# The selected checkpoint's held-out measures that selection.json records as selected_<name>.
+SELECTED_MEASURES = ("action_mse", "action_mse_per_dim", "critic_prefers_demo")
 
 
 def ranks(values: np.ndarray) -> np.ndarray:
@@ -239,9 +241,10 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
                         dynamic_ncols=True):
     state, _, _ = checkpoints.restore(workdir, template, step=step)
     measured = heldout.measure(state, agent_config, measures)
-    errors = [float(error.mean()) for error in measured["action_se"]]
+    trajectory_dims = [error.mean(axis=0) for error in measured["action_se"]]  # (A,) each
+    errors = [float(dims.mean()) for dims in trajectory_dims]
     action_mse = float(np.mean(errors))
-    per_dim = np.mean([error.mean(axis=0) for error in measured["action_se"]], axis=0).tolist()
+    per_dim = np.mean(trajectory_dims, axis=0).tolist()
     if agent_config.kind == "cql":
       score, per_trajectory = selection_score(measured["q"])
       prefers_demo = float(np.mean(np.concatenate(measured["q"])
@@ -336,9 +339,7 @@ def write_selection(out_dir: str, scores: Sequence[CheckpointScore], best: Check
     raise ValueError(f"write_selection: unknown agent kind {kind!r}; expected one of "
                      f"{sorted(METRICS)}")
   record = {"metric": METRICS[kind], "selected_step": best.step, "selected_score": best.score,
-            "selected_action_mse": best.action_mse,
-            "selected_action_mse_per_dim": best.action_mse_per_dim,
-            "selected_critic_prefers_demo": best.critic_prefers_demo,
+            **{f"selected_{name}": getattr(best, name) for name in SELECTED_MEASURES},
             "checkpoints": [score.to_json() for score in scores]}
   os.makedirs(out_dir, exist_ok=True)
   with open(os.path.join(out_dir, SELECTION_FILE), "w", encoding="utf-8") as file:
@@ -369,8 +370,7 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
                      f"{list(BC_METRICS)}")
   if kind != "cql" and bc_metric == "last":
     record = {"metric": None, "selected_step": steps[-1], "selected_score": None,
-              "selected_action_mse": None, "selected_action_mse_per_dim": None,
-              "selected_critic_prefers_demo": None,
+              **dict.fromkeys(f"selected_{name}" for name in SELECTED_MEASURES),
               "checkpoints": [],
               "reason": "config.selection.bc_metric is 'last'"}
     with open(os.path.join(phase_dir, SELECTION_FILE), "w", encoding="utf-8") as file:

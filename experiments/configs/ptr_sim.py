@@ -87,6 +87,10 @@ SCHEDULES = {"full": (FULL_PRETRAIN_STEPS, FULL_FINETUNE_STEPS, 4, FINETUNE_CHEC
                        methods.SMOKE_SCHEDULE["finetune_steps"], 2, 2)}
 
 
+def _scale(smoke: bool, quickstart: bool) -> str:
+  return "quickstart" if quickstart else "smoke" if smoke else "full"
+
+
 def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data",
                   num_episodes=None, quickstart: bool = False, pretrain_steps=None,
                   finetune_steps=None) -> ml_collections.ConfigDict:
@@ -96,8 +100,8 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
   single-phase methods train for their sum). quickstart: smoke-sized data, small networks and a
   few hundred steps (the `make quickstart` scale: minutes on 2 CPU cores)."""
   agent = cql_agent(smoke)
-  scale = "quickstart" if quickstart else "smoke" if smoke else "full"
-  default_pretrain, default_finetune, pretrain_checkpoints, finetune_checkpoints = SCHEDULES[scale]
+  default_pretrain, default_finetune, pretrain_checkpoints, finetune_checkpoints = SCHEDULES[
+      _scale(smoke, quickstart)]
   pretrain_steps = default_pretrain if pretrain_steps is None else pretrain_steps
   finetune_steps = default_finetune if finetune_steps is None else finetune_steps
   schedule = dict(pretrain_steps=pretrain_steps, finetune_steps=finetune_steps,
@@ -168,8 +172,7 @@ def table_config(suite: str, smoke: bool, quickstart: bool = False) -> ml_collec
   table.num_episodes = ml_collections.FieldReference(
       20 if quickstart else 4 if smoke else 100)
   # Every method's phase lengths at this scale (single-phase methods train for the sum).
-  default_pretrain, default_finetune, _, _ = SCHEDULES[
-      "quickstart" if quickstart else "smoke" if smoke else "full"]
+  default_pretrain, default_finetune, _, _ = SCHEDULES[_scale(smoke, quickstart)]
   table.pretrain_steps = ml_collections.FieldReference(default_pretrain)
   table.finetune_steps = ml_collections.FieldReference(default_finetune)
   table.runs = ml_collections.ConfigDict({
