@@ -48,6 +48,7 @@ ROLLOUT_FRAMES = 10  # frames per method in rollouts.png, evenly spaced over the
 # deterministic action dimensions at the bounds (saturated tanh), and a BC method's loss.
 CURVE_METRICS = (("train/q_data", "CQL: mean Q(s, a_data)"),
                  ("train/actor_at_bound", "CQL: actor's actions at the bounds (share)"),
+                 ("train/actor_bc", "CQL: actor's ||tanh(mean) - a||^2 (as BC's loss)"),
                  ("train/bc_loss", "BC: loss"))
 
 

@@ -47,6 +47,23 @@ def test_each_loss_reaches_only_its_subtree(cql_setup, batch):
       assert (_max_abs(grad) > 0) == (name in subtrees), (term, name)
 
 
+def test_actor_bc_weight_adds_the_actors_squared_error_to_the_actor_loss_alone(cql_setup, batch):
+  """cql.actor_bc_weight w adds w * mean_b ||tanh(mean(s_b)) - a_b||^2 to the actor's loss."""
+  config, state = cql_setup
+  _, prepared = cql._prepare(state, batch, config)
+  terms_of = lambda c: cql.loss_terms(state.params, state, batch, prepared, config=c)[0]
+  plain, weighted = terms_of(config), terms_of(tiny_cql_config(**{"cql.actor_bc_weight": 2.5}))
+  policy = common.make_policy(config, 7, train=True)
+  mean, _ = policy.apply({"params": state.params["policy"]}, prepared.images, batch.states,
+                         batch.tasks)
+  squared_error = ((np.tanh(np.asarray(mean, np.float64)) - batch.actions) ** 2).sum(-1).mean()
+  assert squared_error > 0.1
+  np.testing.assert_allclose(float(weighted["actor"] - plain["actor"]), 2.5 * squared_error,
+                             rtol=1e-4)
+  for term in ("critic", "temperature"):
+    np.testing.assert_allclose(float(weighted[term]), float(plain[term]), rtol=1e-6)
+
+
 def test_lagrange_loss_reaches_only_alpha(batch):
   config = tiny_cql_config(**{"cql.lagrange": True})
   state = cql.create(config, jax.random.key(0), batch)

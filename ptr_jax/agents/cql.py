@@ -191,15 +191,17 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
                     jax.lax.stop_gradient(embeddings), batch.tasks, actions, critic_states,
                     config)[:, 0]
   temperature = jnp.exp(params["temperature"])
+  actor_bc = losses.weighted_mse(jnp.tanh(mean), batch.actions, jnp.ones((batch_size,)))
   terms = dict(
       critic=critic_loss,
-      actor=losses.actor_loss(q_actor, log_probs[0], jax.lax.stop_gradient(temperature)),
+      actor=(losses.actor_loss(q_actor, log_probs[0], jax.lax.stop_gradient(temperature))
+             + cql.actor_bc_weight * actor_bc),
       temperature=losses.temperature_loss(params["temperature"], log_probs[0],
                                           _target_entropy(config, action_dim)))
   if cql.lagrange:
     terms["lagrange"] = losses.lagrange_loss(params["lagrange"], gap, cql.target_action_gap)
   metrics = dict(critic_loss=critic_loss, bellman_loss=critic_info["bellman"], cql_gap=gap.mean(),
-                 actor_loss=terms["actor"], temperature_loss=terms["temperature"],
+                 actor_loss=terms["actor"], actor_bc=actor_bc, temperature_loss=terms["temperature"],
                  q_data=q_data.mean(), q_actor=q_actor.mean(), entropy=-log_probs.mean(),
                  policy_std=jnp.exp(log_std).mean(),
                  actor_at_bound=_at_bound(jnp.tanh(mean)), data_at_bound=_at_bound(batch.actions),
