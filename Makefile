@@ -16,18 +16,26 @@ system-deps:
 	  else echo "install libegl1 libopengl0 libegl-mesa0 libgl1-mesa-dri for headless rendering"; exit 1; fi; \
 	fi
 
-# pip byte-compiles the installed files (TensorFlow's thousands) on one core: half of the install.
-# compileall does it on every core instead. (It must be done: these machines set
-# PYTHONDONTWRITEBYTECODE, so without .pyc files every process compiles what it imports, 44 s
-# instead of 15 s for TF, jax, flax, orbax, mujoco and tfds.) Files that do not compile (test
-# data in some packages) are left as they are. 2-core CPU machine, 2026-12-20: 184 s -> 87 +
-# 72 s (NOTES.md, session 23).
+# pip byte-compiles every installed file (TensorFlow's thousands, most never imported) on one core:
+# half of the install. Instead it installs without, and imports of what the entrypoints, the tests
+# and their libraries load write the .pyc files of just those modules (4,700 of 14,000), TensorFlow
+# in one process and the rest in another, one per core (this also checks the install; one launch
+# module, as each defines its flags). It must be done: these machines set PYTHONDONTWRITEBYTECODE,
+# so without .pyc files every process compiles what it imports, 44 s instead of 15 s. `make test`
+# and `make quickstart` write the .pyc of whatever else they import. 2-core CPU machine,
+# 2026-12-20: pip's compile 97 s, compileall on both cores 72 s, these imports 38 s (NOTES.md,
+# session 24).
+WARM_IMPORTS := launch.reproduce, launch.common, ptr_jax.train, ptr_jax.evaluation, ptr_jax.data, \
+  envs.vector_env, envs.suites, mujoco.mjx, tensorflow_datasets, matplotlib.pyplot, scipy.stats, \
+  pytest, xdist
+WRITE_PYC := env -u PYTHONDONTWRITEBYTECODE MUJOCO_GL=egl JAX_PLATFORMS=cpu
 $(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 	@test -x "$(PYTHON)" || (echo "Python 3.12 not found at $(PYTHON); set PYTHON=/path/to/python3.12" && exit 1)
 	$(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
 	$(VPY) -m pip install -q --no-compile -c constraints.txt -e ".[tf,test]"
-	-$(VPY) -m compileall -qq -j 0 $(VENV)/lib
+	$(WRITE_PYC) $(VPY) -c "import tensorflow" & \
+	  $(WRITE_PYC) $(VPY) -c "import $(WARM_IMPORTS)" && wait $$!
 	touch $(STAMP)
 
 # Two pytest workers (pytest-xdist): XLA's CPU compiles are single-threaded, so two processes
@@ -35,10 +43,10 @@ $(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 TEST_WORKERS ?= 2
 
 test: $(STAMP) system-deps
-	MUJOCO_GL=egl JAX_PLATFORMS=cpu $(VPY) -m pytest -n $(TEST_WORKERS) --dist worksteal
+	$(WRITE_PYC) $(VPY) -m pytest -n $(TEST_WORKERS) --dist worksteal
 
 quickstart: $(STAMP) system-deps
-	MUJOCO_GL=egl JAX_PLATFORMS=cpu $(VPY) -m launch.quickstart --workdir=runs/quickstart
+	$(WRITE_PYC) $(VPY) -m launch.quickstart --workdir=runs/quickstart
 
 clean:
 	rm -rf $(VENV) build *.egg-info
