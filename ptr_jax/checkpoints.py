@@ -31,7 +31,7 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-from ptr_jax.agents import get_agent
+from ptr_jax.agents import configs, get_agent
 from ptr_jax.agents.common import AgentState
 from ptr_jax.data.labels import resize_frames
 from ptr_jax.data.metadata import normalize_task
@@ -76,6 +76,28 @@ def config_from_json(data: Mapping) -> ml_collections.ConfigDict:
       return tuple(to_tuples(item) for item in value)
     return value
   return ml_collections.ConfigDict(to_tuples(dict(data)))
+
+
+def _with_defaults(stored: Mapping, defaults: Mapping) -> dict:
+  merged = dict(defaults)
+  for key, value in stored.items():
+    default = defaults.get(key)
+    merged[key] = (_with_defaults(value, default) if isinstance(value, Mapping)
+                   and isinstance(default, Mapping) else value)
+  return merged
+
+
+def stored_agent_json(metadata: Mapping) -> dict:
+  """A checkpoint's agent config (JSON) with every field that the library added after it was
+  written at its default, which is how that older code behaved; stored fields win."""
+  stored = metadata["agent_config"]
+  defaults = configs.get_config(stored["kind"], stored["encoder"]["architecture"])
+  return _with_defaults(stored, config_to_json(defaults))
+
+
+def stored_agent_config(metadata: Mapping) -> ml_collections.ConfigDict:
+  """`stored_agent_json` as a ConfigDict: the config to rebuild a checkpoint's agent with."""
+  return config_from_json(stored_agent_json(metadata))
 
 
 def action_bounds_to_json(bounds: ActionBounds) -> dict:
@@ -203,7 +225,7 @@ def restore(workdir: str, state_template=None, *, step: int | None = None,
   step = _resolve_step(workdir, step)
   metadata = restore_metadata(workdir, step)
   if state_template is None:
-    state_template = abstract_state(config_from_json(metadata["agent_config"]),
+    state_template = abstract_state(stored_agent_config(metadata),
                                     vocab_size=len(metadata["vocab"]["names"]),
                                     image_size=int(metadata["image_size"]))
   target = _restore_target(state_template, shardings)
@@ -252,7 +274,8 @@ def check_compatible(metadata: Mapping, config, vocab: TaskVocabulary, *,
   """Raises ValueError naming the first mismatched field unless the checkpoint fits this run.
 
   config: the agent config; it must equal the checkpoint's exactly (networks, losses and
-    optimisers all shape the saved state).
+    optimisers all shape the saved state), a field added to the library since then counting as
+    its default (`stored_agent_json`).
   vocab: must extend the checkpoint's vocabulary (same slots; only reserved placeholders may be
     bound); with exact_vocab (resuming), it must be the same vocabulary, aliases included.
   action_bounds, image_size: compared when given.
@@ -260,7 +283,7 @@ def check_compatible(metadata: Mapping, config, vocab: TaskVocabulary, *,
   experiment_config: the whole experiment config, compared except `experiment_ignore` keys.
   """
   where = f"checkpoint step {metadata.get('step', '?')}"
-  differences = config_differences(config_to_json(config), metadata["agent_config"])
+  differences = config_differences(config_to_json(config), stored_agent_json(metadata))
   if differences:
     raise ValueError(f"agent config mismatch with {where} ({len(differences)} field(s)): "
                      + "; ".join(f"agent.{difference}" for difference in differences))
@@ -348,7 +371,7 @@ def load_policy(workdir: str, *, step: int | None = None) -> Policy:
   `load_policy("runs/ptr_s0/finetune", step=selection_record["selected_step"])`."""
   state, metadata, _ = restore(workdir, step=step)
   bounds = metadata["action_bounds"]
-  return Policy(state=state, agent_config=config_from_json(metadata["agent_config"]),
+  return Policy(state=state, agent_config=stored_agent_config(metadata),
                 vocab=TaskVocabulary.from_dict(metadata["vocab"]),
                 action_bounds=ActionBounds(tuple(bounds["low"]), tuple(bounds["high"])),
                 image_size=int(metadata["image_size"]), step=int(metadata["step"]),

@@ -227,7 +227,7 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   if not steps:
     raise FileNotFoundError(f"no checkpoint to score in {checkpoints.checkpoint_dir(workdir)}")
   metadata = checkpoints.restore_metadata(workdir, steps[0])
-  agent_config = checkpoints.config_from_json(metadata["agent_config"])
+  agent_config = checkpoints.stored_agent_config(metadata)
   vocab_size = len(metadata["vocab"]["names"])
   if trajectories and trajectories[0].tasks.shape[-1] != vocab_size:
     raise ValueError(f"held-out trajectories have {trajectories[0].tasks.shape[-1]}-way one-hot "

@@ -126,6 +126,22 @@ def test_check_compatible_names_the_mismatch(config, metadata):
     checkpoints.check_compatible(stored, config, VOCAB, dataset_fingerprint={"prior": "xyz"})
 
 
+def test_a_checkpoint_from_before_a_config_field_existed_reads_it_at_its_default(
+    tmp_path, config, state, metadata):
+  """A field the library added later (here cql.actor_bc_weight) is absent from older
+  checkpoints: they count as its default, and restore and load_policy fill it in."""
+  older = {**metadata, "agent_config": checkpoints.config_to_json(config)}
+  del older["agent_config"]["cql"]["actor_bc_weight"]
+  checkpoints.check_compatible(older, config, VOCAB)
+  with pytest.raises(ValueError, match=r"agent\.cql\.actor_bc_weight: 1\.0 here, 0\.0"):
+    checkpoints.check_compatible(older, tiny_cql_config(**{"cql.actor_bc_weight": 1.0}), VOCAB)
+  checkpoints.save(tmp_path, state, step=1, metadata=older, data_state=None)
+  assert checkpoints.load_policy(str(tmp_path)).agent_config.cql.actor_bc_weight == 0.0
+  assert leaves_equal(checkpoints.restore(tmp_path)[0], state)
+  # Stored values win over the defaults, at every depth.
+  assert checkpoints.stored_agent_config(older).critic.hidden_dims == (32, 32)
+
+
 def test_config_json_round_trip_keeps_tuples(config):
   restored = checkpoints.config_from_json(checkpoints.config_to_json(config))
   assert restored.critic.hidden_dims == (32, 32)
