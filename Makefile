@@ -23,8 +23,8 @@ system-deps:
 # module, as each defines its flags). It must be done: these machines set PYTHONDONTWRITEBYTECODE,
 # so without .pyc files every process compiles what it imports, 44 s instead of 15 s. `make test`
 # and `make quickstart` write the .pyc of whatever else they import. 2-core CPU machine,
-# 2026-12-20: pip's compile 97 s, compileall on both cores 72 s, these imports 38 s (NOTES.md,
-# session 24).
+# 2026-12-20: pip's compile 97 s, compileall on both cores 72 s, these imports 38 s; a fresh
+# clone's `make venv` 168 s with compileall, 133 s so (NOTES.md, session 24).
 WARM_IMPORTS := launch.reproduce, launch.common, ptr_jax.train, ptr_jax.evaluation, ptr_jax.data, \
   envs.vector_env, envs.suites, mujoco.mjx, tensorflow_datasets, matplotlib.pyplot, scipy.stats, \
   pytest, xdist

@@ -294,11 +294,12 @@ def _schedule(phase_config, init_step: int) -> MixingSchedule:
 
 
 def _resume_ignore(config, phase: str) -> list[str]:
-  """Experiment-config keys a resumed run may change: every top-level entry except seed, agent
-  and this phase, and this phase's loop lengths."""
+  """Experiment-config keys a resumed run may change: every top-level entry except seed and this
+  phase, and this phase's loop lengths. (The agent is compared on its own, with the fields added
+  since the checkpoint at their defaults: `checkpoints.stored_agent_json`.)"""
   ignore = []
   for key in config.keys():
-    if key not in ("seed", "agent", phase):
+    if key not in ("seed", phase):
       ignore += [key, f"{key}."]
   return ignore + [f"{phase}.{key}" for key in RESUMABLE_KEYS]
 

@@ -4,10 +4,11 @@ import os
 import shutil
 
 import jax
+import ml_collections
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints
+from ptr_jax import checkpoints, train
 from ptr_jax.agents import cql
 from ptr_jax.data import TaskVocabulary, resize_frames
 from ptr_jax.types import ActionBounds
@@ -140,6 +141,12 @@ def test_a_checkpoint_from_before_a_config_field_existed_reads_it_at_its_default
   assert leaves_equal(checkpoints.restore(tmp_path)[0], state)
   # Stored values win over the defaults, at every depth.
   assert checkpoints.stored_agent_config(older).critic.hidden_dims == (32, 32)
+  # Resuming such a run: the experiment config's copy of the agent lacks the field too.
+  experiment = ml_collections.ConfigDict(dict(seed=0, agent=config, pretrain=dict(num_steps=4)))
+  run = {**older, "config": checkpoints.config_to_json(experiment)}
+  del run["config"]["agent"]["cql"]["actor_bc_weight"]
+  checkpoints.check_compatible(run, config, VOCAB, experiment_config=experiment,
+                               experiment_ignore=train._resume_ignore(experiment, "pretrain"))
 
 
 def test_config_json_round_trip_keeps_tuples(config):
