@@ -1,7 +1,8 @@
 # After setup.sh, in one device call: generate the bin-sort data, then train, select and
 # evaluate the table methods in METHODS (default ptr) for SEEDS, one process per method running
 # at the same time on the card, each with its seeds as one seed-vmapped update (VMAP=True).
-# EXTRA: more --config flags for every process; SIZE=smoke with TABLE=table,smoke checks the
+# EXTRA: more --config flags for every process (with TABLE_DIR, another folder than
+# runs/device_table, for a variant outside the table); SIZE=smoke with TABLE=table,smoke checks the
 # script on a CPU. Each method's workdir comes back as
 # $OUT/<method>.tgz without checkpoints, and its log as $OUT/<method>.log.
 # The workdirs live in the git-ignored runs/device_table, which a warm machine keeps: a later call
@@ -16,7 +17,7 @@ STEP_FLAGS=${STEPS:+--config.pretrain_steps=${STEPS%+*} --config.finetune_steps=
 METHOD_LIST=$(echo ${METHODS:-ptr} | tr ',' ' ')
 N=$(echo $METHOD_LIST | wc -w)
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $N, 2))")
-W=$PWD/runs/device_table
+W=$(realpath -m ${TABLE_DIR:-runs/device_table})
 for M in $METHOD_LIST; do
   mkdir -p $W/$M
   [ $M = awbc ] && ln -sfn ../ptr/ptr $W/awbc/ptr
