@@ -59,6 +59,9 @@ from ptr_jax.types import Batch
 SELECTION_FILE = "selection.json"
 PLOT_FILE = "q_curves.png"
 MSE_PLOT_FILE = "action_mse.png"
+ACTIONS_PLOT_FILE = "actions.png"
+# Names of the bridge / WidowX action dimensions (7: delta xyz, delta rpy, gripper), for plots.
+ACTION_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 METRICS = {"cql": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out trajectories",
            "bc": "minus the mean squared error of the deterministic policy's normalised actions "
                  "on held-out trajectories"}
@@ -121,7 +124,8 @@ class CheckpointScore:
   with a poor action MSE, the actor is not reaching what its critic ranks first; low, the critic
   itself ranks the actor's actions above the demonstrations'. action_mse_per_dim: the held-out
   MSE of each action dimension (mean over trajectories; their mean is action_mse), which tells
-  the arm's error from the gripper's (WidowX's last dimension, a +-1 command)."""
+  the arm's error from the gripper's (WidowX's last dimension, a +-1 command). actions: each
+  trajectory's deterministic policy actions (T_i, A), for plots (not written to JSON)."""
 
   step: int
   score: float
@@ -130,6 +134,7 @@ class CheckpointScore:
   action_mse: float | None = None
   critic_prefers_demo: float | None = None
   action_mse_per_dim: list[float] | None = None
+  actions: list[np.ndarray] | None = dataclasses.field(default=None, repr=False)
 
   def to_json(self) -> dict:
     return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
@@ -142,15 +147,17 @@ class CheckpointScore:
 def _compiled_measures(config_json: str, measures: tuple[str, ...]):
   """jit of (state, images, states, tasks, actions) -> {measure: per-step values} for the
   `measures` asked: "q", the ensemble minimum of Q(s, a), (B,); "action_se", the deterministic
-  policy's squared action error per action dimension, (B, A); "q_actor", the ensemble minimum
-  of Q at the deterministic policy's action, (B,)."""
+  policy's squared action error per action dimension, (B, A); "action", that policy's action,
+  (B, A); "q_actor", the ensemble minimum of Q at the deterministic policy's action, (B,)."""
   config = checkpoints.config_from_json(json.loads(config_json))
   sample_actions = agents.get_agent(config.kind).sample_actions
 
   def fn(state, images, states, tasks, actions):
     values = {}
-    if "action_se" in measures or "q_actor" in measures:
+    if {"action_se", "action", "q_actor"} & set(measures):
       predicted = sample_actions(state, images, states, tasks, config=config)
+      if "action" in measures:
+        values["action"] = predicted
     if "action_se" in measures:
       values["action_se"] = (predicted - actions) ** 2
     if "q_actor" in measures:  # both action sets on one encoding of the images
@@ -235,7 +242,7 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   template = checkpoints.abstract_state(agent_config, vocab_size=vocab_size,
                                         image_size=int(metadata["image_size"]))
   heldout = _Heldout.put(trajectories)
-  measures = ("q", "action_se", "q_actor") if agent_config.kind == "cql" else ("action_se",)
+  measures = ("action_se", "action") + (("q", "q_actor") if agent_config.kind == "cql" else ())
   scores = []
   for step in tqdm.tqdm(sorted(steps), desc="score checkpoints", disable=not progress,
                         dynamic_ncols=True):
@@ -250,10 +257,11 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
       prefers_demo = float(np.mean(np.concatenate(measured["q"])
                                    > np.concatenate(measured["q_actor"])))
       scores.append(CheckpointScore(step, score, per_trajectory, measured["q"], action_mse,
-                                    prefers_demo, per_dim))
+                                    prefers_demo, per_dim, measured["action"]))
     else:
       scores.append(CheckpointScore(step, -action_mse, [-error for error in errors], [],
-                                    action_mse, action_mse_per_dim=per_dim))
+                                    action_mse, action_mse_per_dim=per_dim,
+                                    actions=measured["action"]))
   return scores
 
 
@@ -330,11 +338,44 @@ def plot_action_mse(scores: Sequence[CheckpointScore], path: str, *,
   return path
 
 
+def plot_actions(score: CheckpointScore, demo_actions: Sequence[np.ndarray], path: str, *,
+                 max_trajectories: int = 2) -> str:
+  """PNG of a checkpoint's deterministic actions against the demonstrated ones along the first
+  `max_trajectories` held-out trajectories, one panel per action dimension: where the policy
+  departs from the demos (a grasp not commanded, a descent not made). Returns `path`."""
+  if not score.actions:
+    raise ValueError("plot_actions: the score holds no actions (score_checkpoints records them)")
+  shown = list(zip(score.actions, demo_actions))[:max_trajectories]
+  action_dim = shown[0][0].shape[-1]
+  names = ACTION_NAMES if action_dim == len(ACTION_NAMES) else [f"dim {i}"
+                                                               for i in range(action_dim)]
+  figure = Figure(figsize=(2.4 * action_dim, 2.4), constrained_layout=True)
+  FigureCanvasAgg(figure)
+  for dim, ax in enumerate(figure.subplots(1, action_dim, squeeze=False)[0]):
+    for index, (policy, demo) in enumerate(shown):
+      color = f"C{index}"
+      ax.plot(demo[:, dim], color=color, ls="--", lw=1.0,
+              label=f"demo {index}" if dim == 0 else None)
+      ax.plot(policy[:, dim], color=color, lw=1.2, label=f"policy {index}" if dim == 0 else None)
+    ax.set_ylim(-1.1, 1.1)
+    ax.set_title(names[dim], fontsize=9)
+    ax.set_xlabel("time step t", fontsize=8)
+    ax.tick_params(labelsize=7)
+  figure.axes[0].legend(fontsize=6)
+  figure.suptitle(f"step {score.step}: deterministic actions (solid) and demos (dashed), "
+                  "normalised", fontsize=9)
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  figure.savefig(path, dpi=110)
+  return path
+
+
 def write_selection(out_dir: str, scores: Sequence[CheckpointScore], best: CheckpointScore,
-                    *, kind: str = "cql") -> dict:
+                    *, kind: str = "cql",
+                    demo_actions: Sequence[np.ndarray] | None = None) -> dict:
   """Writes <out_dir>/selection.json (every score, the selected step and its held-out action
-  MSE) and the plot (CQL, `kind` "cql": q_curves.png; BC: action_mse.png); returns the JSON
-  record."""
+  MSE) and the plot (CQL, `kind` "cql": q_curves.png; BC: action_mse.png), and with the
+  held-out trajectories' `demo_actions` actions.png, the selected checkpoint's actions against
+  them (`plot_actions`); returns the JSON record."""
   if kind not in METRICS:
     raise ValueError(f"write_selection: unknown agent kind {kind!r}; expected one of "
                      f"{sorted(METRICS)}")
@@ -348,6 +389,8 @@ def write_selection(out_dir: str, scores: Sequence[CheckpointScore], best: Check
     plot_q_curves(scores, os.path.join(out_dir, PLOT_FILE), selected_step=best.step)
   else:
     plot_action_mse(scores, os.path.join(out_dir, MSE_PLOT_FILE), selected_step=best.step)
+  if demo_actions is not None:
+    plot_actions(best, demo_actions, os.path.join(out_dir, ACTIONS_PLOT_FILE))
   return record
 
 
@@ -384,5 +427,7 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
                         " (or config.selection.bc_metric='last' for the last checkpoint)"))
   vocab = TaskVocabulary.from_dict(checkpoints.restore_metadata(phase_dir, steps[-1])["vocab"])
   heldout = train.with_vocabulary(heldout, vocab)
-  scores = score_checkpoints(phase_dir, heldout.trajectories(), steps=steps, progress=progress)
-  return write_selection(phase_dir, scores, select_best(scores), kind=kind)
+  trajectories = heldout.trajectories()
+  scores = score_checkpoints(phase_dir, trajectories, steps=steps, progress=progress)
+  return write_selection(phase_dir, scores, select_best(scores), kind=kind,
+                         demo_actions=[trajectory.actions for trajectory in trajectories])

@@ -108,9 +108,16 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
     fractions.append(expected)
     assert score.critic_prefers_demo == pytest.approx(expected)
   assert any(0 < fraction < 1 for fraction in fractions)  # a mixed ranking: direction checked
+  # The actor's actions themselves, kept for actions.png (not for the JSON).
+  np.testing.assert_allclose(scores[0].actions[1], cql.sample_actions(
+      state, trajectory.images, trajectory.states, trajectory.tasks, config=config),
+                             rtol=1e-5, atol=1e-6)
+  assert [actions.shape for actions in scores[1].actions] == [t.actions.shape
+                                                              for t in trajectories]
 
   best = selection.select_best(scores)
-  record = selection.write_selection(str(tmp_path / "selection"), scores, best)
+  record = selection.write_selection(str(tmp_path / "selection"), scores, best,
+                                     demo_actions=[t.actions for t in trajectories])
   with open(tmp_path / "selection" / selection.SELECTION_FILE) as file:
     stored = json.load(file)
   assert stored["selected_step"] == best.step == record["selected_step"]
@@ -118,8 +125,10 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   assert stored["selected_action_mse"] == pytest.approx(expected_mse, rel=1e-5)
   assert stored["selected_critic_prefers_demo"] == best.critic_prefers_demo
   assert stored["selected_action_mse_per_dim"] == best.action_mse_per_dim
-  with open(tmp_path / "selection" / selection.PLOT_FILE, "rb") as file:
-    assert file.read(8) == b"\x89PNG\r\n\x1a\n"
+  assert "actions" not in stored["checkpoints"][0]
+  for plot in (selection.PLOT_FILE, selection.ACTIONS_PLOT_FILE):
+    with open(tmp_path / "selection" / plot, "rb") as file:
+      assert file.read(8) == b"\x89PNG\r\n\x1a\n"
 
   with pytest.raises(ValueError, match="needs a critic"):
     selection.q_curves(state, trajectories, agent_config=tiny_cql_config(**{"kind": "bc"}))
