@@ -493,7 +493,8 @@ def generate_suite_data(suite: str, data_dir: str, *, size: str, image_size: int
 def quickstart(table_config, workdir: str) -> str:
   """`make quickstart`: generate the smoke-sized suite data under <workdir>/data (it sets
   table_config.data_dir, which every run shares), run the table (PTR and BC finetune at the
-  quickstart scale), and add PTR's Q-vs-time plot and a rollout GIF to <workdir>/report.md.
+  quickstart scale), and add PTR's Q-vs-time plot, its actions against a held-out demo's and a
+  rollout GIF to <workdir>/report.md.
   Returns the report path."""
   table_config.data_dir = os.path.join(workdir, "data")
   generate_suite_data(table_config.suite, table_config.data_dir, size="smoke")
@@ -505,6 +506,11 @@ def quickstart(table_config, workdir: str) -> str:
     shutil.copy(q_plot, os.path.join(workdir, "ptr_q_curves.png"))
     extras += ["Q over the held-out target demonstrations for each fine-tuning checkpoint:", "",
                "![PTR Q vs time](ptr_q_curves.png)", ""]
+  actions_plot = os.path.join(ptr_finetune, selection.ACTIONS_PLOT_FILE)
+  if os.path.exists(actions_plot):
+    shutil.copy(actions_plot, os.path.join(workdir, "ptr_actions.png"))
+    extras += ["The selected checkpoint's actions against a held-out demonstration's:", "",
+               "![PTR actions](ptr_actions.png)", ""]
   with open(os.path.join(ptr_finetune, evaluation.EVAL_FILE), encoding="utf-8") as file:
     videos = [video for task in json.load(file)["tasks"] for video in task["video_paths"]]
   if videos:
