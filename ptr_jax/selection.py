@@ -30,9 +30,11 @@ higher score is better for every agent: score(checkpoint) = -MSE. That held-out 
 also recorded for CQL checkpoints, where it is a diagnostic of the actor, not the criterion.
 `config.selection.bc_metric = "last"` selects a BC run's last checkpoint instead.
 
-    scores = selection.score_checkpoints(finetune_workdir, heldout.trajectories())
+    trajectories = heldout.trajectories()
+    scores = selection.score_checkpoints(finetune_workdir, trajectories)
     best = selection.select_best(scores)
     selection.plot_q_curves(scores, "q_curves.png", selected_step=best.step)
+    selection.plot_actions(best, [t.actions for t in trajectories], "actions.png")
 """
 
 from __future__ import annotations
