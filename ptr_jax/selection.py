@@ -148,20 +148,17 @@ class CheckpointScore:
 @functools.lru_cache(maxsize=None)
 def _compiled_measures(config_json: str, measures: tuple[str, ...]):
   """jit of (state, images, states, tasks, actions) -> {measure: per-step values} for the
-  `measures` asked: "q", the ensemble minimum of Q(s, a), (B,); "action_se", the deterministic
-  policy's squared action error per action dimension, (B, A); "action", that policy's action,
-  (B, A); "q_actor", the ensemble minimum of Q at the deterministic policy's action, (B,)."""
+  `measures` asked: "q", the ensemble minimum of Q(s, a), (B,); "action", the deterministic
+  policy's action, (B, A); "q_actor", the ensemble minimum of Q at that action, (B,)."""
   config = checkpoints.config_from_json(json.loads(config_json))
   sample_actions = agents.get_agent(config.kind).sample_actions
 
   def fn(state, images, states, tasks, actions):
     values = {}
-    if {"action_se", "action", "q_actor"} & set(measures):
+    if "action" in measures or "q_actor" in measures:
       predicted = sample_actions(state, images, states, tasks, config=config)
       if "action" in measures:
         values["action"] = predicted
-    if "action_se" in measures:
-      values["action_se"] = (predicted - actions) ** 2
     if "q_actor" in measures:  # both action sets on one encoding of the images
       q = cql.q_values(state, images, states, tasks, jnp.stack([actions, predicted]),
                        config=config).min(axis=0)
@@ -218,8 +215,14 @@ def action_errors(state: AgentState, trajectories: Sequence[Batch], *, agent_con
                   chunk_size: int = 256) -> list[np.ndarray]:
   """The deterministic policy's squared action error, mean over the action dimensions, at every
   step of every trajectory: (T_i,) arrays, in the normalised [-1, 1] action space."""
-  return [errors.mean(axis=-1) for errors in _Heldout.put(trajectories, chunk_size).measure(
-      state, agent_config, ("action_se",))["action_se"]]
+  actions = _Heldout.put(trajectories, chunk_size).measure(state, agent_config, ("action",))
+  return [_squared_errors(predicted, trajectory).mean(axis=-1)
+          for predicted, trajectory in zip(actions["action"], trajectories)]
+
+
+def _squared_errors(predicted: np.ndarray, trajectory: Batch) -> np.ndarray:
+  """(T, A) squared errors of a trajectory's predicted actions against its demonstrated ones."""
+  return (predicted - trajectory.actions) ** 2
 
 
 def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
@@ -244,13 +247,14 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   template = checkpoints.abstract_state(agent_config, vocab_size=vocab_size,
                                         image_size=int(metadata["image_size"]))
   heldout = _Heldout.put(trajectories)
-  measures = ("action_se", "action") + (("q", "q_actor") if agent_config.kind == "cql" else ())
+  measures = ("action",) + (("q", "q_actor") if agent_config.kind == "cql" else ())
   scores = []
   for step in tqdm.tqdm(sorted(steps), desc="score checkpoints", disable=not progress,
                         dynamic_ncols=True):
     state, _, _ = checkpoints.restore(workdir, template, step=step)
     measured = heldout.measure(state, agent_config, measures)
-    trajectory_dims = [error.mean(axis=0) for error in measured["action_se"]]  # (A,) each
+    trajectory_dims = [_squared_errors(predicted, trajectory).mean(axis=0)  # (A,) each
+                       for predicted, trajectory in zip(measured["action"], trajectories)]
     errors = [float(dims.mean()) for dims in trajectory_dims]
     action_mse = float(np.mean(errors))
     per_dim = np.mean(trajectory_dims, axis=0).tolist()

@@ -191,7 +191,8 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
                     jax.lax.stop_gradient(embeddings), batch.tasks, actions, critic_states,
                     config)[:, 0]
   temperature = jnp.exp(params["temperature"])
-  actor_bc = losses.weighted_mse(jnp.tanh(mean), batch.actions, jnp.ones((batch_size,)))
+  deterministic = TanhGaussian.mode(mean)  # the action PTR evaluates
+  actor_bc = losses.weighted_mse(deterministic, batch.actions, jnp.ones((batch_size,)))
   terms = dict(
       critic=critic_loss,
       actor=(losses.actor_loss(q_actor, log_probs[0], jax.lax.stop_gradient(temperature))
@@ -204,7 +205,7 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
                  actor_loss=terms["actor"], actor_bc=actor_bc, temperature_loss=terms["temperature"],
                  q_data=q_data.mean(), q_actor=q_actor.mean(), entropy=-log_probs.mean(),
                  policy_std=jnp.exp(log_std).mean(),
-                 actor_at_bound=_at_bound(jnp.tanh(mean)), data_at_bound=_at_bound(batch.actions),
+                 actor_at_bound=_at_bound(deterministic), data_at_bound=_at_bound(batch.actions),
                  temperature=temperature, alpha=p.alpha,
                  target_q=p.target_q.mean(), reward=batch.rewards.mean())
   if _cql_active(config):
