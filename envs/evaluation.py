@@ -28,6 +28,7 @@ PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 _SEED_STREAM_EVAL = 2
 _SEED_STREAM_EVAL_DEMO = 3
 DEFAULT_BATCH = {"mujoco": 16, "mjx": 64}
+CLOSE_COMMAND = 0.5   # a raw gripper command below this closes the fingers (1 = open)
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -46,7 +47,10 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
 @dataclasses.dataclass
 class EvalResult:
   """successes: (E,) bool, solved at any step; returns: (E,) float, sum of per-step rewards
-  (1 while solved); first_success_step: (E,) int, -1 when never solved."""
+  (1 while solved); first_success_step: (E,) int, -1 when never solved; first_close_offset:
+  (E,) float, the horizontal distance [m] from the EEF to the centre of the task's first object
+  when the gripper is first commanded to close, NaN when it never is (a privileged diagnostic of
+  the first grasp: the scripted demonstrator closes within about 1 cm)."""
 
   suite: str
   task: str
@@ -54,6 +58,7 @@ class EvalResult:
   successes: np.ndarray
   returns: np.ndarray
   first_success_step: np.ndarray
+  first_close_offset: np.ndarray
   video_paths: list[str]
 
   @property
@@ -65,6 +70,12 @@ class EvalResult:
     return float(self.successes.mean())
 
   @property
+  def median_first_close_offset(self) -> float | None:
+    """Median over the episodes that close the gripper at all [m]; None if none does."""
+    closed = self.first_close_offset[np.isfinite(self.first_close_offset)]
+    return float(np.median(closed)) if closed.size else None
+
+  @property
   def interval(self) -> tuple[float, float]:
     """Wilson 95% interval of the success rate."""
     return wilson_interval(int(self.successes.sum()), self.num_episodes)
@@ -74,6 +85,8 @@ class EvalResult:
     return {"suite": self.suite, "task": self.task, "backend": self.backend,
             "num_episodes": self.num_episodes, "success_rate": self.success_rate,
             "ci95_low": low, "ci95_high": high, "mean_return": float(self.returns.mean()),
+            "median_first_close_offset": self.median_first_close_offset,
+            "closed_fraction": float(np.isfinite(self.first_close_offset).mean()),
             "video_paths": list(self.video_paths)}
 
 
@@ -89,13 +102,14 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
               num_videos, on_reset=None, progress: bool = False):
   """Runs episodes in batches of `batch_size` (the last batch padded so MJX compiles once).
   act(observation, solved (N,)) -> raw actions (N, 7). Returns successes, returns, first
-  success steps, and frames (T, H, W, 3) of the first `num_videos` episodes. progress: a bar
-  over the control steps of all batches."""
+  success steps, first-close offsets (EvalResult) and frames (T, H, W, 3) of the first
+  `num_videos` episodes. progress: a bar over the control steps of all batches."""
   total = len(initial_states)
   batch_size = min(batch_size, total)
   successes = np.zeros(total, bool)
   returns = np.zeros(total)
   first_success = np.full(total, -1)
+  first_close = np.full(total, np.nan)
   videos = []
   env = vector_env.VectorEnv(setup, batch_size, backend=backend, image_size=image_size)
   bar = tqdm.tqdm(total=math.ceil(total / batch_size) * max_steps, disable=not progress,
@@ -112,8 +126,13 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
       frames = [observation.images[:keep]] if keep else []
       solved = np.zeros(batch_size, bool)
       for step in range(max_steps):
-        observation, rewards, now = env.step(act(observation, solved))
+        actions = act(observation, solved)
         window = slice(start, start + real)
+        offsets = np.linalg.norm(observation.states[:real, :2] -
+                                 observation.object_poses[:real, 0, :2], axis=1)
+        closing = (actions[:real, 6] < CLOSE_COMMAND) & np.isnan(first_close[window])
+        first_close[window] = np.where(closing, offsets, first_close[window])
+        observation, rewards, now = env.step(actions)
         first_success[window] = np.where(now[:real] & ~solved[:real], step + 1,
                                          first_success[window])
         solved |= now
@@ -127,7 +146,7 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
   finally:
     bar.close()
     env.close()
-  return successes, returns, first_success, videos
+  return successes, returns, first_success, first_close, videos
 
 
 def _save_videos(videos, video_dir, stem) -> list[str]:
@@ -145,10 +164,10 @@ def _stem(task: str, backend: str) -> str:
 
 
 def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
-             num_episodes: int, seed: int, backend: str = "mujoco", image_size: int = 64,
+             num_episodes: int, seed: int, backend: str = "mujoco", image_size: int | None = 64,
              video_dir: str | None = None, num_videos: int = 4, batch_size: int | None = None,
              max_steps: int | None = None, action_bounds: ActionBounds = ActionBounds(),
-             progress: bool = True) -> EvalResult:
+             progress: bool = True, privileged: bool = False) -> EvalResult:
   """Rolls out `policy_fn` on the fixed initial states of `task` in `suite`.
 
   policy_fn(images (N, H, W, 3) uint8, states (N, 7) float32) -> actions (N, 7) in [-1, 1]
@@ -156,6 +175,9 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
   run at once (default 16 for "mujoco", 64 for "mjx"). max_steps: default `suite.max_steps(task)`.
   video_dir: when set, GIFs of the first `num_videos` episodes are written there.
   progress: a progress bar over the control steps.
+  privileged: policy_fn(images, states, object_poses (N, K, 7)) instead, for probes of the data
+  that bypass vision (`benchmarks/state_bc.py`); image_size None then skips rendering (images
+  None) unless video_dir is set. Such a policy is not comparable with an image policy.
   """
   suite = suites_lib.get_suite(suite) if isinstance(suite, str) else suite
   if num_episodes < 1:
@@ -164,7 +186,9 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
   initial_states = eval_initial_states(setup, num_episodes, seed)
 
   def act(observation, solved):
-    actions = np.asarray(policy_fn(observation.images, observation.states), np.float32)
+    privileged_input = (observation.object_poses,) if privileged else ()
+    actions = np.asarray(policy_fn(observation.images, observation.states, *privileged_input),
+                         np.float32)
     if actions.shape != (observation.states.shape[0], 7):
       raise ValueError(f"policy_fn returned shape {actions.shape}, expected "
                        f"({observation.states.shape[0]}, 7)")
@@ -172,13 +196,14 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
       raise ValueError("policy_fn returned NaN or inf actions")
     return action_bounds.unnormalize(actions)
 
-  successes, returns, first, videos = _rollouts(
-      setup, initial_states, act, backend=backend, image_size=image_size,
+  successes, returns, first, first_close, videos = _rollouts(
+      setup, initial_states, act, backend=backend,
+      image_size=image_size or (64 if video_dir else None),
       max_steps=max_steps or suite.max_steps(task),
       batch_size=batch_size or DEFAULT_BATCH[backend],
       num_videos=num_videos if video_dir else 0, progress=progress)
   paths = _save_videos(videos, video_dir, _stem(task, backend)) if video_dir else []
-  return EvalResult(suite.name, task, backend, successes, returns, first, paths)
+  return EvalResult(suite.name, task, backend, successes, returns, first, first_close, paths)
 
 
 def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episodes: int,
@@ -204,13 +229,13 @@ def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episo
     return np.stack([demo.act(observation.states[i], observation.object_poses[i], solved[i])
                      for i, demo in enumerate(demos)])
 
-  successes, returns, first, videos = _rollouts(
+  successes, returns, first, first_close, videos = _rollouts(
       setup, initial_states, act, backend=backend,
       image_size=image_size or (64 if video_dir else None),
       max_steps=suite.max_steps(task), batch_size=batch_size or DEFAULT_BATCH[backend],
       num_videos=num_videos if video_dir else 0, on_reset=on_reset, progress=progress)
   paths = _save_videos(videos, video_dir, _stem(task, backend) + "_demo") if video_dir else []
-  return EvalResult(suite.name, task, backend, successes, returns, first, paths)
+  return EvalResult(suite.name, task, backend, successes, returns, first, first_close, paths)
 
 
 def domain_contact_sheet(path: str, *, image_size: int = 128, seed: int = 0,

@@ -46,6 +46,7 @@ class Recording:
   images: np.ndarray | None   # (T, H, W, 3) uint8; None when the env does not render
   states: np.ndarray      # (T, 7) float32
   actions: np.ndarray     # (T, 7) float32 raw bridge actions
+  object_poses: np.ndarray  # (T, K, 7) float32 privileged object poses (not in the episodes)
   success: bool
   retries: int            # grasps the demonstrator noticed had failed and redid
 
@@ -64,28 +65,32 @@ def record(env: vector_env.VectorEnv, initial_state: tasks_lib.InitialState,
     raise ValueError(f"record needs a one-environment VectorEnv, got {env.num_envs}")
   demo = demonstrator_lib.PickPlaceDemonstrator(env.setup, rng, config)
   observation = env.reset([initial_state])
-  images, states, actions = [], [], []
+  images, states, actions, poses = [], [], [], []
   solved = False
   for _ in range(max_steps):
     action = demo.act(observation.states[0], observation.object_poses[0], solved)
     if observation.images is not None:
       images.append(observation.images[0])
     states.append(observation.states[0])
+    poses.append(observation.object_poses[0])
     actions.append(action.astype(np.float32))
     observation, _, successes = env.step(action[None])
     solved = bool(successes[0])
     if demo.done:
       break
   return Recording(np.stack(images) if images else None, np.stack(states).astype(np.float32),
-                   np.stack(actions),
+                   np.stack(actions), np.stack(poses).astype(np.float32),
                    success=demo.done and solved, retries=demo.retries)
 
 
 class _Worker:
   """Per-process cache of environments (one GL context each), bounded to a few setups."""
 
-  def __init__(self, image_size: int, seed: int, cache_size: int = 6):
+  def __init__(self, image_size: int | None, seed: int,
+               demo_config: demonstrator_lib.DemoConfig = demonstrator_lib.DemoConfig(),
+               cache_size: int = 6):
     self.image_size, self.seed, self.cache_size = image_size, seed, cache_size
+    self.demo_config = demo_config
     self.envs: dict[tasks_lib.TaskSetup, vector_env.VectorEnv] = {}
 
   def env(self, setup):
@@ -106,7 +111,7 @@ class _Worker:
     env = self.env(job.setup)
     for attempt in range(1, MAX_ATTEMPTS + 1):
       initial_state = tasks_lib.sample_initial_state(job.setup, rng)
-      recording = record(env, initial_state, rng, job.max_steps)
+      recording = record(env, initial_state, rng, job.max_steps, self.demo_config)
       if recording.success:
         return job, recording, attempt
     raise RuntimeError(f"{job.setup.task} in {job.setup.domain}: no successful demonstration in "
@@ -116,12 +121,12 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(image_size: int, seed: int):
+def _init_worker(image_size: int | None, seed: int, demo_config: demonstrator_lib.DemoConfig):
   global _WORKER
   # With one worker process per core, Mesa's software rasteriser (CPU rendering) should not
   # start threads of its own; GPU drivers ignore this variable.
   os.environ.setdefault("LP_NUM_THREADS", "0")
-  _WORKER = _Worker(image_size, seed)
+  _WORKER = _Worker(image_size, seed, demo_config)
 
 
 def _run_job(job: EpisodeJob):
@@ -163,20 +168,21 @@ class GenerationStats:
     return self.episodes / self.seconds / self.workers
 
 
-def generate(jobs: Sequence[EpisodeJob], *, seed: int, image_size: int = 64, workers: int = 1,
-             progress: bool = True, description: str = "episodes"
-             ) -> tuple[list[Episode], GenerationStats]:
-  """Records all jobs (in `workers` processes when > 1); episodes come back in job order with
-  episode_id = position. Deterministic given (jobs, seed, image_size)."""
+def record_jobs(jobs: Sequence[EpisodeJob], *, seed: int, image_size: int | None = 64,
+                workers: int = 1, progress: bool = True, description: str = "episodes",
+                demo_config: demonstrator_lib.DemoConfig = demonstrator_lib.DemoConfig()
+                ) -> list[tuple[EpisodeJob, Recording, int]]:
+  """Records all jobs (in `workers` processes when > 1): [(job, recording, attempts)] in job
+  order. image_size None records without rendering (no images). Deterministic given (jobs,
+  seed, demo_config): rendering draws nothing from the demonstrators' generators."""
   if workers < 1:
     raise ValueError(f"workers must be >= 1, got {workers}")
   if not jobs:
-    raise ValueError("generate: no jobs")
-  start = time.perf_counter()
+    raise ValueError("record_jobs: no jobs")
   results = []
   bar = tqdm.tqdm(total=len(jobs), desc=description, disable=not progress, unit="ep")
   if workers == 1:
-    worker = _Worker(image_size, seed)
+    worker = _Worker(image_size, seed, demo_config)
     try:
       for job in jobs:
         results.append(worker.run(job))
@@ -185,7 +191,8 @@ def generate(jobs: Sequence[EpisodeJob], *, seed: int, image_size: int = 64, wor
       worker.close()
   else:
     context = multiprocessing.get_context("spawn")  # no GL context or thread pool crosses a fork
-    with context.Pool(workers, initializer=_init_worker, initargs=(image_size, seed)) as pool:
+    with context.Pool(workers, initializer=_init_worker,
+                      initargs=(image_size, seed, demo_config)) as pool:
       # Small chunks keep the bar moving; jobs of one setup are adjacent, so each worker still
       # reuses its cached environment.
       chunksize = max(1, min(8, len(jobs) // (workers * 8)))
@@ -193,6 +200,17 @@ def generate(jobs: Sequence[EpisodeJob], *, seed: int, image_size: int = 64, wor
         results.append(result)
         bar.update()
   bar.close()
+  return results
+
+
+def generate(jobs: Sequence[EpisodeJob], *, seed: int, image_size: int = 64, workers: int = 1,
+             progress: bool = True, description: str = "episodes"
+             ) -> tuple[list[Episode], GenerationStats]:
+  """Records all jobs (`record_jobs`) as episodes, in job order with episode_id = position.
+  Deterministic given (jobs, seed, image_size)."""
+  start = time.perf_counter()
+  results = record_jobs(jobs, seed=seed, image_size=image_size, workers=workers,
+                        progress=progress, description=description)
   episodes = [to_episode(job, rec, i) for i, (job, rec, _) in enumerate(results)]
   stats = GenerationStats(
       episodes=len(episodes), attempts=sum(a for _, _, a in results),

@@ -136,6 +136,10 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
       values = [run[key] for run in runs if run.get(key) is not None]
       return np.mean(values, axis=0).tolist() if values else None
 
+    # The first grasp (EvalResult.first_close_offset): per seed, the mean over its tasks' medians.
+    offsets = [np.mean(values) for values in (
+        [task["median_first_close_offset"] for task in run["tasks"]
+         if task.get("median_first_close_offset") is not None] for run in runs) if values]
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
                   if (run.get("selection_vs_success") or {}).get("spearman") is not None]
     rows.append({
@@ -146,6 +150,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         **{key: mean_recorded(key) for key in ("heldout_action_mse", "heldout_action_mse_per_dim",
                                                 "critic_prefers_demo")},
+        "first_close_offset": float(np.mean(offsets)) if offsets else None,
         "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
@@ -181,15 +186,18 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
            f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "
-           "| held-out action MSE (last dimension) | critic prefers demo % | training steps "
-           "| wall time / seed |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| held-out action MSE (last dimension) | critic prefers demo % "
+           "| first close offset (cm) | training steps | wall time / seed |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
 
   def percent_or_na(value):
     return "n/a" if value is None else f"{100 * value:.0f}"
+
+  def centimetres(value):
+    return "n/a" if value is None else f"{100 * value:.1f}"
 
   def mse(row):  # with the last dimension's (WidowX's gripper) in brackets when recorded
     per_dim = row.get("heldout_action_mse_per_dim")
@@ -206,6 +214,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"{number(row['selection_vs_success'])} | "
                  f"{mse(row)} | "
                  f"{percent_or_na(row.get('critic_prefers_demo'))} | "
+                 f"{centimetres(row.get('first_close_offset'))} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
                  f"{row['wall_seconds'] / 60:.1f} min |")
   lines += ["", "Selection score (of the selected checkpoints, mean over seeds): for CQL "
@@ -217,7 +226,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "command on the WidowX: a wrong sign costs 4). Critic prefers demo % "
             "(CQL methods): the share of those demos' steps at which the selected critic "
             "values the demonstrated action above its actor's deterministic one; high with a "
-            "poor action MSE, the actor falls short of what its critic ranks first."]
+            "poor action MSE, the actor falls short of what its critic ranks first. First close "
+            "offset: how far (horizontally) the EEF is from the centre of the task's first "
+            "object when the policy first commands the gripper to close, median over the "
+            "episodes that close it, mean over seeds (the scripted demonstrator: within about "
+            "1 cm)."]
   selected = [f"{row['method']} " + ", ".join("n/a" if step is None else str(step)
                                              for step in row["selected_steps"])
               for row in rows if row.get("selected_steps")]

@@ -74,3 +74,25 @@ def test_markdown_table_and_json_rows(tmp_path):
   common.write_json(str(path), [{"a": 1}])
   assert path.read_text().replace(" ", "").replace("\n", "") == '[{"a":1}]'
   common.write_json("", [{"a": 1}])  # no --json_out: nothing written
+
+
+def test_state_bc_features_and_demonstrator_overrides():
+  import numpy as np
+
+  from benchmarks import state_bc
+  from envs import suites
+
+  setup = suites.get_suite("bin_sort").setup("put the red cube in the left bin")
+  states = np.array([[0.2, 0.1, 0.15, 0, 0, 0.3, 1.0]], np.float32)
+  poses = np.array([[[0.3, -0.1, 0.02, 1, 0, 0, 0], [0.25, 0.05, 0.02, 0, 0, 0, 1]]], np.float32)
+  features = state_bc.scene_features(setup, states, poses, "objects")
+  assert features.shape == (1, 7 + 2 * (3 + 3 + 4) + 2)
+  np.testing.assert_allclose(features[0, 13:19], (poses[0, :, :3] - states[0, :3]).ravel(),
+                             atol=1e-6)
+  bin_xy = setup.scene.container_center("left bin")[:2]
+  np.testing.assert_allclose(features[0, -2:], bin_xy - states[0, :2], atol=1e-6)
+  assert state_bc.scene_features(setup, states, poses, "proprio").shape == (1, 7)
+  config = state_bc.demo_config(["pause_probability=0", "speed=(1.0, 1.0)"])
+  assert (config.pause_probability, config.speed, config.jitter) == (0, (1.0, 1.0), 0.0025)
+  with pytest.raises(ValueError, match="no field 'sped'"):
+    state_bc.demo_config(["sped=(1.0, 1.0)"])

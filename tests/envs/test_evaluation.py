@@ -7,6 +7,8 @@ import pytest
 from PIL import Image
 
 import envs
+from envs.demonstrator import PickPlaceDemonstrator
+from ptr_jax.types import ActionBounds
 
 SUITE = "heldout_domain_known_task"
 
@@ -28,6 +30,8 @@ def test_evaluate_a_policy_and_write_videos(tmp_path):
   assert result.num_episodes == 3 and result.success_rate == 0.0
   np.testing.assert_array_equal(result.returns, 0.0)
   np.testing.assert_array_equal(result.first_success_step, -1)
+  assert np.isnan(result.first_close_offset).all()   # the gripper never closed
+  assert result.to_dict()["median_first_close_offset"] is None
   low, high = result.interval
   assert low == 0.0 and 0.4 < high < 0.75
   assert len(result.video_paths) == 2 and all(os.path.getsize(p) > 0 for p in result.video_paths)
@@ -62,6 +66,28 @@ def test_demonstrator_solves_the_evaluation_task():
   result = envs.evaluate_demonstrator(suite=SUITE, task=task, num_episodes=2, seed=0)
   np.testing.assert_array_equal(result.successes, True)
   assert np.all(result.returns > 0) and np.all(result.first_success_step > 10)
+  # It closes the gripper with its EEF within a centimetre of the object's centre.
+  assert np.all(result.first_close_offset < 0.01)
+  assert result.to_dict()["closed_fraction"] == 1.0
+
+
+def test_a_privileged_policy_reads_the_object_poses_without_rendering():
+  suite = envs.suites.get_suite(SUITE)
+  task = suite.target_tasks[0]
+  setup = suite.setup(task)
+  demos = [PickPlaceDemonstrator(setup, np.random.default_rng(i))
+           for i in range(2)]
+  bounds = ActionBounds()
+
+  def scripted(images, states, object_poses):   # the demonstrator as a state-based policy
+    assert images is None and object_poses.shape == (2, 2, 7)
+    return bounds.normalize(np.stack([demo.act(states[i], object_poses[i], False)
+                                      for i, demo in enumerate(demos)]))
+
+  result = envs.evaluate(scripted, suite=SUITE, task=task, num_episodes=2, seed=0,
+                         image_size=None, privileged=True, progress=False)
+  np.testing.assert_array_equal(result.successes, True)
+  assert np.all(result.first_close_offset < 0.01)
 
 
 def test_bad_policies_and_tasks_raise():

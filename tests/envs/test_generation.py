@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from envs import generation, suites
+from envs import demonstrator, generation, suites
 from ptr_jax.data import InMemoryDataset, metadata
 from ptr_jax.types import ActionBounds
 
@@ -57,6 +57,25 @@ def test_generation_is_deterministic_across_worker_counts(episodes):
     assert a.file_path == b.file_path
   other_seed, _ = generation.generate(_jobs()[:1], seed=6, image_size=32, progress=False)
   assert not np.array_equal(other_seed[0].states[:5], episodes[0].states[:5])
+
+
+def test_recording_without_rendering_gives_the_same_demos_and_their_object_poses(episodes):
+  (job, recording, _), = generation.record_jobs(_jobs()[:1], seed=5, image_size=None,
+                                                progress=False)
+  assert recording.images is None and recording.success
+  np.testing.assert_array_equal(recording.states, episodes[0].states)
+  np.testing.assert_array_equal(recording.actions, episodes[0].actions)
+  num_objects = len(job.setup.task.objects) + len(job.setup.distractors)
+  assert recording.object_poses.shape == (len(episodes[0]), num_objects, 7)
+  # The task's object (pose 0) is carried: lifted above where it rested and moved across.
+  path = recording.object_poses[:, 0, :3]
+  assert path[:, 2].max() > path[0, 2] + 0.03
+  assert np.linalg.norm(path[-1, :2] - path[0, :2]) > 0.05
+  # The demonstrator's variation is the caller's: without its jitter the same job moves otherwise.
+  (_, steady, _), = generation.record_jobs(
+      _jobs()[:1], seed=5, image_size=None, progress=False,
+      demo_config=demonstrator.DemoConfig(jitter=0.0))
+  assert not np.array_equal(steady.actions[:5], recording.actions[:5])
 
 
 def test_npz_round_trip_and_in_memory_dataset(episodes, tmp_path):

@@ -1,0 +1,243 @@
+r"""Can the simulated demonstrations be imitated at all? Behaviour cloning from the true state.
+
+  python -m benchmarks.state_bc --demos=5,25,100          # the bin-sort target task
+  python -m benchmarks.state_bc --task="put the red cube in the left bin" --demos=10,100
+  python -m benchmarks.state_bc --demos=100 --hold_vertical
+  python -m benchmarks.state_bc --demos=100 --demo_config=pause_probability=0
+
+A probe of the data, not a method of the table: an MLP policy trained by MSE on privileged
+features instead of images, i.e. BC with perception solved. features=objects: the 7-D EEF state,
+every object's position, offset from the EEF and quaternion, and the task's containers' centres
+relative to the EEF (what the scripted demonstrator reads); features=proprio: the 7-D state alone
+(a policy blind to the scene). If such a policy succeeds where the image policies of the table
+fail, their failure lies in learning to see; if it fails too, single-step imitation of these
+demonstrations fails at that number of demos whatever the perception. The MSEs are the table's
+(mean over the action dimensions of normalised actions, per held-out trajectory), and the first
+close offset is the evaluation's (EvalResult.first_close_offset: how far from the object the
+gripper first closes).
+
+For each number of demos N and each seed: records N demonstrations of the task without rendering
+(the first are the table's own demos of it: the same dataset, setup and generation seed as
+launch.generate_data; 5 for the bin-sort target, 10 per domain for a pre-training task), trains
+the MLP on them (normalised actions, as the learner sees them), measures its action MSE on the
+held-out demos (generation seed + 1, as the table's selection), and evaluates its deterministic
+action on the task's evaluation initial states (the table's, C back end). Prints a markdown
+table; --json_rows writes the rows.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+from absl import app, flags  # noqa: E402
+
+FLAGS = flags.FLAGS
+MIN_SPREAD = 0.05   # [m] or [rad]: the smallest feature spread the inputs are standardised by
+flags.DEFINE_string("suite", "bin_sort", "Simulation suite.")
+flags.DEFINE_string("task", "", "A task of the suite (default: its first target task); a "
+                    "pre-training task is evaluated in its first setup's domain.")
+flags.DEFINE_list("demos", ["5", "25", "100"], "Numbers of training demonstrations.")
+flags.DEFINE_enum("features", "objects", ["objects", "proprio"],
+                  "objects: state, object poses and container centres; proprio: the state alone.")
+flags.DEFINE_bool("hold_vertical", False,
+                  "Replace the policy's roll and pitch commands by the demonstrator's rule (turn "
+                  "back to vertical): what their drift costs.")
+flags.DEFINE_multi_string(
+    "demo_config", [], "An override NAME=VALUE of the scripted demonstrator's variation "
+    "(envs.demonstrator.DemoConfig; repeat the flag for more), e.g. pause_probability=0 or "
+    "speed=(1.0,1.0): which of it makes the demonstrations hard to imitate. Training and "
+    "held-out demos both use them (then they are no longer the table's).")
+flags.DEFINE_integer("heldout_demos", 20, "Held-out demonstrations for the action MSE.")
+flags.DEFINE_integer("train_steps", 5000, "Training steps per policy.")
+flags.DEFINE_integer("batch_size", 256, "Training batch size.")
+flags.DEFINE_list("hidden", ["256", "256", "256"], "MLP hidden widths.")
+flags.DEFINE_float("learning_rate", 1e-3, "Adam learning rate.")
+flags.DEFINE_list("train_seeds", ["0", "1", "2"],
+                  "Training seeds (initialisation and batch order).")
+flags.DEFINE_integer("episodes", 50, "Evaluation episodes per seed.")
+flags.DEFINE_integer("data_seed", 0, "Generation seed of the training demos (the table's: 0).")
+flags.DEFINE_integer("eval_seed", 0, "Seed of the evaluation initial states (the table's: 0).")
+flags.DEFINE_integer("workers", 2, "Processes recording demonstrations.")
+flags.DEFINE_string("video_dir", "", "If set, GIFs of each policy's first episodes go here.")
+flags.DEFINE_string("json_rows", "", "If set, write the rows as JSON here.")
+
+
+def scene_features(setup, states, object_poses, kind: str):
+  """(N, F) float32 policy input from states (N, 7) and object poses (N, K, 7)."""
+  states = np.asarray(states, np.float32)
+  if kind == "proprio":
+    return states
+  eef = states[:, None, :3]
+  poses = np.asarray(object_poses, np.float32)
+  containers = np.stack([setup.scene.container_center(name) for name in setup.task.containers])
+  to_containers = containers[None, :, :2] - states[:, None, :2]
+  n = states.shape[0]
+  return np.concatenate([states, poses[..., :3].reshape(n, -1),
+                         (poses[..., :3] - eef).reshape(n, -1), poses[..., 3:].reshape(n, -1),
+                         to_containers.reshape(n, -1)], axis=1).astype(np.float32)
+
+
+def demo_config(overrides) -> "demonstrator.DemoConfig":
+  """The scripted demonstrator's DemoConfig with overrides "NAME=VALUE" (Python literals)."""
+  import ast
+  import dataclasses
+
+  from envs import demonstrator
+
+  names = {field.name for field in dataclasses.fields(demonstrator.DemoConfig)}
+  overrides_by_name = {}
+  for item in overrides:
+    name, _, value = item.partition("=")
+    if name not in names:
+      raise ValueError(f"--demo_config {item!r}: DemoConfig has no field {name!r}; "
+                           f"fields: {sorted(names)}")
+    overrides_by_name[name] = ast.literal_eval(value)
+  return demonstrator.DemoConfig(**overrides_by_name)
+
+
+def record(spec, setup, count: int, seed: int):
+  """`count` demonstrations of `setup` (no rendering): the dataset `spec`'s own demonstrations of
+  it first (those of the table's data for seed 0), then more under another dataset name.
+  Returns (features per step, normalised actions), each a list over demos, and the demos' median
+  first-close offset [m] (EvalResult.first_close_offset: where the demonstrator closes)."""
+  from envs import evaluation, generation
+  from ptr_jax.types import ActionBounds
+
+  jobs = [job for job in generation.dataset_jobs(spec, "full") if job.setup == setup]
+  jobs += [generation.EpisodeJob(spec.name + "_extra", i, setup, spec.max_steps)
+           for i in range(max(0, count - len(jobs)))]
+  results = generation.record_jobs(jobs[:count], seed=seed, image_size=None,
+                                   workers=FLAGS.workers, description=f"{spec.name} seed {seed}",
+                                   demo_config=demo_config(FLAGS.demo_config))
+  bounds = ActionBounds()
+  offsets = []
+  for _, r, _ in results:
+    first = np.argmax(r.actions[:, 6] < evaluation.CLOSE_COMMAND)
+    offsets.append(np.linalg.norm(r.states[first, :2] - r.object_poses[first, 0, :2]))
+  return ([scene_features(setup, r.states, r.object_poses, FLAGS.features) for _, r, _ in results],
+          [bounds.normalize(r.actions) for _, r, _ in results], float(np.median(offsets)))
+
+
+def train(inputs, actions, seed: int):
+  """An MLP fitted by MSE: returns predict(features (N, F)) -> actions (N, 7) in [-1, 1] and the
+  final training MSE."""
+  import flax.linen as nn
+  import jax
+  import jax.numpy as jnp
+  import optax
+
+  # Standardised inputs, but no feature is scaled up by more than 1 / MIN_SPREAD: roll and pitch
+  # (held at 0 by the demonstrator) or a resting object's quaternion barely vary in the demos,
+  # and dividing by their spread would turn an evaluation's small deviation into a huge input.
+  mean, std = inputs.mean(0), np.maximum(inputs.std(0), MIN_SPREAD)
+  hidden = [int(h) for h in FLAGS.hidden]
+
+  class MLP(nn.Module):
+    @nn.compact
+    def __call__(self, x):
+      x = (x - mean) / std
+      for width in hidden:
+        x = nn.relu(nn.Dense(width)(x))
+      return jnp.tanh(nn.Dense(actions.shape[1])(x))
+
+  model = MLP()
+  rng = np.random.default_rng(seed)
+  params = model.init(jax.random.PRNGKey(seed), inputs[:1])
+  optimizer = optax.adam(FLAGS.learning_rate)
+  opt_state = optimizer.init(params)
+
+  @jax.jit
+  def step(params, opt_state, x, y):
+    loss, grads = jax.value_and_grad(
+        lambda p: jnp.mean((model.apply(p, x) - y) ** 2))(params)
+    updates, opt_state = optimizer.update(grads, opt_state)
+    return optax.apply_updates(params, updates), opt_state, loss
+
+  for _ in range(FLAGS.train_steps):
+    rows = rng.integers(0, len(inputs), FLAGS.batch_size)
+    params, opt_state, loss = step(params, opt_state, inputs[rows], actions[rows])
+  predict = jax.jit(functools.partial(model.apply, params))
+  return lambda x: np.array(predict(np.asarray(x, np.float32))), float(loss)
+
+
+def _cm(metres):
+  return None if metres is None else round(100 * metres, 2)
+
+
+def act(predict, setup, images, states, object_poses):
+  """The probe's policy_fn for `evaluation.evaluate(..., privileged=True)`."""
+  del images
+  from envs import demonstrator
+  from ptr_jax.types import ActionBounds
+
+  actions = predict(scene_features(setup, states, object_poses, FLAGS.features))
+  if FLAGS.hold_vertical:
+    rule = np.clip(-states[:, 3:5], -demonstrator.MAX_TURN, demonstrator.MAX_TURN)
+    actions[:, 3:5] = ActionBounds().normalize(np.pad(rule, ((0, 0), (3, 2))))[:, 3:5]
+  return actions
+
+
+def main(argv):
+  del argv
+  from benchmarks.common import markdown_table, write_json
+  from envs import evaluation, suites
+
+  suite = suites.get_suite(FLAGS.suite)
+  task = FLAGS.task or suite.target_tasks[0]
+  setup = suite.setup(task)
+  spec = suite.target if task in suite.target_tasks else suite.prior
+  counts = sorted(int(n) for n in FLAGS.demos)
+  if counts[0] < 1:
+    raise app.UsageError(f"--demos must be positive, got {FLAGS.demos}")
+  train_inputs, train_actions, _ = record(spec, setup, counts[-1], FLAGS.data_seed)
+  heldout_inputs, heldout_actions, demo_offset = record(spec, setup, FLAGS.heldout_demos,
+                                                        FLAGS.data_seed + 1)
+  rows = []
+  for count in counts:
+    inputs = np.concatenate(train_inputs[:count])
+    actions = np.concatenate(train_actions[:count])
+    for seed in (int(s) for s in FLAGS.train_seeds):
+      start = time.perf_counter()
+      predict, train_mse = train(inputs, actions, seed)
+      # As the table's selection: per trajectory, the mean over steps of each dimension's error.
+      per_dim = np.mean([((predict(x) - y) ** 2).mean(0)
+                         for x, y in zip(heldout_inputs, heldout_actions)], axis=0)
+      result = evaluation.evaluate(
+          functools.partial(act, predict, setup),
+          suite=suite, task=task, num_episodes=FLAGS.episodes, seed=FLAGS.eval_seed,
+          image_size=None, batch_size=FLAGS.episodes, privileged=True,
+          video_dir=os.path.join(FLAGS.video_dir, f"demos{count}_seed{seed}")
+          if FLAGS.video_dir else None, progress=False)
+      low, high = result.interval
+      rows.append({
+          "task": task, "features": FLAGS.features, "hold_vertical": FLAGS.hold_vertical,
+          "demo_config": list(FLAGS.demo_config), "demos": count, "steps": FLAGS.train_steps,
+          "seed": seed, "train_mse": round(train_mse, 4),
+          "heldout_mse": round(float(per_dim.mean()), 4),
+          "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
+          "first_close_offset_cm": _cm(result.median_first_close_offset),
+          "closed_fraction": float(np.isfinite(result.first_close_offset).mean()),
+          "demos_first_close_offset_cm": _cm(demo_offset),
+          "success_rate": result.success_rate, "episodes": result.num_episodes,
+          "ci95": [round(low, 3), round(high, 3)],
+          "seconds": round(time.perf_counter() - start, 1)})
+      print(rows[-1], flush=True)
+  print(f"{task}; features {FLAGS.features}; hold_vertical {FLAGS.hold_vertical}; demonstrator "
+        f"overrides {list(FLAGS.demo_config)}; the held-out demos close "
+        f"{rows[0]['demos_first_close_offset_cm']} cm from the object (median)")
+  print(markdown_table(
+      ["demos", "seed", "train MSE", "held-out MSE", "gripper MSE", "first close offset (cm)",
+       "success", "Wilson 95%"],
+      [(r["demos"], r["seed"], r["train_mse"], r["heldout_mse"], r["heldout_mse_per_dim"][6],
+        r["first_close_offset_cm"], f"{r['success_rate']:.0%} of {r['episodes']}",
+        f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]") for r in rows]))
+  write_json(FLAGS.json_rows, rows)
+
+
+if __name__ == "__main__":
+  app.run(main)
