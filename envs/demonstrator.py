@@ -28,6 +28,9 @@ class DemoConfig:
   """Ranges of the demonstrator's variation (uniform unless said otherwise)."""
 
   speed: tuple[float, float] = (0.55, 1.0)     # fraction of MAX_STEP per segment
+  # The descent onto the object at its own speed range (None: `speed`, as every segment), so
+  # that the steps that centre the gripper on the object are demonstrated more densely.
+  descend_speed: tuple[float, float] | None = None
   hover_height: tuple[float, float] = (0.06, 0.10)   # above the grasp point [m]
   carry_height: tuple[float, float] = (0.12, 0.16)   # EEF height while carrying [m]
   release_height: tuple[float, float] = (0.035, 0.06)  # above the container rim [m]
@@ -95,9 +98,9 @@ class PickPlaceDemonstrator:
         period / (2 * np.pi))
     return point, grasp_yaw
 
-  def _new_segment(self, waypoints):
+  def _new_segment(self, waypoints, speed: tuple[float, float] | None = None):
     self._waypoints = waypoints
-    self._speed = self._rng.uniform(*self._config.speed)
+    self._speed = self._rng.uniform(*(speed or self._config.speed))
 
   # -- planning ------------------------------------------------------------------------------------
   def _plan(self, state, object_poses):
@@ -121,7 +124,7 @@ class PickPlaceDemonstrator:
         across = np.array([np.cos(grasp_yaw), np.sin(grasp_yaw)])
         point[:2] += across * rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.miss_offset)
       point[:2] += rng.normal(0, 0.003, 2)
-      self._new_segment([(point, grasp_yaw, 1.0)])
+      self._new_segment([(point, grasp_yaw, 1.0)], cfg.descend_speed)
     elif self._phase == "lift":
       lifted = position.copy()
       lifted[2] = rng.uniform(*cfg.carry_height)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from envs import generation, scene, suites, tasks, vector_env
+from envs import demonstrator, generation, scene, suites, tasks, vector_env
 
 
 def _sample_setups(count):
@@ -64,3 +64,23 @@ def test_bin_sort_demonstrator_fits_in_80_steps():
     done += recording.success
   env.close()
   assert done >= 2
+
+
+def test_a_slower_descent_takes_more_steps_to_the_grasp():
+  setup = _sample_setups(1)[0]
+  env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
+
+  def steps_to_close(config):
+    rng = np.random.default_rng(3)
+    recording = generation.record(env, tasks.sample_initial_state(setup, rng), rng,
+                                  suites.PICK_PLACE_MAX_STEPS, config)
+    assert recording.success
+    return int(np.argmax(recording.actions[:, 6] < 0.5)), recording.actions
+
+  default_close, default_actions = steps_to_close(demonstrator.DemoConfig())
+  slow_close, slow_actions = steps_to_close(demonstrator.DemoConfig(descend_speed=(0.2, 0.2)))
+  env.close()
+  # The same approach (the same random draws) up to the descent, which then takes longer.
+  assert slow_close > default_close + 1
+  approach = slice(0, default_close - 3)
+  np.testing.assert_array_equal(slow_actions[approach], default_actions[approach])
