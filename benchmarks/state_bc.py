@@ -95,7 +95,7 @@ def demo_config(overrides) -> "demonstrator.DemoConfig":
     name, _, value = item.partition("=")
     if name not in names:
       raise ValueError(f"--demo_config {item!r}: DemoConfig has no field {name!r}; "
-                           f"fields: {sorted(names)}")
+                       f"fields: {sorted(names)}")
     overrides_by_name[name] = ast.literal_eval(value)
   return demonstrator.DemoConfig(**overrides_by_name)
 
@@ -118,7 +118,7 @@ def record(spec, setup, count: int, seed: int):
   offsets = []
   for _, r, _ in results:
     first = np.argmax(r.actions[:, 6] < evaluation.CLOSE_COMMAND)
-    offsets.append(np.linalg.norm(r.states[first, :2] - r.object_poses[first, 0, :2]))
+    offsets.append(evaluation.close_offset(r.states[first], r.object_poses[first]))
   return ([scene_features(setup, r.states, r.object_poses, FLAGS.features) for _, r, _ in results],
           [bounds.normalize(r.actions) for _, r, _ in results], float(np.median(offsets)))
 

@@ -31,6 +31,12 @@ DEFAULT_BATCH = {"mujoco": 16, "mjx": 64}
 CLOSE_COMMAND = 0.5   # a raw gripper command below this closes the fingers (1 = open)
 
 
+def close_offset(states: np.ndarray, object_poses: np.ndarray) -> np.ndarray:
+  """(...,) horizontal distance [m] from the EEF (states (..., 7)) to the centre of the task's
+  first object (object_poses (..., K, 7)): EvalResult.first_close_offset at the first close."""
+  return np.linalg.norm(states[..., :2] - object_poses[..., 0, :2], axis=-1)
+
+
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
   """Wilson score interval for a binomial proportion (95% for the default z)."""
   if trials <= 0:
@@ -128,8 +134,7 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
       for step in range(max_steps):
         actions = act(observation, solved)
         window = slice(start, start + real)
-        offsets = np.linalg.norm(observation.states[:real, :2] -
-                                 observation.object_poses[:real, 0, :2], axis=1)
+        offsets = close_offset(observation.states[:real], observation.object_poses[:real])
         closing = (actions[:real, 6] < CLOSE_COMMAND) & np.isnan(first_close[window])
         first_close[window] = np.where(closing, offsets, first_close[window])
         observation, rewards, now = env.step(actions)
