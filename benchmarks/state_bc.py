@@ -82,8 +82,9 @@ def scene_features(setup, states, object_poses, kind: str):
                          to_containers.reshape(n, -1)], axis=1).astype(np.float32)
 
 
-def demo_config(overrides) -> "demonstrator.DemoConfig":
-  """The scripted demonstrator's DemoConfig with overrides "NAME=VALUE" (Python literals)."""
+def demo_config(overrides):
+  """The scripted demonstrator's envs.demonstrator.DemoConfig with overrides "NAME=VALUE"
+  (Python literals)."""
   import ast
   import dataclasses
 
@@ -221,7 +222,7 @@ def main(argv):
           "heldout_mse": round(float(per_dim.mean()), 4),
           "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
           "first_close_offset_cm": _cm(result.median_first_close_offset),
-          "closed_fraction": float(np.isfinite(result.first_close_offset).mean()),
+          "closed_fraction": result.closed_fraction,
           "demos_first_close_offset_cm": _cm(demo_offset),
           "success_rate": result.success_rate, "episodes": result.num_episodes,
           "ci95": [round(low, 3), round(high, 3)],

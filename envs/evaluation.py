@@ -82,6 +82,11 @@ class EvalResult:
     return float(np.median(closed)) if closed.size else None
 
   @property
+  def closed_fraction(self) -> float:
+    """The share of episodes in which the gripper was commanded to close at all."""
+    return float(np.isfinite(self.first_close_offset).mean())
+
+  @property
   def interval(self) -> tuple[float, float]:
     """Wilson 95% interval of the success rate."""
     return wilson_interval(int(self.successes.sum()), self.num_episodes)
@@ -92,7 +97,7 @@ class EvalResult:
             "num_episodes": self.num_episodes, "success_rate": self.success_rate,
             "ci95_low": low, "ci95_high": high, "mean_return": float(self.returns.mean()),
             "median_first_close_offset": self.median_first_close_offset,
-            "closed_fraction": float(np.isfinite(self.first_close_offset).mean()),
+            "closed_fraction": self.closed_fraction,
             "video_paths": list(self.video_paths)}
 
 
