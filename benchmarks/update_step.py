@@ -4,7 +4,8 @@
     python -m benchmarks.update_step --settings=tiny       # a CPU smoke run
 
 FLOPs are counted on the lowered (pre-optimisation) HLO: after GPU compilation XLA's cost
-analysis no longer counts the convolutions that it hands to cuDNN. Batches are random but
+analysis no longer counts the convolutions that it hands to cuDNN, and on a GPU machine the count
+comes from a CPU-only child process (`lowered_flops`, `start_cpu_count`). Batches are random but
 realistic (uint8 images, rewards on a few steps) and already on the device, so the numbers measure
 the update step alone.
 """
@@ -14,7 +15,11 @@ from __future__ import annotations
 import ast
 import functools
 import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 
 from absl import app, flags
 import jax
@@ -55,15 +60,36 @@ GROUPS = {"paper": [k for k in SETTINGS if k.startswith(("paper", "b256", "b512"
           "tiny": ["tiny"]}
 
 
-def count_flops(step, lowered, state, batch) -> float:
-  """FLOPs of one step from the lowered, pre-optimisation HLO. On GPU `Lowered.cost_analysis()`
-  gives no usable "flops" (jax 0.11.2, H100 and H200), so the same step is lowered for the CPU and
-  counted there: the lowered HLO is the program before any backend rewrites it."""
-  flops = lambda analysis: float((analysis or {}).get("flops", float("nan")))
-  counted = flops(lowered.cost_analysis())
-  if not counted > 0:  # None, no "flops", or NaN
-    counted = flops(step.trace(state, batch).lower(lowering_platforms=("cpu",)).cost_analysis())
-  return counted
+def lowered_flops(lowered) -> float:
+  """FLOPs of one step from the lowered, pre-optimisation HLO; NaN where the backend's cost
+  analysis gives no count (on GPU, jax 0.11.2, H100 and H200; in a GPU process a lowering for
+  the CPU platform came back without a count too, 2026-12-21)."""
+  return float((lowered.cost_analysis() or {}).get("flops", float("nan")))
+
+
+def start_cpu_count(name: str, seeds: int, overrides) -> tuple[subprocess.Popen, str]:
+  """Counts one setting's FLOPs in a CPU-only child process (`--flops_only` with
+  JAX_PLATFORMS=cpu), started before the device timing so that its lowering overlaps it; read
+  the count with `finish_cpu_count(*started)`."""
+  handle, path = tempfile.mkstemp(suffix=".json")
+  os.close(handle)
+  command = [sys.executable, "-m", "benchmarks.update_step", "--flops_only",
+             f"--settings={name}", f"--seeds={seeds}", f"--json_out={path}",
+             *(f"--set={override}" for override in overrides)]
+  child = subprocess.Popen(command, env={**os.environ, "JAX_PLATFORMS": "cpu"},
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+  return child, path
+
+
+def finish_cpu_count(child: subprocess.Popen, path: str) -> float:
+  try:
+    _, stderr = child.communicate()
+    if child.returncode != 0:
+      raise RuntimeError(f"the CPU FLOP count failed ({child.returncode}):\n{stderr[-2000:]}")
+    with open(path) as f:
+      return 1e12 * json.load(f)[0]["tflop_per_step"]
+  finally:
+    os.remove(path)
 
 
 def apply_overrides(config, overrides) -> None:
@@ -105,13 +131,17 @@ def measure(name: str) -> dict:
   architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
   step, state, batch, _ = build(name, FLAGS.set, FLAGS.seeds)
   lowered = step.lower(state, batch)
-  flops = count_flops(step, lowered, state, batch)
+  flops = lowered_flops(lowered)
   if FLAGS.flops_only:
     return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
-                share_encoder=share_encoder, dtype=dtype, tflop_per_step=flops / 1e12)
+                share_encoder=share_encoder, dtype=dtype, seeds=FLAGS.seeds,
+                tflop_per_step=flops / 1e12)
+  cpu_count = None if flops > 0 else start_cpu_count(name, FLAGS.seeds, FLAGS.set)
   times, state, metrics = time_steps(lowered.compile(), state, batch, steps=FLAGS.steps,
                                      repeats=FLAGS.repeats)
   seconds = statistics.median(times)
+  if cpu_count is not None:
+    flops = finish_cpu_count(*cpu_count)
   peak = FLAGS.peak_tflops_bf16 if dtype == "bfloat16" else FLAGS.peak_tflops_fp32
   achieved = flops / seconds / 1e12
   if not np.all(np.isfinite(np.asarray(metrics["critic_loss"]))):
@@ -135,6 +165,7 @@ def main(argv):
     row = measure(name)
     rows.append(row)
     print(json.dumps(row), flush=True)
+  write_json(FLAGS.json_out, rows)
   if FLAGS.flops_only:
     return
   header = ("setting", "steps/s", "ms/step", "spread ms", "TFLOP/step", "TFLOP/s", "of peak")
@@ -143,7 +174,6 @@ def main(argv):
        f"{r['steps_per_s']:.1f}", f"{r['ms_per_step']:.2f}", f"{r['spread_ms']:.2f}",
        f"{r['tflop_per_step']:.2f}", f"{r['achieved_tflops']:.0f}",
        f"{100 * r['fraction_of_peak']:.0f}%") for r in rows]))
-  write_json(FLAGS.json_out, rows)
 
 
 if __name__ == "__main__":

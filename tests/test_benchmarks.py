@@ -66,6 +66,19 @@ def test_update_step_overrides_parse_literals_and_refuse_bad_input():
     update_step.apply_overrides(config, ["encoder.missing.leaf=1"])
 
 
+def test_update_step_counts_flops_in_a_cpu_child_process_as_in_process():
+  def in_process(overrides):
+    step, state, batch, _ = update_step.build("tiny", overrides)
+    return update_step.lowered_flops(step.lower(state, batch))
+
+  fewer = ["cql.num_sampled_actions=2"]
+  assert 0 < in_process(fewer) != pytest.approx(in_process([]))
+  child = update_step.start_cpu_count("tiny", 1, fewer)
+  assert update_step.finish_cpu_count(*child) == pytest.approx(in_process(fewer))
+  with pytest.raises(RuntimeError, match="CPU FLOP count failed"):
+    update_step.finish_cpu_count(*update_step.start_cpu_count("no_such_setting", 1, []))
+
+
 def test_markdown_table_and_json_rows(tmp_path):
   from benchmarks import common
   assert common.markdown_table(("a", "b"), [(1, "x"), ("2", 3.5)]) == (
