@@ -13,8 +13,8 @@ relative to the EEF (what the scripted demonstrator reads); features=proprio: th
 fail, their failure lies in learning to see; if it fails too, single-step imitation of these
 demonstrations fails at that number of demos whatever the perception. The MSEs are the table's
 (mean over the action dimensions of normalised actions, per held-out trajectory), and the first
-close offset is the evaluation's (EvalResult.first_close_offset: how far from the object the
-gripper first closes).
+grasp's measures the evaluation's (EvalResult: how far from the object, horizontally and
+vertically, the gripper first closes, and how often the object is lifted).
 
 For each number of demos N and each seed: records N demonstrations of the task without rendering
 (the first are the table's own demos of it: the same dataset, setup and generation seed as
@@ -105,7 +105,7 @@ def record(spec, setup, count: int, seed: int):
   """`count` demonstrations of `setup` (no rendering): the dataset `spec`'s own demonstrations of
   it first (those of the table's data for seed 0), then more under another dataset name.
   Returns (features per step, normalised actions), each a list over demos, and the demos' median
-  first-close offset [m] (EvalResult.first_close_offset: where the demonstrator closes)."""
+  first-close offset and height [m] (EvalResult's: where the demonstrator closes)."""
   from envs import evaluation, generation
   from ptr_jax.types import ActionBounds
 
@@ -116,12 +116,14 @@ def record(spec, setup, count: int, seed: int):
                                    workers=FLAGS.workers, description=f"{spec.name} seed {seed}",
                                    demo_config=demo_config(FLAGS.demo_config))
   bounds = ActionBounds()
-  offsets = []
+  at_close = []
   for _, r, _ in results:
     first = np.argmax(r.actions[:, 6] < evaluation.CLOSE_COMMAND)
-    offsets.append(evaluation.close_offset(r.states[first], r.object_poses[first]))
+    at_close.append((evaluation.close_offset(r.states[first], r.object_poses[first]),
+                     evaluation.close_height(r.states[first], r.object_poses[first])))
   return ([scene_features(setup, r.states, r.object_poses, FLAGS.features) for _, r, _ in results],
-          [bounds.normalize(r.actions) for _, r, _ in results], float(np.median(offsets)))
+          [bounds.normalize(r.actions) for _, r, _ in results],
+          tuple(float(m) for m in np.median(at_close, axis=0)))
 
 
 def train(inputs, actions, seed: int):
@@ -196,7 +198,7 @@ def main(argv):
   if counts[0] < 1:
     raise app.UsageError(f"--demos must be positive, got {FLAGS.demos}")
   train_inputs, train_actions, _ = record(spec, setup, counts[-1], FLAGS.data_seed)
-  heldout_inputs, heldout_actions, demo_offset = record(spec, setup, FLAGS.heldout_demos,
+  heldout_inputs, heldout_actions, (demo_offset, demo_height) = record(spec, setup, FLAGS.heldout_demos,
                                                         FLAGS.data_seed + 1)
   rows = []
   for count in counts:
@@ -222,20 +224,24 @@ def main(argv):
           "heldout_mse": round(float(per_dim.mean()), 4),
           "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
           "first_close_offset_cm": _cm(result.median_first_close_offset),
-          "closed_fraction": result.closed_fraction,
+          "first_close_height_cm": _cm(result.median_first_close_height),
+          "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,
           "demos_first_close_offset_cm": _cm(demo_offset),
+          "demos_first_close_height_cm": _cm(demo_height),
           "success_rate": result.success_rate, "episodes": result.num_episodes,
           "ci95": [round(low, 3), round(high, 3)],
           "seconds": round(time.perf_counter() - start, 1)})
       print(rows[-1], flush=True)
   print(f"{task}; features {FLAGS.features}; hold_vertical {FLAGS.hold_vertical}; demonstrator "
         f"overrides {list(FLAGS.demo_config)}; the held-out demos close "
-        f"{rows[0]['demos_first_close_offset_cm']} cm from the object (median)")
+        f"{rows[0]['demos_first_close_offset_cm']} cm from the object and "
+        f"{rows[0]['demos_first_close_height_cm']} cm above it (medians)")
   print(markdown_table(
-      ["demos", "seed", "train MSE", "held-out MSE", "gripper MSE", "first close offset (cm)",
-       "success", "Wilson 95%"],
+      ["demos", "seed", "train MSE", "held-out MSE", "gripper MSE",
+       "first close offset / height (cm)", "lifted", "success", "Wilson 95%"],
       [(r["demos"], r["seed"], r["train_mse"], r["heldout_mse"], r["heldout_mse_per_dim"][6],
-        r["first_close_offset_cm"], f"{r['success_rate']:.0%} of {r['episodes']}",
+        f"{r['first_close_offset_cm']} / {r['first_close_height_cm']}",
+        f"{r['lift_rate']:.0%}", f"{r['success_rate']:.0%} of {r['episodes']}",
         f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]") for r in rows]))
   write_json(FLAGS.json_rows, rows)
 

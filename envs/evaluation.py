@@ -29,12 +29,19 @@ _SEED_STREAM_EVAL = 2
 _SEED_STREAM_EVAL_DEMO = 3
 DEFAULT_BATCH = {"mujoco": 16, "mjx": 64}
 CLOSE_COMMAND = 0.5   # a raw gripper command below this closes the fingers (1 = open)
+LIFT_HEIGHT = 0.03    # [m] the task's first object counts as lifted once this far above its start
 
 
 def close_offset(states: np.ndarray, object_poses: np.ndarray) -> np.ndarray:
   """(...,) horizontal distance [m] from the EEF (states (..., 7)) to the centre of the task's
   first object (object_poses (..., K, 7)): EvalResult.first_close_offset at the first close."""
   return np.linalg.norm(states[..., :2] - object_poses[..., 0, :2], axis=-1)
+
+
+def close_height(states: np.ndarray, object_poses: np.ndarray) -> np.ndarray:
+  """(...,) height [m] of the EEF above the centre of the task's first object (negative below):
+  EvalResult.first_close_height at the first close."""
+  return states[..., 2] - object_poses[..., 0, 2]
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -55,8 +62,11 @@ class EvalResult:
   """successes: (E,) bool, solved at any step; returns: (E,) float, sum of per-step rewards
   (1 while solved); first_success_step: (E,) int, -1 when never solved; first_close_offset:
   (E,) float, the horizontal distance [m] from the EEF to the centre of the task's first object
-  when the gripper is first commanded to close, NaN when it never is (a privileged diagnostic of
-  the first grasp: the scripted demonstrator closes within about 1 cm)."""
+  when the gripper is first commanded to close, NaN when it never is; first_close_height: (E,)
+  float, the EEF's height [m] above that centre then (NaN likewise); lifted: (E,) bool, the task's
+  first object rose LIFT_HEIGHT above its start at some step. The last three are privileged
+  diagnostics of the first grasp: the scripted demonstrator closes within about 1 cm of the
+  centre, horizontally and vertically, and lifts the object in every successful episode."""
 
   suite: str
   task: str
@@ -65,6 +75,8 @@ class EvalResult:
   returns: np.ndarray
   first_success_step: np.ndarray
   first_close_offset: np.ndarray
+  first_close_height: np.ndarray
+  lifted: np.ndarray
   video_paths: list[str]
 
   @property
@@ -82,6 +94,17 @@ class EvalResult:
     return float(np.median(closed)) if closed.size else None
 
   @property
+  def median_first_close_height(self) -> float | None:
+    """Median over the episodes that close the gripper at all [m]; None if none does."""
+    closed = self.first_close_height[np.isfinite(self.first_close_height)]
+    return float(np.median(closed)) if closed.size else None
+
+  @property
+  def lift_rate(self) -> float:
+    """The share of episodes that lifted the task's first object."""
+    return float(self.lifted.mean())
+
+  @property
   def closed_fraction(self) -> float:
     """The share of episodes in which the gripper was commanded to close at all."""
     return float(np.isfinite(self.first_close_offset).mean())
@@ -97,7 +120,8 @@ class EvalResult:
             "num_episodes": self.num_episodes, "success_rate": self.success_rate,
             "ci95_low": low, "ci95_high": high, "mean_return": float(self.returns.mean()),
             "median_first_close_offset": self.median_first_close_offset,
-            "closed_fraction": self.closed_fraction,
+            "median_first_close_height": self.median_first_close_height,
+            "closed_fraction": self.closed_fraction, "lift_rate": self.lift_rate,
             "video_paths": list(self.video_paths)}
 
 
@@ -112,15 +136,17 @@ def eval_initial_states(setup: tasks_lib.TaskSetup, num_episodes: int,
 def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, batch_size,
               num_videos, on_reset=None, progress: bool = False):
   """Runs episodes in batches of `batch_size` (the last batch padded so MJX compiles once).
-  act(observation, solved (N,)) -> raw actions (N, 7). Returns successes, returns, first
-  success steps, first-close offsets (EvalResult) and frames (T, H, W, 3) of the first
-  `num_videos` episodes. progress: a bar over the control steps of all batches."""
+  act(observation, solved (N,)) -> raw actions (N, 7). Returns the per-episode arrays of
+  EvalResult as a dict of its field names, and frames (T, H, W, 3) of the first `num_videos`
+  episodes. progress: a bar over the control steps of all batches."""
   total = len(initial_states)
   batch_size = min(batch_size, total)
   successes = np.zeros(total, bool)
   returns = np.zeros(total)
   first_success = np.full(total, -1)
   first_close = np.full(total, np.nan)
+  first_close_z = np.full(total, np.nan)
+  lifted = np.zeros(total, bool)
   videos = []
   env = vector_env.VectorEnv(setup, batch_size, backend=backend, image_size=image_size)
   bar = tqdm.tqdm(total=math.ceil(total / batch_size) * max_steps, disable=not progress,
@@ -136,13 +162,17 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
       keep = max(0, min(real, num_videos - start))   # episodes of this batch that get a video
       frames = [observation.images[:keep]] if keep else []
       solved = np.zeros(batch_size, bool)
+      window = slice(start, start + real)
+      start_z = observation.object_poses[:real, 0, 2]
       for step in range(max_steps):
         actions = act(observation, solved)
-        window = slice(start, start + real)
-        offsets = close_offset(observation.states[:real], observation.object_poses[:real])
+        states, poses = observation.states[:real], observation.object_poses[:real]
         closing = (actions[:real, 6] < CLOSE_COMMAND) & np.isnan(first_close[window])
-        first_close[window] = np.where(closing, offsets, first_close[window])
+        first_close[window] = np.where(closing, close_offset(states, poses), first_close[window])
+        first_close_z[window] = np.where(closing, close_height(states, poses),
+                                         first_close_z[window])
         observation, rewards, now = env.step(actions)
+        lifted[window] |= observation.object_poses[:real, 0, 2] > start_z + LIFT_HEIGHT
         first_success[window] = np.where(now[:real] & ~solved[:real], step + 1,
                                          first_success[window])
         solved |= now
@@ -156,7 +186,9 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
   finally:
     bar.close()
     env.close()
-  return successes, returns, first_success, first_close, videos
+  episodes = dict(successes=successes, returns=returns, first_success_step=first_success,
+                  first_close_offset=first_close, first_close_height=first_close_z, lifted=lifted)
+  return episodes, videos
 
 
 def _save_videos(videos, video_dir, stem) -> list[str]:
@@ -206,14 +238,14 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
       raise ValueError("policy_fn returned NaN or inf actions")
     return action_bounds.unnormalize(actions)
 
-  successes, returns, first, first_close, videos = _rollouts(
+  episodes, videos = _rollouts(
       setup, initial_states, act, backend=backend,
       image_size=image_size or (64 if video_dir else None),
       max_steps=max_steps or suite.max_steps(task),
       batch_size=batch_size or DEFAULT_BATCH[backend],
       num_videos=num_videos if video_dir else 0, progress=progress)
   paths = _save_videos(videos, video_dir, _stem(task, backend)) if video_dir else []
-  return EvalResult(suite.name, task, backend, successes, returns, first, first_close, paths)
+  return EvalResult(suite.name, task, backend, **episodes, video_paths=paths)
 
 
 def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episodes: int,
@@ -239,13 +271,13 @@ def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episo
     return np.stack([demo.act(observation.states[i], observation.object_poses[i], solved[i])
                      for i, demo in enumerate(demos)])
 
-  successes, returns, first, first_close, videos = _rollouts(
+  episodes, videos = _rollouts(
       setup, initial_states, act, backend=backend,
       image_size=image_size or (64 if video_dir else None),
       max_steps=suite.max_steps(task), batch_size=batch_size or DEFAULT_BATCH[backend],
       num_videos=num_videos if video_dir else 0, on_reset=on_reset, progress=progress)
   paths = _save_videos(videos, video_dir, _stem(task, backend) + "_demo") if video_dir else []
-  return EvalResult(suite.name, task, backend, successes, returns, first, first_close, paths)
+  return EvalResult(suite.name, task, backend, **episodes, video_paths=paths)
 
 
 def domain_contact_sheet(path: str, *, image_size: int = 128, seed: int = 0,

@@ -136,10 +136,11 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
       values = [run[key] for run in runs if run.get(key) is not None]
       return np.mean(values, axis=0).tolist() if values else None
 
-    # The first grasp (EvalResult.first_close_offset): per seed, the mean over its tasks' medians.
-    offsets = [np.mean(values) for values in (
-        [task["median_first_close_offset"] for task in run["tasks"]
-         if task.get("median_first_close_offset") is not None] for run in runs) if values]
+    def mean_over_tasks(key):  # per seed the mean over its tasks' `key`, then over seeds
+      per_seed = [np.mean(values) for values in (
+          [task[key] for task in run["tasks"] if task.get(key) is not None] for run in runs)
+                  if values]
+      return float(np.mean(per_seed)) if per_seed else None
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
                   if (run.get("selection_vs_success") or {}).get("spearman") is not None]
     rows.append({
@@ -150,7 +151,11 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         **{key: mean_recorded(key) for key in ("heldout_action_mse", "heldout_action_mse_per_dim",
                                                 "critic_prefers_demo")},
-        "first_close_offset": float(np.mean(offsets)) if offsets else None,
+        # The first grasp (EvalResult): where the gripper first closes, and how often the
+        # task's first object is lifted.
+        "first_close_offset": mean_over_tasks("median_first_close_offset"),
+        "first_close_height": mean_over_tasks("median_first_close_height"),
+        "lift_rate": mean_over_tasks("lift_rate"),
         "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
@@ -187,8 +192,8 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % "
-           "| first close offset (cm) | training steps | wall time / seed |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| first close offset / height (cm) | lifted % | training steps | wall time / seed |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
@@ -214,7 +219,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"{number(row['selection_vs_success'])} | "
                  f"{mse(row)} | "
                  f"{percent_or_na(row.get('critic_prefers_demo'))} | "
-                 f"{centimetres(row.get('first_close_offset'))} | "
+                 f"{centimetres(row.get('first_close_offset'))} / "
+                 f"{centimetres(row.get('first_close_height'))} | "
+                 f"{percent_or_na(row.get('lift_rate'))} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
                  f"{row['wall_seconds'] / 60:.1f} min |")
   lines += ["", "Selection score (of the selected checkpoints, mean over seeds): for CQL "
@@ -227,10 +234,12 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "(CQL methods): the share of those demos' steps at which the selected critic "
             "values the demonstrated action above its actor's deterministic one; high with a "
             "poor action MSE, the actor falls short of what its critic ranks first. First close "
-            "offset: how far (horizontally) the EEF is from the centre of the task's first "
-            "object when the policy first commands the gripper to close, median over the "
-            "episodes that close it, mean over seeds (the scripted demonstrator: within about "
-            "1 cm)."]
+            "offset / height: how far (horizontally) the EEF is from the centre of the task's "
+            "first object when the policy first commands the gripper to close, and how high "
+            "above it (negative: below), medians over the episodes that close it, mean over "
+            "tasks and seeds (the scripted demonstrator: within about 1 cm of it both ways). "
+            "Lifted %: the share of episodes that raise that object 3 cm or more above its "
+            "start (the first grasp held), mean over tasks and seeds."]
   selected = [f"{row['method']} " + ", ".join("n/a" if step is None else str(step)
                                              for step in row["selected_steps"])
               for row in rows if row.get("selected_steps")]

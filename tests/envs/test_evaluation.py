@@ -31,11 +31,30 @@ def test_evaluate_a_policy_and_write_videos(tmp_path):
   np.testing.assert_array_equal(result.returns, 0.0)
   np.testing.assert_array_equal(result.first_success_step, -1)
   assert np.isnan(result.first_close_offset).all()   # the gripper never closed
+  assert np.isnan(result.first_close_height).all() and not result.lifted.any()
   assert result.to_dict()["median_first_close_offset"] is None
+  assert result.to_dict()["median_first_close_height"] is None
+  assert result.to_dict()["lift_rate"] == 0.0
   low, high = result.interval
   assert low == 0.0 and 0.4 < high < 0.75
   assert len(result.video_paths) == 2 and all(os.path.getsize(p) > 0 for p in result.video_paths)
   assert result.to_dict()["ci95_high"] == high
+
+
+def test_a_gripper_closed_at_the_start_closes_high_above_the_object():
+  task = envs.suites.get_suite(SUITE).target_tasks[0]
+
+  def closing_policy(images, states):
+    actions = np.zeros((states.shape[0], 7), np.float32)
+    actions[:, 6] = -1.0   # normalised: close, no motion
+    return actions
+
+  result = envs.evaluate(closing_policy, suite=SUITE, task=task, num_episodes=2, seed=0,
+                         image_size=None, max_steps=2, progress=False)
+  # The arm starts about 0.2 m above the table, far from the objects, and lifts nothing.
+  assert np.all(result.first_close_height > 0.1) and np.all(result.first_close_offset > 0.02)
+  assert result.lift_rate == 0.0 and result.closed_fraction == 1.0
+  assert result.median_first_close_height == pytest.approx(np.median(result.first_close_height))
 
 
 def test_rollouts_do_not_depend_on_the_batch_size():
@@ -66,9 +85,11 @@ def test_demonstrator_solves_the_evaluation_task():
   result = envs.evaluate_demonstrator(suite=SUITE, task=task, num_episodes=2, seed=0)
   np.testing.assert_array_equal(result.successes, True)
   assert np.all(result.returns > 0) and np.all(result.first_success_step > 10)
-  # It closes the gripper with its EEF within a centimetre of the object's centre.
+  # It closes the gripper with its EEF within a centimetre of the object's centre, both ways,
+  # and lifts the object.
   assert np.all(result.first_close_offset < 0.01)
-  assert result.to_dict()["closed_fraction"] == 1.0
+  assert np.all(np.abs(result.first_close_height) < 0.01)
+  assert result.to_dict()["closed_fraction"] == 1.0 and result.lift_rate == 1.0
 
 
 def test_a_privileged_policy_reads_the_object_poses_without_rendering():
