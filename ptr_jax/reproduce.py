@@ -245,6 +245,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
               for row in rows if row.get("selected_steps")]
   if selected:
     lines += ["", "Selected checkpoints (step, per seed): " + "; ".join(selected) + "."]
+  devices_per_row = [tuple(row.get("devices", ())) for row in rows]
+  if len(set(devices_per_row)) > 1:  # the rows ran on different machines: say which where
+    lines += ["", "Devices: " + "; ".join(
+        f"{row['method']} {', '.join(devices) or 'unknown'}"
+        for row, devices in zip(rows, devices_per_row)) + "."]
   if missing:
     lines += ["", "Not finished (not in the table): " + ", ".join(missing) + "."]
   if target_tasks:

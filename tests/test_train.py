@@ -453,6 +453,11 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
       "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
   assert "Paper" not in text and "The suite's target tasks: sort both." in text
   assert reproduce.plot_selection_vs_success(str(tmp_path), records) is None
+  # Rows from different machines name theirs.
+  mixed = reproduce.aggregate([dict(record("ptr", 0, 3, 0.5), device="H100"),
+                               dict(record("awbc", 0, 1, None), device="H200")])
+  text = open(reproduce.write_report(mixed, str(tmp_path), title="t", scale="s")).read()
+  assert "Device: H100, H200." in text and "Devices: ptr H100; awbc H200." in text
   # rho(score, success) is the mean over the seeds where it is defined, and drawn per seed.
   for run, rho in zip(records[:3], (0.5, None, 0.1)):
     run.update(step=20, selection_vs_success={
@@ -526,6 +531,7 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   assert missing == ["ptr/seed_1", "bc_finetune/seed_0"]
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert "Device: NVIDIA H200." in text and "ptr/seed_1, bc_finetune/seed_0" in text
+  assert "Devices:" not in text   # one machine for every row
   assert "Selected checkpoints (step, per seed): ptr n/a; bc_finetune n/a." in text
   assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
   assert f"The suite's target tasks: {bin_sort}." in text and "ptr 17.41" in text
