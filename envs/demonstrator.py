@@ -41,6 +41,9 @@ class DemoConfig:
   miss_probability: float = 0.08    # first grasp attempt lands beside the object
   miss_offset: tuple[float, float] = (0.035, 0.045)
   close_steps: tuple[int, int] = (2, 3)
+  # A fixed error of every grasp [m]: along the fingers' closing axis, across it, and up. Off in
+  # the data; `benchmarks/grasp_tolerance.py` measures how much of it a grasp survives.
+  grasp_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
   post_success_steps: tuple[int, int] = (2, 4)  # steps recorded after the task is done
 
 
@@ -118,11 +121,14 @@ class PickPlaceDemonstrator:
       self._new_segment(path)
     elif self._phase == "descend":
       point, grasp_yaw = self._grasp_pose(object_poses, yaw)
+      # The fingers close along (-sin, cos) of the yaw.
+      closing_axis = np.array([-np.sin(grasp_yaw), np.cos(grasp_yaw)])
+      across_axis = np.array([np.cos(grasp_yaw), np.sin(grasp_yaw)])
       if self._attempt == 0 and rng.uniform() < cfg.miss_probability:
         # An imprecise grasp: off by a few centimetres across the fingers' width.
-        # The fingers close along (-sin, cos) of the yaw; the miss is along the other axis.
-        across = np.array([np.cos(grasp_yaw), np.sin(grasp_yaw)])
-        point[:2] += across * rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.miss_offset)
+        point[:2] += across_axis * rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.miss_offset)
+      along, across, up = cfg.grasp_error
+      point += (*(along * closing_axis + across * across_axis), up)
       point[:2] += rng.normal(0, 0.003, 2)
       self._new_segment([(point, grasp_yaw, 1.0)], cfg.descend_speed)
     elif self._phase == "lift":

@@ -251,11 +251,14 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
 def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episodes: int,
                           seed: int, backend: str = "mujoco", batch_size: int | None = None,
                           image_size: int | None = None, video_dir: str | None = None,
-                          num_videos: int = 4, progress: bool = True) -> EvalResult:
+                          num_videos: int = 4, progress: bool = True,
+                          demo_config: demonstrator_lib.DemoConfig = demonstrator_lib.DemoConfig(),
+                          ) -> EvalResult:
   """The scripted demonstrator on the evaluation initial states (the back-end parity check).
 
   Each episode's demonstrator noise comes from (seed, episode index), so both back ends face the
   same initial states and the same demonstrator randomness; only their physics differ.
+  demo_config: its variation (e.g. a fixed grasp error, `benchmarks/grasp_tolerance.py`).
   """
   suite = suites_lib.get_suite(suite) if isinstance(suite, str) else suite
   setup = suite.setup(task)
@@ -264,7 +267,7 @@ def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episo
 
   def on_reset(start, count):
     demos[:] = [demonstrator_lib.PickPlaceDemonstrator(
-        setup, np.random.default_rng([seed, _SEED_STREAM_EVAL_DEMO, start + i]))
+        setup, np.random.default_rng([seed, _SEED_STREAM_EVAL_DEMO, start + i]), demo_config)
         for i in range(count)]
 
   def act(observation, solved):

@@ -84,3 +84,27 @@ def test_a_slower_descent_takes_more_steps_to_the_grasp():
   assert slow_close > default_close + 1
   approach = slice(0, default_close - 3)
   np.testing.assert_array_equal(slow_actions[approach], default_actions[approach])
+
+
+def test_a_grasp_error_moves_where_the_gripper_closes_and_a_high_one_lifts_nothing():
+  from envs import evaluation
+  task = "put the red cube in the left bin"
+
+  def first_grasp(error):
+    result = evaluation.evaluate_demonstrator(
+        suite="bin_sort", task=task, num_episodes=2, seed=0, progress=False,
+        demo_config=demonstrator.DemoConfig(grasp_error=error))
+    return result.first_close_offset, result.first_close_height, result.lift_rate
+
+  offset, height, lifted = first_grasp((0.0, 0.0, 0.0))
+  assert np.all(offset < 0.01) and np.all(np.abs(height) < 0.01) and lifted == 1.0
+  offset, height, lifted = first_grasp((0.0, 0.0, 0.06))   # closes 6 cm above the cube
+  assert np.all(offset < 0.01) and np.all(height > 0.05) and lifted == 0.0
+  offset, _, _ = first_grasp((0.0, 0.02, 0.0))             # 2 cm beside it, across the fingers
+  assert np.all((offset > 0.01) & (offset < 0.03))
+
+
+def test_the_grasp_tolerance_probe_varies_one_axis_at_a_time():
+  from benchmarks import grasp_tolerance
+  grid = grasp_tolerance.error_grid(["0.01"], ["0.02", "0.03"], ["0.04"])
+  assert grid == [(0, 0, 0), (0.01, 0, 0), (0, 0.02, 0), (0, 0.03, 0), (0, 0, 0.04)]
