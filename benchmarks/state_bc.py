@@ -198,8 +198,8 @@ def main(argv):
   if counts[0] < 1:
     raise app.UsageError(f"--demos must be positive, got {FLAGS.demos}")
   train_inputs, train_actions, _ = record(spec, setup, counts[-1], FLAGS.data_seed)
-  heldout_inputs, heldout_actions, (demo_offset, demo_height) = record(spec, setup, FLAGS.heldout_demos,
-                                                        FLAGS.data_seed + 1)
+  heldout_inputs, heldout_actions, (demo_offset, demo_height) = record(
+      spec, setup, FLAGS.heldout_demos, FLAGS.data_seed + 1)
   rows = []
   for count in counts:
     inputs = np.concatenate(train_inputs[:count])

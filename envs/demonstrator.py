@@ -128,7 +128,8 @@ class PickPlaceDemonstrator:
         # An imprecise grasp: off by a few centimetres across the fingers' width.
         point[:2] += across_axis * rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.miss_offset)
       along, across, up = cfg.grasp_error
-      point += (*(along * closing_axis + across * across_axis), up)
+      point[:2] += along * closing_axis + across * across_axis
+      point[2] += up
       point[:2] += rng.normal(0, 0.003, 2)
       self._new_segment([(point, grasp_yaw, 1.0)], cfg.descend_speed)
     elif self._phase == "lift":
