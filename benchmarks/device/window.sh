@@ -1,7 +1,8 @@
 # After setup.sh: one device call that spends WINDOW seconds (default 480: the call's timeout
 # less setup and a margin) on what is still missing, in this order, whichever card came:
-#   1. on an H100 that has not run them yet (runs/b_done, kept by a warm machine): the learner
-#      rows of setting (b) (learner_rows.sh);
+#   1. with B_ROWS=1, on an H100 that has not run them yet (runs/b_done, kept by a warm
+#      machine): the learner rows of setting (b) (learner_rows.sh; measured on 2026-12-21,
+#      BENCHMARKS.md, so off by default);
 #   2. with at least MIN_TABLE seconds left (default 380): the table methods METHODS (default
 #      ptr,bc_finetune) at STEPS (default 4000+2000), with the rest of the window as their
 #      budget (table.sh: a warm machine resumes them in the next call);
@@ -13,7 +14,7 @@ START=$SECONDS
 left() { echo $((${WINDOW:-480} - (SECONDS - START))); }
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null)
 echo "card: ${CARD:-none}, window ${WINDOW:-480} s"
-if echo "$CARD" | grep -q H100 && [ ! -f runs/b_done ]; then
+if [ "${B_ROWS:-0}" = 1 ] && echo "$CARD" | grep -q H100 && [ ! -f runs/b_done ]; then
   ROWS=b source benchmarks/device/learner_rows.sh
   mkdir -p runs && touch runs/b_done
 fi
