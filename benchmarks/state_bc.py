@@ -14,7 +14,8 @@ fail, their failure lies in learning to see; if it fails too, single-step imitat
 demonstrations fails at that number of demos whatever the perception. The MSEs are the table's
 (mean over the action dimensions of normalised actions, per held-out trajectory), and the first
 grasp's measures the evaluation's (EvalResult: how far from the object, horizontally and
-vertically, the gripper first closes, and how often the object is lifted).
+vertically, the gripper first closes, how often the object is lifted, and how often each object
+is placed).
 
 For each number of demos N and each seed: records N demonstrations of the task without rendering
 (the first are the table's own demos of it: the same dataset, setup and generation seed as
@@ -226,6 +227,7 @@ def main(argv):
           "first_close_offset_cm": _cm(result.median_first_close_offset),
           "first_close_height_cm": _cm(result.median_first_close_height),
           "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,
+          "placed_rates": result.placed_rates,
           "demos_first_close_offset_cm": _cm(demo_offset),
           "demos_first_close_height_cm": _cm(demo_height),
           "success_rate": result.success_rate, "episodes": result.num_episodes,
@@ -238,10 +240,12 @@ def main(argv):
         f"{rows[0]['demos_first_close_height_cm']} cm above it (medians)")
   print(markdown_table(
       ["demos", "seed", "train MSE", "held-out MSE", "gripper MSE",
-       "first close offset / height (cm)", "lifted", "success", "Wilson 95%"],
+       "first close offset / height (cm)", "lifted", "placed (per object)", "success",
+       "Wilson 95%"],
       [(r["demos"], r["seed"], r["train_mse"], r["heldout_mse"], r["heldout_mse_per_dim"][6],
         f"{r['first_close_offset_cm']} / {r['first_close_height_cm']}",
-        f"{r['lift_rate']:.0%}", f"{r['success_rate']:.0%} of {r['episodes']}",
+        f"{r['lift_rate']:.0%}", " / ".join(f"{rate:.0%}" for rate in r["placed_rates"]),
+        f"{r['success_rate']:.0%} of {r['episodes']}",
         f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]") for r in rows]))
   write_json(FLAGS.json_rows, rows)
 

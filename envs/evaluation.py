@@ -66,7 +66,9 @@ class EvalResult:
   float, the EEF's height [m] above that centre then (NaN likewise); lifted: (E,) bool, the task's
   first object rose LIFT_HEIGHT above its start at some step. The last three are privileged
   diagnostics of the first grasp: the scripted demonstrator closes within about 1 cm of the
-  centre, horizontally and vertically, and lifts the object in every successful episode."""
+  centre, horizontally and vertically, and lifts the object in every successful episode.
+  placed: (E, M) bool, each of the task's M object -> container moves held at some step (a
+  two-object task's first stage can succeed alone)."""
 
   suite: str
   task: str
@@ -77,6 +79,7 @@ class EvalResult:
   first_close_offset: np.ndarray
   first_close_height: np.ndarray
   lifted: np.ndarray
+  placed: np.ndarray
   video_paths: list[str]
 
   @property
@@ -105,6 +108,11 @@ class EvalResult:
     return float(self.lifted.mean())
 
   @property
+  def placed_rates(self) -> list[float]:
+    """Per task object, the share of episodes that put it in its container at some step."""
+    return [float(rate) for rate in self.placed.mean(axis=0)]
+
+  @property
   def closed_fraction(self) -> float:
     """The share of episodes in which the gripper was commanded to close at all."""
     return float(np.isfinite(self.first_close_offset).mean())
@@ -122,6 +130,7 @@ class EvalResult:
             "median_first_close_offset": self.median_first_close_offset,
             "median_first_close_height": self.median_first_close_height,
             "closed_fraction": self.closed_fraction, "lift_rate": self.lift_rate,
+            "placed_rates": self.placed_rates,
             "video_paths": list(self.video_paths)}
 
 
@@ -147,6 +156,7 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
   first_close = np.full(total, np.nan)
   first_close_z = np.full(total, np.nan)
   lifted = np.zeros(total, bool)
+  placed = np.zeros((total, len(setup.task.containers)), bool)
   videos = []
   env = vector_env.VectorEnv(setup, batch_size, backend=backend, image_size=image_size)
   bar = tqdm.tqdm(total=math.ceil(total / batch_size) * max_steps, disable=not progress,
@@ -173,6 +183,7 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
                                          first_close_z[window])
         observation, rewards, now = env.step(actions)
         lifted[window] |= observation.object_poses[:real, 0, 2] > start_z + LIFT_HEIGHT
+        placed[window] |= tasks_lib.objects_placed(setup, observation.object_poses[:real, :, :3])
         first_success[window] = np.where(now[:real] & ~solved[:real], step + 1,
                                          first_success[window])
         solved |= now
@@ -187,7 +198,8 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
     bar.close()
     env.close()
   episodes = dict(successes=successes, returns=returns, first_success_step=first_success,
-                  first_close_offset=first_close, first_close_height=first_close_z, lifted=lifted)
+                  first_close_offset=first_close, first_close_height=first_close_z, lifted=lifted,
+                  placed=placed)
   return episodes, videos
 
 

@@ -180,11 +180,16 @@ def inside_container(position: np.ndarray, setup_scene: scene_lib.SceneSpec,
   return within & (height < spec.height + RIM_CLEARANCE) & (height > -0.01)
 
 
+def objects_placed(setup: TaskSetup, object_positions: np.ndarray) -> np.ndarray:
+  """Whether each task object is inside its container, given the scene objects' positions
+  (..., K, 3) [m] (the task's objects first). Returns a bool array of shape (..., M) for the
+  task's M object -> container moves, in order."""
+  positions = np.asarray(object_positions)
+  return np.stack([inside_container(positions[..., i, :], setup.scene, container)
+                   for i, container in enumerate(setup.task.containers)], axis=-1)
+
+
 def task_success(setup: TaskSetup, object_positions: np.ndarray) -> np.ndarray:
   """Success of the task given the scene objects' positions (..., K, 3) [m]: every task object
   is inside its container at the same time. Returns a bool array of shape (...)."""
-  positions = np.asarray(object_positions)
-  success = np.ones(positions.shape[:-2], bool)
-  for i, container in enumerate(setup.task.containers):
-    success &= inside_container(positions[..., i, :], setup.scene, container)
-  return success
+  return objects_placed(setup, object_positions).all(axis=-1)

@@ -141,6 +141,14 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
           [task[key] for task in run["tasks"] if task.get(key) is not None] for run in runs)
                   if values]
       return float(np.mean(per_seed)) if per_seed else None
+
+    def placed_rates():  # per task object, as mean_over_tasks, where the tasks' moves align
+      per_seed = []
+      for run in runs:
+        rates = [task["placed_rates"] for task in run["tasks"] if task.get("placed_rates")]
+        if rates and len({len(r) for r in rates}) == 1:
+          per_seed.append(np.mean(rates, axis=0))
+      return np.mean(per_seed, axis=0).tolist() if per_seed else None
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
                   if (run.get("selection_vs_success") or {}).get("spearman") is not None]
     rows.append({
@@ -156,6 +164,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "first_close_offset": mean_over_tasks("median_first_close_offset"),
         "first_close_height": mean_over_tasks("median_first_close_height"),
         "lift_rate": mean_over_tasks("lift_rate"),
+        # Each object -> container move held at some step (a two-stage task's first stage).
+        "placed_rates": placed_rates(),
         "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
@@ -192,14 +202,18 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % "
-           "| first close offset / height (cm) | lifted % | training steps | wall time / seed |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| first close offset / height (cm) | lifted % | placed % (per object) "
+           "| training steps | wall time / seed |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
 
   def percent_or_na(value):
     return "n/a" if value is None else f"{100 * value:.0f}"
+
+  def placed(rates):
+    return "n/a" if not rates else " / ".join(f"{100 * rate:.0f}" for rate in rates)
 
   def centimetres(value):
     return "n/a" if value is None else f"{100 * value:.1f}"
@@ -222,6 +236,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"{centimetres(row.get('first_close_offset'))} / "
                  f"{centimetres(row.get('first_close_height'))} | "
                  f"{percent_or_na(row.get('lift_rate'))} | "
+                 f"{placed(row.get('placed_rates'))} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
                  f"{row['wall_seconds'] / 60:.1f} min |")
   lines += ["", "Selection score (of the selected checkpoints, mean over seeds): for CQL "
@@ -239,7 +254,10 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "above it (negative: below), medians over the episodes that close it, mean over "
             "tasks and seeds (the scripted demonstrator: within about 1 cm of it both ways). "
             "Lifted %: the share of episodes that raise that object 3 cm or more above its "
-            "start (the first grasp held), mean over tasks and seeds."]
+            "start (the first grasp held), mean over tasks and seeds. Placed % (per object): "
+            "for each of the task's object -> container moves in order, the share of episodes "
+            "in which it held at some step (success needs all of them at once), mean over "
+            "tasks and seeds."]
   selected = [f"{row['method']} " + ", ".join("n/a" if step is None else str(step)
                                              for step in row["selected_steps"])
               for row in rows if row.get("selected_steps")]

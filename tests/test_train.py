@@ -396,17 +396,18 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   from ptr_jax import reproduce
 
   def record(method, seed, successes, score, task="sort both", mse=None, prefers=None,
-             per_dim=None, close=None, height=None, lift=None):
+             per_dim=None, close=None, height=None, lift=None, placed=None):
     return {"method": method, "seed": seed, "success_rate": successes / 10,
             "tasks": [{"task": task, "success_rate": successes / 10, "num_episodes": 10,
                        "median_first_close_offset": close,
-                       "median_first_close_height": height, "lift_rate": lift}],
+                       "median_first_close_height": height, "lift_rate": lift,
+                       "placed_rates": placed}],
             "selection_score": score, "heldout_action_mse": mse, "critic_prefers_demo": prefers,
             "heldout_action_mse_per_dim": per_dim, "wall_seconds": 60.0}
   records = [record("ptr", 0, 3, 0.5, mse=0.2, prefers=0.9, per_dim=[0.1, 0.3], close=0.02,
-                    height=-0.04, lift=0.2),
+                    height=-0.04, lift=0.2, placed=[0.2, 0.0]),
              record("ptr", 1, 5, 0.7, mse=0.4, prefers=0.7, per_dim=[0.3, 0.5], close=0.03,
-                    height=-0.02, lift=0.6),
+                    height=-0.02, lift=0.6, placed=[0.4, 0.1]),
              record("ptr", 2, 4, 0.6), record("bc_finetune", 0, 1, None)]
   rows = reproduce.aggregate(records)
   assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
@@ -426,6 +427,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert ptr["first_close_offset"] == pytest.approx(0.025) and bc["first_close_offset"] is None
   assert ptr["first_close_height"] == pytest.approx(-0.03) and bc["first_close_height"] is None
   assert ptr["lift_rate"] == pytest.approx(0.4) and bc["lift_rate"] is None
+  assert ptr["placed_rates"] == pytest.approx([0.3, 0.05]) and bc["placed_rates"] is None
   assert ptr["selected_steps"] == [None] * 3  # these records name no step
   path = reproduce.write_report(rows, str(tmp_path), title="test table", scale="unit test",
                                 paper={"ptr": (17.41, 1.77)})
@@ -433,8 +435,8 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   # Selection score, no every-checkpoint evaluation, held-out action MSE, critic preference.
   # (the last action dimension's MSE in brackets)
-  assert "| 0.600 | n/a | 0.300 (0.40) | 80 | 2.5 / -3.0 | 40 |" in text
-  assert "| n/a | n/a | n/a | n/a | n/a / n/a | n/a |" in text
+  assert "| 0.600 | n/a | 0.300 (0.40) | 80 | 2.5 / -3.0 | 40 | 30 / 5 |" in text
+  assert "| n/a | n/a | n/a | n/a | n/a / n/a | n/a | n/a |" in text
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
@@ -546,7 +548,7 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
   # rho(score, success) of the one measured seed; no held-out action MSE or critic preference.
-  assert "| 1.000 | n/a | n/a | n/a / n/a | n/a | 6000 + 3000 |" in text
+  assert "| 1.000 | n/a | n/a | n/a / n/a | n/a | n/a | 6000 + 3000 |" in text
   assert "Selected checkpoints (step, per seed): ptr 3000; bc_finetune n/a." in text
   # The launcher prints strict JSON lines: one seed's undefined interval is null, not NaN.
   result = subprocess.run(

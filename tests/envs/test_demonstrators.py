@@ -108,3 +108,14 @@ def test_the_grasp_tolerance_probe_varies_one_axis_at_a_time():
   from benchmarks import grasp_tolerance
   grid = grasp_tolerance.error_grid(["0.01"], ["0.02", "0.03"], ["0.04"])
   assert grid == [(0, 0, 0), (0.01, 0, 0), (0, 0.02, 0), (0, 0.03, 0), (0, 0, 0.04)]
+
+
+def test_bin_sort_evaluation_counts_each_placed_object():
+  from envs import evaluation
+  suite = suites.get_suite("bin_sort")
+  result = evaluation.evaluate_demonstrator(suite=suite, task=suite.target_tasks[0],
+                                            num_episodes=2, seed=0, progress=False)
+  assert result.placed.shape == (2, 2)
+  # An episode that succeeds has both objects placed at some step.
+  assert np.all(result.placed[result.successes]) and result.successes.any()
+  assert result.to_dict()["placed_rates"] == result.placed_rates

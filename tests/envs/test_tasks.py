@@ -33,6 +33,11 @@ def test_bin_sort_needs_both_objects_sorted():
   assert tasks.task_success(SORT, positions((*left, 0.02), (*right, 0.02)))
   assert not tasks.task_success(SORT, positions((*left, 0.02), table))
   assert not tasks.task_success(SORT, positions((*right, 0.02), (*left, 0.02)))  # swapped
+  # Each move on its own: the first stage alone, the second alone, neither, both.
+  np.testing.assert_array_equal(tasks.objects_placed(SORT, np.stack([
+      positions((*left, 0.02), table), positions(table, (*right, 0.02)),
+      positions((*right, 0.02), (*left, 0.02)), positions((*left, 0.02), (*right, 0.02))])),
+      [[True, False], [False, True], [False, False], [True, True]])
 
 
 def test_polygon_containers_take_the_free_slot():
