@@ -23,6 +23,9 @@ BLOCKED_STEPS = 4         # moving steps over which the EEF ...
 BLOCKED_DISTANCE = 0.006  # ... advanced less than this [m] counts as blocked
 
 
+LIFT_HEIGHT = 0.03   # [m] an object counts as lifted once this far above where it rests
+
+
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
   """Ranges of the demonstrator's variation (uniform unless said otherwise)."""
@@ -154,7 +157,7 @@ class PickPlaceDemonstrator:
 
   def _object_lifted(self, object_poses) -> bool:
     spec, pose = self._object(object_poses, self._subtask)
-    return pose[2] > spec.rest_height + 0.03
+    return pose[2] > spec.rest_height + LIFT_HEIGHT
 
   def _advance(self, state, object_poses):
     """Moves to the next phase once the current waypoints are reached."""

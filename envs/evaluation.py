@@ -29,7 +29,7 @@ _SEED_STREAM_EVAL = 2
 _SEED_STREAM_EVAL_DEMO = 3
 DEFAULT_BATCH = {"mujoco": 16, "mjx": 64}
 CLOSE_COMMAND = 0.5   # a raw gripper command below this closes the fingers (1 = open)
-LIFT_HEIGHT = 0.03    # [m] the task's first object counts as lifted once this far above its start
+LIFT_HEIGHT = demonstrator_lib.LIFT_HEIGHT   # [m] lifted: this far above its start at some step
 
 
 def close_offset(states: np.ndarray, object_poses: np.ndarray) -> np.ndarray:

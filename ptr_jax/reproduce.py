@@ -136,18 +136,13 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
       values = [run[key] for run in runs if run.get(key) is not None]
       return np.mean(values, axis=0).tolist() if values else None
 
-    def mean_over_tasks(key):  # per seed the mean over its tasks' `key`, then over seeds
-      per_seed = [np.mean(values) for values in (
-          [task[key] for task in run["tasks"] if task.get(key) is not None] for run in runs)
-                  if values]
-      return float(np.mean(per_seed)) if per_seed else None
-
-    def placed_rates():  # per task object, as mean_over_tasks, where the tasks' moves align
+    def mean_over_tasks(key):  # per seed the mean over its tasks' `key` (elementwise for
+      # lists, where its tasks' lists align), then over seeds
       per_seed = []
       for run in runs:
-        rates = [task["placed_rates"] for task in run["tasks"] if task.get("placed_rates")]
-        if rates and len({len(r) for r in rates}) == 1:
-          per_seed.append(np.mean(rates, axis=0))
+        values = [task[key] for task in run["tasks"] if task.get(key) is not None]
+        if values and len({np.shape(value) for value in values}) == 1:
+          per_seed.append(np.mean(values, axis=0))
       return np.mean(per_seed, axis=0).tolist() if per_seed else None
     predictive = [run["selection_vs_success"]["spearman"] for run in runs
                   if (run.get("selection_vs_success") or {}).get("spearman") is not None]
@@ -165,7 +160,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "first_close_height": mean_over_tasks("median_first_close_height"),
         "lift_rate": mean_over_tasks("lift_rate"),
         # Each object -> container move held at some step (a two-stage task's first stage).
-        "placed_rates": placed_rates(),
+        "placed_rates": mean_over_tasks("placed_rates"),
         "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
