@@ -105,6 +105,24 @@ def test_state_bc_features_and_demonstrator_overrides():
   bin_xy = setup.scene.container_center("left bin")[:2]
   np.testing.assert_allclose(features[0, -2:], bin_xy - states[0, :2], atol=1e-6)
   assert state_bc.scene_features(setup, states, poses, "proprio").shape == (1, 7)
+  # The slots layout: one task object (slot 2 empty), the distractor, one container.
+  slots = state_bc.scene_features(setup, states, poses, "slots")
+  assert slots.shape == (1, 7 + 3 * 11 + 2 * 3)
+  task_slot, empty_slot, distractor = slots[0, 7:18], slots[0, 18:29], slots[0, 29:40]
+  np.testing.assert_allclose(task_slot[:3], poses[0, 0, :3])
+  np.testing.assert_allclose(task_slot[3:6], poses[0, 0, :3] - states[0, :3], atol=1e-6)
+  np.testing.assert_allclose(task_slot[6:], [1, 0, 0, 0, 1])
+  assert not empty_slot.any()
+  np.testing.assert_allclose(distractor[:3], poses[0, 1, :3])
+  np.testing.assert_allclose(slots[0, 40:], [*(bin_xy - states[0, :2]), 1, 0, 0, 0], atol=1e-6)
+  # A bin-sort setup fills both task slots and both container slots in the same layout.
+  sort_setup = suites.get_suite("bin_sort").setup(
+      "put the red cube in the left bin and the blue capsule in the right bin")
+  sort_poses = np.concatenate([poses, poses[:, :1]], axis=1)
+  sort = state_bc.scene_features(sort_setup, states, sort_poses, "slots")
+  assert sort.shape == slots.shape and sort[0, 28] == 1 and sort[0, -1] == 1
+  coded = state_bc.one_hot_task(slots, "b", ["a", "b", "c"])
+  np.testing.assert_array_equal(coded[0, -3:], [0, 1, 0])
   config = state_bc.demo_config(["pause_probability=0", "speed=(1.0, 1.0)"])
   assert (config.pause_probability, config.speed, config.jitter) == (0, (1.0, 1.0), 0.0025)
   with pytest.raises(ValueError, match="no field 'sped'"):
