@@ -4,6 +4,9 @@ overlapping, and the tasks evaluated.
   bin_sort                     the paper's simulated experiment (App. A.2): pre-train on single
                                pick-and-place of every object into either bin in six domains, the
                                two target objects never in one scene; target = 5 bin-sort demos.
+  bin_sort_100                 bin_sort with 100 target demos (its own target dataset, the same
+                               prior): where BC on the true state first completes the target
+                               (BENCHMARKS.md), so a table that can separate the methods.
   retarget                     a known object into a container (the pot) never seen in
                                pre-training; 20 demos.
   heldout_domain_known_task    a pre-training task in the held-out domain; 15 demos.
@@ -131,6 +134,7 @@ def _single_pick_place_prior(name: str, objects, excluded_pairs=(), excluded_obj
 
 
 BIN_SORT_OBJECTS = ("red cube", "blue capsule")
+BIN_SORT_100_DEMOS = 100
 RETARGET_TASK = tasks_lib.pick_place("green ball", "pot")
 KNOWN_TASK = tasks_lib.pick_place("white brick", "left bin")
 NEW_OBJECTS = ("pink l-block", "brown t-block")
@@ -160,6 +164,10 @@ def _build_suites() -> dict[str, Suite]:
             prior_bin_sort,
             target("ptr_sim_bin_sort_target", [tasks_lib.bin_sort(*BIN_SORT_OBJECTS)],
                    TARGET_DOMAIN, 5, max_steps=BIN_SORT_MAX_STEPS)),
+      Suite("bin_sort_100", "bin_sort with 100 target demos instead of the paper's 5",
+            prior_bin_sort,
+            target("ptr_sim_bin_sort_100_target", [tasks_lib.bin_sort(*BIN_SORT_OBJECTS)],
+                   TARGET_DOMAIN, BIN_SORT_100_DEMOS, max_steps=BIN_SORT_MAX_STEPS)),
       Suite("retarget", "a known object into a container never seen in pre-training",
             prior_all, target("ptr_sim_retarget_target", [RETARGET_TASK], TARGET_DOMAIN, 20)),
       Suite("heldout_domain_known_task", "a pre-training task in the held-out domain",

@@ -1,13 +1,16 @@
-# The bin-sort data (SIZE=full, or smoke for a CPU check of these scripts) in $D, which is
-# git-ignored, so a warm machine keeps it between calls; the generation is deterministic, so a
-# copy made by an earlier call is the same data.
+# The data of SUITE (default bin_sort; SIZE=full, or smoke for a CPU check of these scripts) in
+# $D, which is git-ignored, so a warm machine keeps it between calls; the generation is
+# deterministic, so a copy made by an earlier call is the same data.
 SIZE=${SIZE:-full}
-D=$PWD/runs/device_sim_data
+SUITE=${SUITE:-bin_sort}
+D=$PWD/runs/device_sim_data$([ $SUITE = bin_sort ] || echo _$SUITE)
+TARGET=$(python3 -c "from experiments.configs.ptr_sim import SUITE_DATASETS as S; \
+print(S['$SUITE'][1])")
 SUFFIX=$([ $SIZE = full ] || echo _$SIZE)
-if [ ! -f $D/heldout/ptr_sim_bin_sort_target$SUFFIX.npz ]; then
-  python3 -m launch.generate_data --suite=bin_sort --size=$SIZE --out_dir=$D --workers=16 \
+if [ ! -f $D/heldout/$TARGET$SUFFIX.npz ]; then
+  python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --out_dir=$D --workers=16 \
     2>&1 | grep '^{'
-  python3 -m launch.generate_data --suite=bin_sort --size=$SIZE --datasets=target --seed=1 \
+  python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --datasets=target --seed=1 \
     --out_dir=$D/heldout --workers=5 2>&1 | grep '^{'
 fi
 # One command per line: bash 5.2, sourcing a file inside a subshell `( ... )`, may exec the

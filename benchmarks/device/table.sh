@@ -1,11 +1,13 @@
-# After setup.sh, in one device call: generate the bin-sort data, then train, select and
-# evaluate the table methods in METHODS (default ptr) for SEEDS, one process per method running
-# at the same time on the card, each with its seeds as one seed-vmapped update (VMAP=True).
+# After setup.sh, in one device call: generate the data of SUITE (default bin_sort; e.g.
+# bin_sort_100), then train, select and evaluate the table methods in METHODS (default ptr) for
+# SEEDS, one process per method running at the same time on the card, each with its seeds as one
+# seed-vmapped update (VMAP=True).
 # EXTRA: more --config flags for every process (with TABLE_DIR, another folder than
 # runs/device_table, for a variant outside the table); SIZE=smoke with TABLE=table,smoke checks the
 # script on a CPU. Each method's workdir comes back as
 # $OUT/<method>.tgz without checkpoints, and its log as $OUT/<method>.log.
-# The workdirs live in the git-ignored runs/device_table, which a warm machine keeps: a later call
+# The workdirs live in the git-ignored runs/device_table (runs/device_table_<SUITE> for another
+# suite), which a warm machine keeps: a later call
 # resumes a method that ran out of time from its last checkpoint, reads finished method-seeds
 # instead of training them again, and gives awbc the PTR runs it needs (run awbc in a call after
 # the one that trained ptr). The disk (64 GiB) holds about four methods' checkpoints (a CQL
@@ -17,12 +19,13 @@ STEP_FLAGS=${STEPS:+--config.pretrain_steps=${STEPS%+*} --config.finetune_steps=
 METHOD_LIST=$(echo ${METHODS:-ptr} | tr ',' ' ')
 N=$(echo $METHOD_LIST | wc -w)
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $N, 2))")
-W=$(realpath -m ${TABLE_DIR:-runs/device_table})
+W=$(realpath -m ${TABLE_DIR:-runs/device_table$([ $SUITE = bin_sort ] || echo _$SUITE)})
 for M in $METHOD_LIST; do
   mkdir -p $W/$M
   [ $M = awbc ] && ln -sfn ../ptr/ptr $W/awbc/ptr
   timeout ${BUDGET:-480} python3 -m launch.reproduce \
-    --config=experiments/configs/ptr_sim.py:${TABLE:-table} --workdir=$W/$M --config.data_dir=$D \
+    --config=experiments/configs/ptr_sim.py:${TABLE:-table},$SUITE --workdir=$W/$M \
+    --config.data_dir=$D \
     --config.num_episodes=${EPISODES:-50} --config.methods=$M \
     --config.seeds="${SEEDS:-(0,1,2)}" --config.vmap_seeds=${VMAP:-True} $STEP_FLAGS $EXTRA \
     > /tmp/$M.log 2>&1 &

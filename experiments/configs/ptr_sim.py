@@ -2,7 +2,8 @@ r"""PTR and its baselines on the simulated WidowX suites (paper Table 7: simulat
 
 Arg: "<method>[,<suite>][,smoke]" for one method, or "table[,<suite>][,smoke]" for the whole
 table (every method x `seeds`, for launch.reproduce). method: one of `methods.METHODS` (default
-ptr); suite: bin_sort (default), retarget, heldout_domain_known_task, heldout_domain_new_tasks.
+ptr); suite: bin_sort (default), bin_sort_100 (100 target demos instead of 5), retarget,
+heldout_domain_known_task, heldout_domain_new_tasks.
 
 Data (TF-free npz files; the held-out target demos for checkpoint selection use another seed):
 
@@ -45,6 +46,7 @@ from ptr_jax.agents import configs as agent_configs
 # suite -> (prior dataset, target dataset), as `envs.suites` names them.
 SUITE_DATASETS = {
     "bin_sort": ("ptr_sim_prior_bin_sort", "ptr_sim_bin_sort_target"),
+    "bin_sort_100": ("ptr_sim_prior_bin_sort", "ptr_sim_bin_sort_100_target"),
     "retarget": ("ptr_sim_prior_all", "ptr_sim_retarget_target"),
     "heldout_domain_known_task": ("ptr_sim_prior_all", "ptr_sim_heldout_known_target"),
     "heldout_domain_new_tasks": ("ptr_sim_prior_known_objects", "ptr_sim_heldout_new_target"),

@@ -80,6 +80,9 @@ def test_suites_never_overlap_and_follow_the_paper():
   assert bin_sort.target_demos_per_task == 5 and bin_sort.max_steps(bin_sort.target_tasks[0]) == 80
   for setup in bin_sort.prior.setups:   # the two objects are never seen together
     assert not {a, b} <= set(setup.scene.objects)
+  variant = suites.get_suite("bin_sort_100")  # bin-sort with more target demos: same prior, task
+  assert variant.prior == bin_sort.prior and variant.target_tasks == bin_sort.target_tasks
+  assert variant.target_demos_per_task == 100 and variant.target.name != bin_sort.target.name
   retarget = suites.get_suite("retarget")
   assert retarget.target_demos_per_task == 20
   assert all("pot" not in s.scene.containers for s in retarget.prior.setups)
