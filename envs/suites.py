@@ -6,8 +6,8 @@ overlapping, and the tasks evaluated.
                                two target objects never in one scene; target = 5 bin-sort demos.
   bin_sort_100                 bin_sort with 100 target demos (its own target dataset, the same
                                prior): with these data BC on the true state completes the
-                               target in 2 of 150 episodes, with 5 or 25 target demos in none
-                               (BENCHMARKS.md).
+                               target in 2 of 150 episodes (50 target demos: 1; 5 or 25: none;
+                               BENCHMARKS.md).
   retarget                     a known object into a container (the pot) never seen in
                                pre-training; 20 demos.
   heldout_domain_known_task    a pre-training task in the held-out domain; 15 demos.
