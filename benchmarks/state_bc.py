@@ -195,11 +195,9 @@ def _training_pairs(results):
            for job, r, _ in results], [bounds.normalize(r.actions) for _, r, _ in results])
 
 
-def one_hot_task(inputs, task: str, tasks) -> np.ndarray:
-  """inputs (N, F) with a one-hot id (N, len(tasks)) of `task` appended."""
-  code = np.zeros((len(inputs), len(tasks)), np.float32)
-  code[:, list(tasks).index(task)] = 1.0
-  return np.concatenate([inputs, code], axis=1)
+def one_hot_task(inputs, task: str, vocab) -> np.ndarray:
+  """inputs (N, F) with `task`'s one-hot id in the TaskVocabulary `vocab` appended."""
+  return np.concatenate([inputs, vocab.one_hot(np.full(len(inputs), vocab.id(task)))], axis=1)
 
 
 def train(sources, fractions, seed: int):
@@ -299,7 +297,9 @@ def main(argv):
   encode = functools.partial(scene_features, setup, kind=FLAGS.features)
   if FLAGS.prior:
     trainings.append("joint")
-    tasks = list(dict.fromkeys(suite.prior_tasks + suite.target_tasks + (task,)))
+    from ptr_jax.data.vocab import TaskVocabulary
+
+    tasks = TaskVocabulary(tuple(dict.fromkeys(suite.prior_tasks + suite.target_tasks + (task,))))
     prior_inputs, prior_actions, prior_tasks = record_prior(
         suite, FLAGS.prior_per_setup or suite.prior.episodes_per_setup, FLAGS.data_seed)
     prior = (np.concatenate([one_hot_task(x, name, tasks)

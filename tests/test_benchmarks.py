@@ -121,7 +121,8 @@ def test_state_bc_features_and_demonstrator_overrides():
   sort_poses = np.concatenate([poses, poses[:, :1]], axis=1)
   sort = state_bc.scene_features(sort_setup, states, sort_poses, "slots")
   assert sort.shape == slots.shape and sort[0, 28] == 1 and sort[0, -1] == 1
-  coded = state_bc.one_hot_task(slots, "b", ["a", "b", "c"])
+  from ptr_jax.data.vocab import TaskVocabulary
+  coded = state_bc.one_hot_task(slots, "b", TaskVocabulary(("a", "b", "c")))
   np.testing.assert_array_equal(coded[0, -3:], [0, 1, 0])
   config = state_bc.demo_config(["pause_probability=0", "speed=(1.0, 1.0)"])
   assert (config.pause_probability, config.speed, config.jitter) == (0, (1.0, 1.0), 0.0025)
