@@ -1,36 +1,45 @@
-r"""Can the simulated demonstrations be imitated at all? Behaviour cloning from the true state.
+r"""Can the simulated demonstrations be imitated at all? BC, and PTR's CQL, from the true state.
 
   python -m benchmarks.state_bc --demos=5,25,100          # the bin-sort target task
   python -m benchmarks.state_bc --task="put the red cube in the left bin" --demos=10,100
   python -m benchmarks.state_bc --demos=100 --hold_vertical
   python -m benchmarks.state_bc --demos=100 --demo_config=pause_probability=0
   python -m benchmarks.state_bc --demos=5 --features=slots --prior   # + the table's prior data
+  python -m benchmarks.state_bc --learner=cql --demos=5 --features=slots --prior \
+      --pretrain_steps=4000 --checkpoints=4                            # PTR, perception solved
 
-A probe of the data, not a method of the table: an MLP policy trained by MSE on privileged
-features instead of images, i.e. BC with perception solved. features=objects: the 7-D EEF state,
-every object's position, offset from the EEF and quaternion, and the task's containers' centres
-relative to the EEF (what the scripted demonstrator reads); features=slots: the same in a layout
-shared by every setup of the suite (the task's objects in order, then its distractors, and its
-containers, each slot padded and flagged when empty); features=proprio: the 7-D state alone (a
-policy blind to the scene). With --prior (features slots or proprio) each number of demos and
-seed is trained twice: on the target task's demos alone, and jointly with the suite's
-pre-training data (the table's, unrendered), each batch a fraction --tau prior, the input
-carrying a one-hot task id: BC joint with perception solved, which says what the prior data can
-give a policy at all (--prior_per_setup records more of it than the table has). If such a policy
-succeeds where the image policies of the table fail, their failure lies in learning to see; if
-it fails too, single-step imitation of these demonstrations fails at that number of demos
-whatever the perception. The MSEs are the table's (mean over the action dimensions of
-normalised actions, per held-out trajectory), and the first grasp's measures the evaluation's
-(EvalResult: how far from the object, horizontally and vertically, the gripper first closes, how
-often the object is lifted, and how often each object is placed).
+A probe of the data, not a method of the table: a policy trained on privileged features instead
+of images. --learner=bc: an MLP fitted by MSE, i.e. BC with perception solved; --learner=cql: the
+table's PTR learner (ptr_jax.agents.cql with the sim config's CQL), the features entering as
+the proprio input of its policy and critic and its images blank. features=objects: the 7-D EEF
+state, every object's position, offset from the EEF and quaternion, and the task's containers'
+centres relative to the EEF (what the scripted demonstrator reads); features=slots: the same in
+a layout shared by every setup of the suite (the task's objects in order, then its distractors,
+and its containers, each slot padded and flagged when empty); features=proprio: the 7-D state
+alone (a policy blind to the scene). With --prior (features slots or proprio) each number of
+demos and seed is trained on the target task's demos alone (unless --notarget_rows) and with the
+suite's pre-training data (the table's, unrendered) carrying a one-hot task id: each batch a
+fraction --tau prior, from the start (BC joint, CQL joint) or after --pretrain_steps on the prior
+alone (BC finetune, PTR). That says what the prior data can give a policy at all
+(--prior_per_setup records more of it than the table has). If such a policy succeeds where the
+image policies of the table fail, their failure lies in learning to see; if it fails too, the
+method fails on these demonstrations at that number of demos whatever the perception. The MSEs
+are the table's (mean over the action dimensions of normalised actions, per held-out
+trajectory), and the first grasp's measures the evaluation's (EvalResult: how far from the
+object, horizontally and vertically, the gripper first closes, how often the object is lifted,
+and how often each object is placed). Rewards and terminals are the table's (the last 3 steps,
+`TransitionConfig`).
 
 For each number of demos N and each seed: records N demonstrations of the task without rendering
 (the first are the table's own demos of it: the same dataset, setup and generation seed as
 launch.generate_data; 5 for the bin-sort target, 10 per domain for a pre-training task), trains
-the MLP on them (normalised actions, as the learner sees them), measures its action MSE on the
-held-out demos (generation seed + 1, as the table's selection), and evaluates its deterministic
-action on the task's evaluation initial states (the table's, C back end). Prints a markdown
-table; --json_rows writes the rows.
+the learner on them (normalised actions, as the table's learner sees them) and, at --checkpoints
+evenly spaced steps of the last phase, measures its action MSE and the table's selection score
+(CQL: the mean Spearman rho of Q against time; BC: minus the action MSE) on the held-out demos
+(generation seed + 1, as the table's selection) and evaluates its deterministic action on the
+task's evaluation initial states (the table's, C back end). Prints a markdown table, with more
+than one checkpoint also the checkpoint the score selects and the score's rank correlation with
+success over the checkpoints; --json_rows writes the rows.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ import functools
 import itertools
 import os
 import time
+from typing import NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -57,8 +67,19 @@ flags.DEFINE_enum("features", "objects", ["objects", "slots", "proprio"],
                   "layout shared by the suite's setups; proprio: the state alone.")
 flags.DEFINE_bool("prior", False, "Also train jointly with the suite's pre-training demos "
                   "(the table's prior data), task-conditioned; needs --features=slots or proprio.")
+flags.DEFINE_bool("target_rows", True, "With --prior: also train on the target demos alone.")
 flags.DEFINE_integer("prior_per_setup", 0, "With --prior: demos per pre-training setup (0: "
                      "the table's, the suite's episodes_per_setup; more are recorded beyond it).")
+flags.DEFINE_enum("learner", "bc", ["bc", "cql"],
+                  "bc: an MLP fitted by MSE; cql: the table's PTR learner (multi-task CQL, "
+                  "ptr_jax.agents.cql) with the features as its proprio input, images blank.")
+flags.DEFINE_integer("pretrain_steps", 0, "With --prior: steps on the prior data alone before "
+                     "the --train_steps on mixed batches (pre-train, then fine-tune: PTR, BC "
+                     "finetune); 0: mixed batches from the start (BC joint, CQL joint).")
+flags.DEFINE_integer("checkpoints", 1, "Evenly spaced steps of the last phase at which each "
+                     "policy is measured and evaluated (1: its end); with more, a summary gives "
+                     "the checkpoint the selection score picks and the score's rank correlation "
+                     "with success.")
 flags.DEFINE_float("tau", 0.9, "With --prior: the prior's share of each batch (the table's tau).")
 flags.DEFINE_bool("hold_vertical", False,
                   "Replace the policy's roll and pitch commands by the demonstrator's rule (turn "
@@ -145,8 +166,9 @@ def demo_config(overrides):
 def record(spec, setup, count: int, seed: int):
   """`count` demonstrations of `setup` (no rendering): the dataset `spec`'s own demonstrations of
   it first (those of the table's data for seed 0), then more under another dataset name.
-  Returns (features per step, normalised actions), each a list over demos, and the demos' median
-  first-close offset and height [m] (EvalResult's: where the demonstrator closes)."""
+  Returns the features per step and the learner's labels (`EpisodeLabels`), each a list over
+  demos, and the demos' median first-close offset and height [m] (EvalResult's: where the
+  demonstrator closes)."""
   from envs import evaluation, generation
 
   jobs = [job for job in generation.dataset_jobs(spec, "full") if job.setup == setup]
@@ -164,8 +186,7 @@ def record(spec, setup, count: int, seed: int):
 def record_prior(suite, per_setup: int, seed: int):
   """`per_setup` pre-training demos of each of the suite's prior setups (unrendered): the
   table's first (its data for seed 0, `episodes_per_setup` of each), then more under another
-  dataset name. Returns (features per step, normalised actions, task instruction), each a list
-  over demos."""
+  dataset name. Returns (features per step, labels, task instruction), each a list over demos."""
   from envs import generation
 
   spec = suite.prior
@@ -187,78 +208,205 @@ def _record(jobs, seed: int, description: str):
 
 
 def _training_pairs(results):
-  """Each recording's features (with its own setup) and normalised actions."""
-  from ptr_jax.types import ActionBounds
+  """Each recording's features (with its own setup) and its labels as the table's learner sees
+  them (normalised actions; rewards and terminals on the last steps, `TransitionConfig`)."""
+  from ptr_jax.data.labels import TransitionConfig, label_episode
 
-  bounds = ActionBounds()
+  transitions = TransitionConfig()
   return ([scene_features(job.setup, r.states, r.object_poses, FLAGS.features)
-           for job, r, _ in results], [bounds.normalize(r.actions) for _, r, _ in results])
+           for job, r, _ in results], [label_episode(r.actions, transitions) for _, r, _ in results])
 
 
-def one_hot_task(inputs, task: str, vocab) -> np.ndarray:
-  """inputs (N, F) with `task`'s one-hot id in the TaskVocabulary `vocab` appended."""
-  return np.concatenate([inputs, vocab.one_hot(np.full(len(inputs), vocab.id(task)))], axis=1)
+class Transitions(NamedTuple):
+  """Steps of demonstrations as the probe's learners read them, row-aligned: features (N, F),
+  tasks (N, V) one-hot (V = 0: no task input), actions (N, 7) normalised, rewards (N,), masks
+  (N,) and the features at the next step (N, F)."""
+
+  features: np.ndarray
+  tasks: np.ndarray
+  actions: np.ndarray
+  rewards: np.ndarray
+  masks: np.ndarray
+  next_features: np.ndarray
+
+  @property
+  def inputs(self) -> np.ndarray:
+    """The BC policy's input: the features with the task's one-hot appended."""
+    return np.concatenate([self.features, self.tasks], axis=1)
+
+  def take(self, rows) -> "Transitions":
+    return Transitions(*(field[rows] for field in self))
 
 
-def train(sources, fractions, seed: int):
-  """An MLP fitted by MSE on `sources`, [(inputs (N, F), actions (N, 7))], each batch drawn from
-  them in the given fractions: returns predict(features (N, F)) -> actions (N, 7) in [-1, 1]
-  and the final training MSE."""
-  import flax.linen as nn
-  import jax
-  import jax.numpy as jnp
-  import optax
+def transitions(features, labels, tasks) -> Transitions:
+  """One `Transitions` from per-demo features (T_i, F), `EpisodeLabels` and one-hot task rows
+  (V,) (an empty row: no task input)."""
+  tasks = [np.broadcast_to(np.asarray(task, np.float32), (len(x), len(task)))
+           for x, task in zip(features, tasks)]
+  return Transitions(np.concatenate(features), np.concatenate(tasks),
+                     *(np.concatenate([getattr(label, name) for label in labels])
+                       for name in ("actions", "rewards", "masks")),
+                     np.concatenate([x[label.next_steps] for x, label in zip(features, labels)]))
 
-  # Standardised inputs, but no feature is scaled up by more than 1 / MIN_SPREAD: roll and pitch
-  # (held at 0 by the demonstrator) or a resting object's quaternion barely vary in the demos,
-  # and dividing by their spread would turn an evaluation's small deviation into a huge input.
-  inputs = np.concatenate([x for x, _ in sources])
-  mean, std = inputs.mean(0), np.maximum(inputs.std(0), MIN_SPREAD)
-  counts = np.diff(np.round(np.cumsum([0.0, *fractions]) * FLAGS.batch_size)).astype(int)
-  hidden = [int(h) for h in FLAGS.hidden]
 
-  class MLP(nn.Module):
-    @nn.compact
-    def __call__(self, x):
-      x = (x - mean) / std
-      for width in hidden:
-        x = nn.relu(nn.Dense(width)(x))
-      return jnp.tanh(nn.Dense(sources[0][1].shape[1])(x))
+def one_hot_task(task: str, vocab) -> np.ndarray:
+  """(V,) float32: `task`'s one-hot id in the TaskVocabulary `vocab`."""
+  return vocab.one_hot(np.asarray([vocab.id(task)]))[0].astype(np.float32)
 
-  model = MLP()
+
+def _standardiser(inputs: np.ndarray):
+  """(mean, spread) of inputs (N, F), no spread below MIN_SPREAD: roll and pitch (held at 0 by
+  the demonstrator) or a resting object's quaternion barely vary in the demos, and dividing by
+  their spread would turn an evaluation's small deviation into a huge input."""
+  return inputs.mean(0), np.maximum(inputs.std(0), MIN_SPREAD)
+
+
+class MSEPolicy:
+  """The BC learner: an MLP on the standardised BC inputs (`Transitions.inputs`), fitted by MSE
+  with Adam, its actions tanh-squashed into [-1, 1]."""
+
+  def __init__(self, data: Transitions, seed: int):
+    import flax.linen as nn
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    mean, std = _standardiser(data.inputs)
+    hidden = [int(h) for h in FLAGS.hidden]
+
+    class MLP(nn.Module):
+      @nn.compact
+      def __call__(self, x):
+        x = (x - mean) / std
+        for width in hidden:
+          x = nn.relu(nn.Dense(width)(x))
+        return jnp.tanh(nn.Dense(data.actions.shape[1])(x))
+
+    model = MLP()
+    self.params = model.init(jax.random.PRNGKey(seed), data.inputs[:1])
+    optimizer = optax.adam(FLAGS.learning_rate)
+    self.opt_state = optimizer.init(self.params)
+
+    @jax.jit
+    def step(params, opt_state, x, y):
+      loss, grads = jax.value_and_grad(
+          lambda p: jnp.mean((model.apply(p, x) - y) ** 2))(params)
+      updates, opt_state = optimizer.update(grads, opt_state)
+      return optax.apply_updates(params, updates), opt_state, loss
+
+    self._step, self._apply = step, jax.jit(model.apply)
+
+  def update(self, batch: Transitions) -> float:
+    self.params, self.opt_state, loss = self._step(self.params, self.opt_state, batch.inputs,
+                                                   batch.actions)
+    return loss
+
+  def act(self, features, tasks) -> np.ndarray:
+    return np.array(self._apply(self.params, np.concatenate([features, tasks], axis=1)))
+
+  def score(self, heldout: list[Transitions]) -> float:
+    """The table's BC selection score: minus the held-out action MSE."""
+    return -float(np.mean([((self.act(t.features, t.tasks) - t.actions) ** 2).mean()
+                           for t in heldout]))
+
+
+class CQLAgent:
+  """The table's PTR learner (`ptr_jax.agents.cql`, the sim config's CQL: alpha, discount,
+  learning rates, critic ensemble, action at every critic layer) with perception solved: the
+  standardised features enter as the proprio input of policy and critic, the images are blank
+  (a 4x4 frame through a small conv encoder, a constant), and the MLP widths are --hidden."""
+
+  IMAGE_SIZE = 4
+
+  def __init__(self, data: Transitions, seed: int):
+    import jax
+
+    from experiments.configs import ptr_sim
+    from ptr_jax.agents import cql
+
+    config = ptr_sim.cql_agent(smoke=False)
+    config.encoder.update(architecture="small_conv", pooling="avg", embed_dim=8)
+    config.augment.enabled = False
+    config.critic.use_states = config.policy.use_states = True
+    config.critic.hidden_dims = config.policy.hidden_dims = tuple(int(h) for h in FLAGS.hidden)
+    self.config = config
+    self.mean, self.std = _standardiser(data.features)
+    self.state = cql.create(config, jax.random.key(seed), self._batch(data.take(slice(0, 2))))
+    self._update = jax.jit(functools.partial(cql.update, config=config), donate_argnums=0)
+    self._act = jax.jit(functools.partial(cql.sample_actions, config=config))
+    self._q = jax.jit(lambda state, *args: cql.q_values(state, *args, config=config).min(axis=0))
+
+  def _images(self, rows: int) -> np.ndarray:
+    return np.zeros((rows, self.IMAGE_SIZE, self.IMAGE_SIZE, 3), np.uint8)
+
+  def _states(self, features) -> np.ndarray:
+    return ((features - self.mean) / self.std).astype(np.float32)
+
+  def _batch(self, data: Transitions):
+    from ptr_jax.types import Batch
+
+    images = self._images(len(data.actions))
+    return Batch(images=images, states=self._states(data.features), actions=data.actions,
+                 rewards=data.rewards, masks=data.masks, next_images=images,
+                 next_states=self._states(data.next_features), tasks=data.tasks)
+
+  def update(self, batch: Transitions) -> float:
+    self.state, metrics = self._update(self.state, self._batch(batch))
+    return metrics["critic_loss"]
+
+  def act(self, features, tasks) -> np.ndarray:
+    return np.array(self._act(self.state, self._images(len(features)), self._states(features),
+                              tasks))
+
+  def score(self, heldout: list[Transitions]) -> float:
+    """The table's CQL selection score: the mean over held-out demos of Spearman's rho between
+    min_i Q_i(s_t, a_t) and t (`ptr_jax.selection`)."""
+    from ptr_jax import selection
+
+    curves = [np.asarray(self._q(self.state, self._images(len(t.actions)),
+                                 self._states(t.features), t.tasks, t.actions))
+              for t in heldout]
+    return selection.selection_score(curves)[0]
+
+
+LEARNERS = {"bc": MSEPolicy, "cql": CQLAgent}
+
+
+def fit(phases, seed: int, measure):
+  """Trains a --learner on `phases`, [(sources, fractions, steps)] with sources a list of
+  `Transitions` and each batch drawn from them in the given fractions, calling
+  measure(learner, step) at --checkpoints evenly spaced steps of the last phase. The inputs are
+  standardised by the last phase's sources. Returns the last training loss."""
+  last_sources = phases[-1][0]
+  learner = LEARNERS[FLAGS.learner](
+      Transitions(*(np.concatenate(fields) for fields in zip(*last_sources))), seed)
   rng = np.random.default_rng(seed)
-  params = model.init(jax.random.PRNGKey(seed), inputs[:1])
-  optimizer = optax.adam(FLAGS.learning_rate)
-  opt_state = optimizer.init(params)
-
-  @jax.jit
-  def step(params, opt_state, x, y):
-    loss, grads = jax.value_and_grad(
-        lambda p: jnp.mean((model.apply(p, x) - y) ** 2))(params)
-    updates, opt_state = optimizer.update(grads, opt_state)
-    return optax.apply_updates(params, updates), opt_state, loss
-
-  for _ in range(FLAGS.train_steps):
-    picks = [(x[rows], y[rows]) for (x, y), count in zip(sources, counts)
-             for rows in [rng.integers(0, len(x), count)]]
-    params, opt_state, loss = step(params, opt_state, np.concatenate([x for x, _ in picks]),
-                                   np.concatenate([y for _, y in picks]))
-  predict = jax.jit(functools.partial(model.apply, params))
-  return lambda x: np.array(predict(np.asarray(x, np.float32))), float(loss)
+  last_steps = phases[-1][2]
+  measured_at = {round(k * last_steps / FLAGS.checkpoints) for k in range(1, FLAGS.checkpoints + 1)}
+  loss = float("nan")
+  for phase, (sources, fractions, steps) in enumerate(phases):
+    counts = np.diff(np.round(np.cumsum([0.0, *fractions]) * FLAGS.batch_size)).astype(int)
+    for step in range(1, steps + 1):
+      picks = [source.take(rng.integers(0, len(source.actions), count))
+               for source, count in zip(sources, counts)]
+      loss = learner.update(Transitions(*(np.concatenate(fields) for fields in zip(*picks))))
+      if phase == len(phases) - 1 and step in measured_at:
+        measure(learner, step)
+  return float(loss)
 
 
 def _cm(metres):
   return None if metres is None else round(100 * metres, 2)
 
 
-def act(predict, encode, images, states, object_poses):
+def act(learner, encode, images, states, object_poses):
   """The probe's policy_fn for `evaluation.evaluate(..., privileged=True)`; encode(states,
-  object_poses) gives the policy's input."""
+  object_poses) gives the learner's (features, tasks)."""
   del images
   from envs import demonstrator
   from ptr_jax.types import ActionBounds
 
-  actions = predict(encode(states, object_poses))
+  actions = learner.act(*encode(states, object_poses))
   if FLAGS.hold_vertical:
     rule = np.clip(-states[:, 3:5], -demonstrator.MAX_TURN, demonstrator.MAX_TURN)
     actions[:, 3:5] = ActionBounds().normalize(np.pad(rule, ((0, 0), (3, 2))))[:, 3:5]
@@ -268,7 +416,32 @@ def act(predict, encode, images, states, object_poses):
 def _trained_on(row) -> str:
   if row["training"] == "target":
     return "target demos"
-  return f"{row['prior_demos']} prior + target demos (tau {row['tau']})"
+  mixed = f"{row['prior_demos']} prior + target demos (tau {row['tau']})"
+  if row["training"] == "finetune":
+    return f"{row['prior_demos']} prior demos ({row['pretrain_steps']} steps), then " + mixed
+  return mixed
+
+
+def selection_summary(rows) -> list[dict]:
+  """Per policy (demos, training, seed) measured at several checkpoints: the checkpoint its
+  selection score picks, that checkpoint's success and the best one's, and Spearman's rho over
+  the checkpoints between the score and the success rate and between the score and the first
+  object's placement rate (issue 5's question: does the score predict success?)."""
+  from ptr_jax import selection
+
+  summaries = []
+  for key, group in itertools.groupby(rows, lambda r: (r["demos"], r["training"], r["seed"])):
+    group = list(group)
+    scores = [r["selection_score"] for r in group]
+    picked = group[int(np.argmax(scores))]
+    summaries.append({
+        "demos": key[0], "training": key[1], "seed": key[2], "checkpoints": len(group),
+        "selected_step": picked["step"], "selected_success": picked["success_rate"],
+        "best_success": max(r["success_rate"] for r in group),
+        "rho_score_success": selection.spearman(scores, [r["success_rate"] for r in group]),
+        "rho_score_first_placed": selection.spearman(
+            scores, [r["placed_rates"][0] for r in group])})
+  return summaries
 
 
 def main(argv):
@@ -290,77 +463,104 @@ def main(argv):
     raise app.UsageError(f"--prior_per_setup must be >= 0, got {FLAGS.prior_per_setup}")
   if not 0.0 <= FLAGS.tau < 1.0:
     raise app.UsageError(f"--tau must be in [0, 1), got {FLAGS.tau}")
-  train_inputs, train_actions, _ = record(spec, setup, counts[-1], FLAGS.data_seed)
-  heldout_inputs, heldout_actions, (demo_offset, demo_height) = record(
+  if FLAGS.pretrain_steps < 0 or (FLAGS.pretrain_steps and not FLAGS.prior):
+    raise app.UsageError(f"--pretrain_steps must be >= 0 and needs --prior, got "
+                         f"{FLAGS.pretrain_steps}")
+  if not 1 <= FLAGS.checkpoints <= FLAGS.train_steps:
+    raise app.UsageError(f"--checkpoints must be in [1, --train_steps], got {FLAGS.checkpoints}")
+  train_features, train_labels, _ = record(spec, setup, counts[-1], FLAGS.data_seed)
+  heldout_features, heldout_labels, (demo_offset, demo_height) = record(
       spec, setup, FLAGS.heldout_demos, FLAGS.data_seed + 1)
-  trainings = ["target"]
-  encode = functools.partial(scene_features, setup, kind=FLAGS.features)
+  trainings = ["target"] if FLAGS.target_rows or not FLAGS.prior else []
+  # Without --prior the task input is empty for BC (the probe's single-task policy) and a
+  # one-entry vocabulary for CQL (whose networks always read a task).
+  task_row = np.ones(1 if FLAGS.learner == "cql" else 0, np.float32)
   if FLAGS.prior:
-    trainings.append("joint")
+    trainings.append("finetune" if FLAGS.pretrain_steps else "joint")
     from ptr_jax.data.vocab import TaskVocabulary
 
     tasks = TaskVocabulary(tuple(dict.fromkeys(suite.prior_tasks + suite.target_tasks + (task,))))
-    prior_inputs, prior_actions, prior_tasks = record_prior(
+    prior_features, prior_labels, prior_tasks = record_prior(
         suite, FLAGS.prior_per_setup or suite.prior.episodes_per_setup, FLAGS.data_seed)
-    prior = (np.concatenate([one_hot_task(x, name, tasks)
-                             for x, name in zip(prior_inputs, prior_tasks)]),
-             np.concatenate(prior_actions))
-    train_inputs = [one_hot_task(x, task, tasks) for x in train_inputs]
-    heldout_inputs = [one_hot_task(x, task, tasks) for x in heldout_inputs]
+    prior = transitions(prior_features, prior_labels,
+                        [one_hot_task(name, tasks) for name in prior_tasks])
+    task_row = one_hot_task(task, tasks)
+  heldout = [transitions([x], [label], [task_row])
+             for x, label in zip(heldout_features, heldout_labels)]
 
-    def encode(states, poses):
-      return one_hot_task(scene_features(setup, states, poses, FLAGS.features), task, tasks)
+  def encode(states, poses):
+    features = scene_features(setup, states, poses, FLAGS.features)
+    return features, np.broadcast_to(task_row, (len(features), len(task_row)))
+
   rows = []
   for count, training, seed in itertools.product(counts, trainings,
                                                  [int(s) for s in FLAGS.train_seeds]):
-    target = (np.concatenate(train_inputs[:count]), np.concatenate(train_actions[:count]))
-    sources, fractions = ([target], [1.0]) if training == "target" else (
-        [prior, target], [FLAGS.tau, 1.0 - FLAGS.tau])
+    target = transitions(train_features[:count], train_labels[:count], [task_row] * count)
+    phases = ([([target], [1.0], FLAGS.train_steps)] if training == "target" else
+              [([prior], [1.0], FLAGS.pretrain_steps)] * (training == "finetune")
+              + [([prior, target], [FLAGS.tau, 1.0 - FLAGS.tau], FLAGS.train_steps)])
     start = time.perf_counter()
-    predict, train_mse = train(sources, fractions, seed)
-    # As the table's selection: per trajectory, the mean over steps of each dimension's error.
-    per_dim = np.mean([((predict(x) - y) ** 2).mean(0)
-                       for x, y in zip(heldout_inputs, heldout_actions)], axis=0)
-    result = evaluation.evaluate(
-        functools.partial(act, predict, encode),
-        suite=suite, task=task, num_episodes=FLAGS.episodes, seed=FLAGS.eval_seed,
-        image_size=None, batch_size=FLAGS.episodes, privileged=True,
-        video_dir=os.path.join(FLAGS.video_dir, f"{training}_demos{count}_seed{seed}")
-        if FLAGS.video_dir else None, progress=False)
-    low, high = result.interval
-    rows.append({
-        "task": task, "features": FLAGS.features, "hold_vertical": FLAGS.hold_vertical,
-        "demo_config": list(FLAGS.demo_config), "demos": count, "training": training,
-        "tau": FLAGS.tau if training == "joint" else None,
-        "prior_demos": len(prior_actions) if training == "joint" else 0,
-        "steps": FLAGS.train_steps,
-        "seed": seed, "train_mse": round(train_mse, 4),
-        "heldout_mse": round(float(per_dim.mean()), 4),
-        "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
-        "first_close_offset_cm": _cm(result.median_first_close_offset),
-        "first_close_height_cm": _cm(result.median_first_close_height),
-        "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,
-        "placed_rates": result.placed_rates,
-        "demos_first_close_offset_cm": _cm(demo_offset),
-        "demos_first_close_height_cm": _cm(demo_height),
-        "success_rate": result.success_rate, "episodes": result.num_episodes,
-        "ci95": [round(low, 3), round(high, 3)],
-        "seconds": round(time.perf_counter() - start, 1)})
-    print(rows[-1], flush=True)
-  print(f"{task}; features {FLAGS.features}; hold_vertical {FLAGS.hold_vertical}; demonstrator "
-        f"overrides {list(FLAGS.demo_config)}; the held-out demos close "
-        f"{rows[0]['demos_first_close_offset_cm']} cm from the object and "
+
+    def measure(learner, step, count=count, training=training, seed=seed):
+      # As the table's selection: per trajectory, the mean over steps of each dimension's error.
+      per_dim = np.mean([((learner.act(t.features, t.tasks) - t.actions) ** 2).mean(0)
+                         for t in heldout], axis=0)
+      name = f"{training}_demos{count}_seed{seed}_step{step}"
+      result = evaluation.evaluate(
+          functools.partial(act, learner, encode),
+          suite=suite, task=task, num_episodes=FLAGS.episodes, seed=FLAGS.eval_seed,
+          image_size=None, batch_size=FLAGS.episodes, privileged=True,
+          video_dir=os.path.join(FLAGS.video_dir, name) if FLAGS.video_dir else None,
+          progress=False)
+      low, high = result.interval
+      rows.append({
+          "task": task, "learner": FLAGS.learner, "features": FLAGS.features,
+          "hold_vertical": FLAGS.hold_vertical, "demo_config": list(FLAGS.demo_config),
+          "demos": count, "training": training,
+          "tau": FLAGS.tau if training != "target" else None,
+          "prior_demos": len(prior_labels) if training != "target" else 0,
+          "pretrain_steps": FLAGS.pretrain_steps if training == "finetune" else 0,
+          "steps": FLAGS.train_steps, "step": step, "seed": seed,
+          "heldout_mse": round(float(per_dim.mean()), 4),
+          "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
+          "selection_score": round(learner.score(heldout), 4),
+          "first_close_offset_cm": _cm(result.median_first_close_offset),
+          "first_close_height_cm": _cm(result.median_first_close_height),
+          "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,
+          "placed_rates": result.placed_rates,
+          "demos_first_close_offset_cm": _cm(demo_offset),
+          "demos_first_close_height_cm": _cm(demo_height),
+          "success_rate": result.success_rate, "episodes": result.num_episodes,
+          "ci95": [round(low, 3), round(high, 3)],
+          "seconds": round(time.perf_counter() - start, 1)})
+      print(rows[-1], flush=True)
+
+    train_loss = fit(phases, seed, measure)
+    for row in rows:
+      if (row["demos"], row["training"], row["seed"]) == (count, training, seed):
+        row["train_loss"] = round(train_loss, 4)
+  print(f"{task}; learner {FLAGS.learner}; features {FLAGS.features}; hold_vertical "
+        f"{FLAGS.hold_vertical}; demonstrator overrides {list(FLAGS.demo_config)}; the held-out "
+        f"demos close {rows[0]['demos_first_close_offset_cm']} cm from the object and "
         f"{rows[0]['demos_first_close_height_cm']} cm above it (medians)")
   print(markdown_table(
-      ["demos", "trained on", "seed", "train MSE", "held-out MSE", "gripper MSE",
-       "first close offset / height (cm)", "lifted", "placed (per object)", "success",
-       "Wilson 95%"],
-      [(r["demos"], _trained_on(r), r["seed"], r["train_mse"], r["heldout_mse"],
-        r["heldout_mse_per_dim"][6],
+      ["demos", "trained on", "seed", "step", "final train loss", "held-out MSE", "gripper MSE",
+       "selection score", "first close offset / height (cm)", "lifted", "placed (per object)",
+       "success", "Wilson 95%"],
+      [(r["demos"], _trained_on(r), r["seed"], r["step"], r["train_loss"], r["heldout_mse"],
+        r["heldout_mse_per_dim"][6], r["selection_score"],
         f"{r['first_close_offset_cm']} / {r['first_close_height_cm']}",
         f"{r['lift_rate']:.0%}", " / ".join(f"{rate:.0%}" for rate in r["placed_rates"]),
         f"{r['success_rate']:.0%} of {r['episodes']}",
         f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]") for r in rows]))
+  if FLAGS.checkpoints > 1:
+    print(markdown_table(
+        ["demos", "training", "seed", "checkpoints", "selected step", "its success",
+         "best success", "rho(score, success)", "rho(score, first object placed)"],
+        [(s["demos"], s["training"], s["seed"], s["checkpoints"], s["selected_step"],
+          f"{s['selected_success']:.0%}", f"{s['best_success']:.0%}",
+          f"{s['rho_score_success']:.2f}", f"{s['rho_score_first_placed']:.2f}")
+         for s in selection_summary(rows)]))
   write_json(FLAGS.json_rows, rows)
 
 

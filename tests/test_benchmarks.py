@@ -1,7 +1,10 @@
 """The benchmark helpers that turn traces and flags into numbers (no timing is asserted)."""
 
 import ml_collections
+import numpy as np
 import pytest
+
+from ptr_jax.data.vocab import TaskVocabulary
 
 from benchmarks import profile, update_step
 
@@ -90,8 +93,6 @@ def test_markdown_table_and_json_rows(tmp_path):
 
 
 def test_state_bc_features_and_demonstrator_overrides():
-  import numpy as np
-
   from benchmarks import state_bc
   from envs import suites
 
@@ -121,10 +122,73 @@ def test_state_bc_features_and_demonstrator_overrides():
   sort_poses = np.concatenate([poses, poses[:, :1]], axis=1)
   sort = state_bc.scene_features(sort_setup, states, sort_poses, "slots")
   assert sort.shape == slots.shape and sort[0, 28] == 1 and sort[0, -1] == 1
-  from ptr_jax.data.vocab import TaskVocabulary
-  coded = state_bc.one_hot_task(slots, "b", TaskVocabulary(("a", "b", "c")))
-  np.testing.assert_array_equal(coded[0, -3:], [0, 1, 0])
   config = state_bc.demo_config(["pause_probability=0", "speed=(1.0, 1.0)"])
   assert (config.pause_probability, config.speed, config.jitter) == (0, (1.0, 1.0), 0.0025)
   with pytest.raises(ValueError, match="no field 'sped'"):
     state_bc.demo_config(["sped=(1.0, 1.0)"])
+
+
+def _demo_labels(length: int):
+  from ptr_jax.data.labels import TransitionConfig, label_episode
+
+  actions = np.zeros((length, 7), np.float32)
+  actions[:, 6] = 1.0
+  return label_episode(actions, TransitionConfig())
+
+
+def test_state_probe_transitions_reward_the_last_steps_and_shift_the_features():
+  from benchmarks import state_bc
+
+  features = [np.arange(5, dtype=np.float32)[:, None], 10 + np.arange(4, dtype=np.float32)[:, None]]
+  data = state_bc.transitions(features, [_demo_labels(5), _demo_labels(4)],
+                              [np.array([1, 0], np.float32), np.array([0, 1], np.float32)])
+  np.testing.assert_array_equal(data.next_features[:, 0], [1, 2, 3, 4, 4, 11, 12, 13, 13])
+  np.testing.assert_array_equal(data.rewards, [-1, -1, 10, 10, 10, -1, 10, 10, 10])
+  np.testing.assert_array_equal(data.masks, [1, 1, 0, 0, 0, 1, 0, 0, 0])
+  np.testing.assert_array_equal(data.tasks[:, 0], [1] * 5 + [0] * 4)
+  assert data.inputs.shape == (9, 3) and data.take([0, 8]).features[:, 0].tolist() == [0, 13]
+  coded = state_bc.one_hot_task("b", TaskVocabulary(("a", "b", "c")))
+  np.testing.assert_array_equal(coded, [0, 1, 0])
+
+
+def test_state_probe_selection_summary_picks_the_best_score_and_correlates():
+  from benchmarks import state_bc
+
+  rows = [dict(demos=5, training="finetune", seed=0, step=step, selection_score=score,
+               success_rate=success, placed_rates=[placed, 0.0])
+          for step, score, success, placed in [(10, 0.1, 0.0, 0.2), (20, 0.5, 0.1, 0.1),
+                                               (30, 0.3, 0.2, 0.0)]]
+  (summary,) = state_bc.selection_summary(rows)
+  assert (summary["selected_step"], summary["selected_success"], summary["best_success"]) == (
+      20, 0.1, 0.2)
+  assert summary["rho_score_success"] == pytest.approx(0.5)
+  assert summary["rho_score_first_placed"] == pytest.approx(-0.5)
+
+
+@pytest.mark.parametrize("learner", ["bc", "cql"])
+def test_state_probe_fits_both_phases_and_measures_the_last(learner):
+  from absl import flags
+  from absl.testing import flagsaver
+
+  from benchmarks import state_bc
+
+  rng = np.random.default_rng(0)
+  prior = state_bc.transitions([rng.normal(size=(6, 3)).astype(np.float32)], [_demo_labels(6)],
+                               [np.array([1, 0], np.float32)])
+  target = state_bc.transitions([rng.normal(size=(5, 3)).astype(np.float32)],
+                                [_demo_labels(5)], [np.array([0, 1], np.float32)])
+  if not flags.FLAGS.is_parsed():
+    flags.FLAGS.mark_as_parsed()
+  measured = {}
+
+  def measure(agent, step):
+    actions = agent.act(target.features, target.tasks)
+    assert actions.shape == (5, 7) and np.all(np.abs(actions) <= 1)
+    assert np.isfinite(agent.score([target]))
+    measured[step] = actions
+
+  with flagsaver.flagsaver(learner=learner, hidden=["8"], batch_size=8, checkpoints=3,
+                           learning_rate=1e-2):
+    loss = state_bc.fit([([prior], [1.0], 2), ([prior, target], [0.5, 0.5], 6)], 0, measure)
+  assert list(measured) == [2, 4, 6] and np.isfinite(loss)
+  assert not np.allclose(measured[2], measured[6])  # the policy trains between checkpoints
