@@ -212,9 +212,9 @@ def _training_pairs(results):
   them (normalised actions; rewards and terminals on the last steps, `TransitionConfig`)."""
   from ptr_jax.data.labels import TransitionConfig, label_episode
 
-  transitions = TransitionConfig()
+  config = TransitionConfig()
   return ([scene_features(job.setup, r.states, r.object_poses, FLAGS.features)
-           for job, r, _ in results], [label_episode(r.actions, transitions) for _, r, _ in results])
+           for job, r, _ in results], [label_episode(r.actions, config) for _, r, _ in results])
 
 
 class Transitions(NamedTuple):
