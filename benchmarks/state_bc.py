@@ -237,6 +237,10 @@ class Transitions(NamedTuple):
   def take(self, rows) -> "Transitions":
     return Transitions(*(field[rows] for field in self))
 
+  @staticmethod
+  def concat(parts) -> "Transitions":
+    return Transitions(*(np.concatenate(fields) for fields in zip(*parts)))
+
 
 def transitions(features, labels, tasks) -> Transitions:
   """One `Transitions` from per-demo features (T_i, F), `EpisodeLabels` and one-hot task rows
@@ -304,10 +308,10 @@ class MSEPolicy:
   def act(self, features, tasks) -> np.ndarray:
     return np.array(self._apply(self.params, np.concatenate([features, tasks], axis=1)))
 
-  def score(self, heldout: list[Transitions]) -> float:
+  def score(self, heldout: list[Transitions], action_mse: float) -> float:
     """The table's BC selection score: minus the held-out action MSE."""
-    return -float(np.mean([((self.act(t.features, t.tasks) - t.actions) ** 2).mean()
-                           for t in heldout]))
+    del heldout
+    return -action_mse
 
 
 class CQLAgent:
@@ -334,7 +338,6 @@ class CQLAgent:
     self.state = cql.create(config, jax.random.key(seed), self._batch(data.take(slice(0, 2))))
     self._update = jax.jit(functools.partial(cql.update, config=config), donate_argnums=0)
     self._act = jax.jit(functools.partial(cql.sample_actions, config=config))
-    self._q = jax.jit(lambda state, *args: cql.q_values(state, *args, config=config).min(axis=0))
 
   def _images(self, rows: int) -> np.ndarray:
     return np.zeros((rows, self.IMAGE_SIZE, self.IMAGE_SIZE, 3), np.uint8)
@@ -358,14 +361,14 @@ class CQLAgent:
     return np.array(self._act(self.state, self._images(len(features)), self._states(features),
                               tasks))
 
-  def score(self, heldout: list[Transitions]) -> float:
+  def score(self, heldout: list[Transitions], action_mse: float) -> float:
     """The table's CQL selection score: the mean over held-out demos of Spearman's rho between
     min_i Q_i(s_t, a_t) and t (`ptr_jax.selection`)."""
     from ptr_jax import selection
 
-    curves = [np.asarray(self._q(self.state, self._images(len(t.actions)),
-                                 self._states(t.features), t.tasks, t.actions))
-              for t in heldout]
+    del action_mse
+    curves = selection.q_curves(self.state, [self._batch(t) for t in heldout],
+                                agent_config=self.config)
     return selection.selection_score(curves)[0]
 
 
@@ -378,8 +381,7 @@ def fit(phases, seed: int, measure):
   measure(learner, step) at --checkpoints evenly spaced steps of the last phase. The inputs are
   standardised by the last phase's sources. Returns the last training loss."""
   last_sources = phases[-1][0]
-  learner = LEARNERS[FLAGS.learner](
-      Transitions(*(np.concatenate(fields) for fields in zip(*last_sources))), seed)
+  learner = LEARNERS[FLAGS.learner](Transitions.concat(last_sources), seed)
   rng = np.random.default_rng(seed)
   last_steps = phases[-1][2]
   measured_at = {round(k * last_steps / FLAGS.checkpoints) for k in range(1, FLAGS.checkpoints + 1)}
@@ -389,7 +391,7 @@ def fit(phases, seed: int, measure):
     for step in range(1, steps + 1):
       picks = [source.take(rng.integers(0, len(source.actions), count))
                for source, count in zip(sources, counts)]
-      loss = learner.update(Transitions(*(np.concatenate(fields) for fields in zip(*picks))))
+      loss = learner.update(Transitions.concat(picks))
       if phase == len(phases) - 1 and step in measured_at:
         measure(learner, step)
   return float(loss)
@@ -487,6 +489,7 @@ def main(argv):
     task_row = one_hot_task(task, tasks)
   heldout = [transitions([x], [label], [task_row])
              for x, label in zip(heldout_features, heldout_labels)]
+  heldout_all, split_at = Transitions.concat(heldout), np.cumsum([len(x) for x in heldout_features])
 
   def encode(states, poses):
     features = scene_features(setup, states, poses, FLAGS.features)
@@ -503,8 +506,8 @@ def main(argv):
 
     def measure(learner, step, count=count, training=training, seed=seed):
       # As the table's selection: per trajectory, the mean over steps of each dimension's error.
-      per_dim = np.mean([((learner.act(t.features, t.tasks) - t.actions) ** 2).mean(0)
-                         for t in heldout], axis=0)
+      errors = (learner.act(heldout_all.features, heldout_all.tasks) - heldout_all.actions) ** 2
+      per_dim = np.mean([e.mean(0) for e in np.split(errors, split_at[:-1])], axis=0)
       name = f"{training}_demos{count}_seed{seed}_step{step}"
       result = evaluation.evaluate(
           functools.partial(act, learner, encode),
@@ -523,7 +526,7 @@ def main(argv):
           "steps": FLAGS.train_steps, "step": step, "seed": seed,
           "heldout_mse": round(float(per_dim.mean()), 4),
           "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
-          "selection_score": round(learner.score(heldout), 4),
+          "selection_score": round(learner.score(heldout, float(per_dim.mean())), 4),
           "first_close_offset_cm": _cm(result.median_first_close_offset),
           "first_close_height_cm": _cm(result.median_first_close_height),
           "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,

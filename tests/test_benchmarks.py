@@ -184,7 +184,7 @@ def test_state_probe_fits_both_phases_and_measures_the_last(learner):
   def measure(agent, step):
     actions = agent.act(target.features, target.tasks)
     assert actions.shape == (5, 7) and np.all(np.abs(actions) <= 1)
-    assert np.isfinite(agent.score([target]))
+    assert np.isfinite(agent.score([target], float(((actions - target.actions) ** 2).mean())))
     measured[step] = actions
 
   with flagsaver.flagsaver(learner=learner, hidden=["8"], batch_size=8, checkpoints=3,
