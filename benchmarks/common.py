@@ -3,6 +3,7 @@ output (a markdown table to print, the rows as JSON). No flags."""
 
 from __future__ import annotations
 
+import ast
 import json
 import time
 
@@ -55,3 +56,20 @@ def time_steps(step, state, batch, *, steps: int, repeats: int, warmup: int = 3)
     jax.block_until_ready(metrics)
     times.append((time.perf_counter() - start) / steps)
   return times, state, metrics
+
+
+def apply_overrides(config, overrides) -> None:
+  """KEY=VALUE strings (dotted keys, Python literals or bare strings) onto a ConfigDict."""
+  for override in overrides:
+    key, sep, text = override.partition("=")
+    if not sep:
+      raise ValueError(f"--set {override!r}: expected KEY=VALUE")
+    try:
+      value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+      value = text
+    *parents, leaf = key.split(".")
+    node = config
+    for parent in parents:
+      node = node[parent]
+    node[leaf] = value

@@ -7,6 +7,8 @@ r"""Can the simulated demonstrations be imitated at all? BC, and PTR's CQL, from
   python -m benchmarks.state_bc --demos=5 --features=slots --prior   # + the table's prior data
   python -m benchmarks.state_bc --learner=cql --demos=5 --features=slots --prior \
       --pretrain_steps=4000 --checkpoints=4                            # PTR, perception solved
+  python -m benchmarks.state_bc --learner=cql --demos=25 --features=slots --prior \
+      --pretrain_steps=4000 --agent_override=cql.actor_bc_weight=10.0   # a what-if of its config
 
 A probe of the data, not a method of the table: a policy trained on privileged features instead
 of images. --learner=bc: an MLP fitted by MSE, i.e. BC with perception solved; --learner=cql: the
@@ -80,6 +82,10 @@ flags.DEFINE_integer("checkpoints", 1, "Evenly spaced steps of the last phase at
                      "policy is measured and evaluated (1: its end); with more, a summary gives "
                      "the checkpoint the selection score picks and the score's rank correlation "
                      "with success.")
+flags.DEFINE_multi_string(
+    "agent_override", [], "With --learner=cql: an override KEY=VALUE of its agent config (repeat "
+    "the flag for more; update_step's --set), e.g. --agent_override=optim.policy_lr=3e-4 "
+    "--agent_override=cql.actor_bc_weight=1.0.")
 flags.DEFINE_float("tau", 0.9, "With --prior: the prior's share of each batch (the table's tau).")
 flags.DEFINE_bool("hold_vertical", False,
                   "Replace the policy's roll and pitch commands by the demonstrator's rule (turn "
@@ -318,13 +324,15 @@ class CQLAgent:
   """The table's PTR learner (`ptr_jax.agents.cql`, the sim config's CQL: alpha, discount,
   learning rates, critic ensemble, action at every critic layer) with perception solved: the
   standardised features enter as the proprio input of policy and critic, the images are blank
-  (a 4x4 frame through a small conv encoder, a constant), and the MLP widths are --hidden."""
+  (a 4x4 frame through a small conv encoder, a constant), the MLP widths are --hidden and
+  --agent_override sets the rest."""
 
   IMAGE_SIZE = 4
 
   def __init__(self, data: Transitions, seed: int):
     import jax
 
+    from benchmarks.common import apply_overrides
     from experiments.configs import ptr_sim
     from ptr_jax.agents import cql
 
@@ -333,6 +341,7 @@ class CQLAgent:
     config.augment.enabled = False
     config.critic.use_states = config.policy.use_states = True
     config.critic.hidden_dims = config.policy.hidden_dims = tuple(int(h) for h in FLAGS.hidden)
+    apply_overrides(config, FLAGS.agent_override)
     self.config = config
     self.mean, self.std = _standardiser(data.features)
     self.state = cql.create(config, jax.random.key(seed), self._batch(data.take(slice(0, 2))))
@@ -458,6 +467,8 @@ def main(argv):
   counts = sorted(int(n) for n in FLAGS.demos)
   if counts[0] < 1:
     raise app.UsageError(f"--demos must be positive, got {FLAGS.demos}")
+  if FLAGS.agent_override and FLAGS.learner != "cql":
+    raise app.UsageError("--agent_override sets the CQL agent's config: it needs --learner=cql")
   if FLAGS.prior and FLAGS.features == "objects":
     raise app.UsageError("--prior needs --features=slots or proprio: the objects layout differs "
                          "between the suite's setups")

@@ -12,7 +12,6 @@ the update step alone.
 
 from __future__ import annotations
 
-import ast
 import functools
 import json
 import os
@@ -25,7 +24,8 @@ from absl import app, flags
 import jax
 import numpy as np
 
-from benchmarks.common import markdown_table, random_batch, time_steps, write_json
+from benchmarks.common import (apply_overrides, markdown_table, random_batch, time_steps,
+                               write_json)
 from ptr_jax.agents import common, configs, cql
 
 FLAGS = flags.FLAGS
@@ -90,23 +90,6 @@ def finish_cpu_count(child: subprocess.Popen, path: str) -> float:
       return 1e12 * json.load(f)[0]["tflop_per_step"]
   finally:
     os.remove(path)
-
-
-def apply_overrides(config, overrides) -> None:
-  """KEY=VALUE strings (dotted keys, Python literals or bare strings) onto a ConfigDict."""
-  for override in overrides:
-    key, sep, text = override.partition("=")
-    if not sep:
-      raise ValueError(f"--set {override!r}: expected KEY=VALUE")
-    try:
-      value = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-      value = text
-    *parents, leaf = key.split(".")
-    node = config
-    for parent in parents:
-      node = node[parent]
-    node[leaf] = value
 
 
 def build(name: str, overrides=(), seeds: int = 1):

@@ -6,7 +6,7 @@ import pytest
 
 from ptr_jax.data.vocab import TaskVocabulary
 
-from benchmarks import profile, update_step
+from benchmarks import common, profile, update_step
 
 
 def _trace():
@@ -56,17 +56,17 @@ def test_profile_falls_back_to_host_thunks_without_an_accelerator():
   assert device.startswith("host") and [e["name"] for e in events] == ["fusion.1"]
 
 
-def test_update_step_overrides_parse_literals_and_refuse_bad_input():
+def test_config_overrides_parse_literals_and_refuse_bad_input():
   config = ml_collections.ConfigDict(dict(encoder=dict(norm="group", num_groups=4),
                                           augment=dict(enabled=True)))
-  update_step.apply_overrides(config, ["encoder.norm=none", "encoder.num_groups=8",
+  common.apply_overrides(config, ["encoder.norm=none", "encoder.num_groups=8",
                                        "augment.enabled=False"])
   assert (config.encoder.norm, config.encoder.num_groups, config.augment.enabled) == (
       "none", 8, False)
   with pytest.raises(ValueError, match="KEY=VALUE"):
-    update_step.apply_overrides(config, ["encoder.norm"])
+    common.apply_overrides(config, ["encoder.norm"])
   with pytest.raises(KeyError):
-    update_step.apply_overrides(config, ["encoder.missing.leaf=1"])
+    common.apply_overrides(config, ["encoder.missing.leaf=1"])
 
 
 def test_update_step_counts_flops_in_a_cpu_child_process_as_in_process():
@@ -192,3 +192,25 @@ def test_state_probe_fits_both_phases_and_measures_the_last(learner):
     loss = state_bc.fit([([prior], [1.0], 2), ([prior, target], [0.5, 0.5], 6)], 0, measure)
   assert list(measured) == [2, 4, 6] and np.isfinite(loss)
   assert not np.allclose(measured[2], measured[6])  # the policy trains between checkpoints
+
+
+def test_state_probe_agent_override_sets_the_cql_config():
+  from absl import flags
+  from absl.testing import flagsaver
+
+  from benchmarks import state_bc
+
+  rng = np.random.default_rng(0)
+  data = state_bc.transitions([rng.normal(size=(6, 3)).astype(np.float32)], [_demo_labels(6)],
+                              [np.array([1.0], np.float32)])
+  if not flags.FLAGS.is_parsed():
+    flags.FLAGS.mark_as_parsed()
+  measured = []
+  with flagsaver.flagsaver(learner="cql", hidden=["8"], batch_size=8, checkpoints=2,
+                           agent_override=["optim.policy_lr=0.0", "cql.actor_bc_weight=2.5"]):
+    state_bc.fit([([data], [1.0], 4)], 0,
+                 lambda agent, step: measured.append((agent.config, agent.act(data.features,
+                                                                              data.tasks))))
+  (config, first), (_, last) = measured
+  assert (config.optim.policy_lr, config.cql.actor_bc_weight) == (0.0, 2.5)
+  np.testing.assert_array_equal(first, last)  # a zero policy lr leaves the actor where it was
