@@ -314,10 +314,10 @@ class MSEPolicy:
   def act(self, features, tasks) -> np.ndarray:
     return np.array(self._apply(self.params, np.concatenate([features, tasks], axis=1)))
 
-  def score(self, heldout: list[Transitions], action_mse: float) -> float:
+  def score(self, heldout: list[Transitions], action_mse: float) -> dict[str, float]:
     """The table's BC selection score: minus the held-out action MSE."""
     del heldout
-    return -action_mse
+    return {"selection_score": -action_mse}
 
 
 class CQLAgent:
@@ -370,15 +370,18 @@ class CQLAgent:
     return np.array(self._act(self.state, self._images(len(features)), self._states(features),
                               tasks))
 
-  def score(self, heldout: list[Transitions], action_mse: float) -> float:
-    """The table's CQL selection score: the mean over held-out demos of Spearman's rho between
-    min_i Q_i(s_t, a_t) and t (`ptr_jax.selection`)."""
+  def score(self, heldout: list[Transitions], action_mse: float) -> dict[str, float]:
+    """The table's CQL selection score, the mean over held-out demos of Spearman's rho between
+    min_i Q_i(s_t, a_t) and t, and how often the critic values the demonstrated action above
+    the actor's (`ptr_jax.selection`)."""
     from ptr_jax import selection
 
     del action_mse
-    curves = selection.q_curves(self.state, [self._batch(t) for t in heldout],
-                                agent_config=self.config)
-    return selection.selection_score(curves)[0]
+    measured = selection.heldout_measures(self.state, [self._batch(t) for t in heldout],
+                                          agent_config=self.config, measures=("q", "q_actor"))
+    return {"selection_score": selection.selection_score(measured["q"])[0],
+            "critic_prefers_demo": selection.critic_prefers_demo(measured["q"],
+                                                                 measured["q_actor"])}
 
 
 LEARNERS = {"bc": MSEPolicy, "cql": CQLAgent}
@@ -537,7 +540,8 @@ def main(argv):
           "steps": FLAGS.train_steps, "step": step, "seed": seed,
           "heldout_mse": round(float(per_dim.mean()), 4),
           "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
-          "selection_score": round(learner.score(heldout, float(per_dim.mean())), 4),
+          **{name: round(value, 4)
+             for name, value in learner.score(heldout, float(per_dim.mean())).items()},
           "first_close_offset_cm": _cm(result.median_first_close_offset),
           "first_close_height_cm": _cm(result.median_first_close_height),
           "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,
@@ -559,10 +563,10 @@ def main(argv):
         f"{rows[0]['demos_first_close_height_cm']} cm above it (medians)")
   print(markdown_table(
       ["demos", "trained on", "seed", "step", "final train loss", "held-out MSE", "gripper MSE",
-       "selection score", "first close offset / height (cm)", "lifted", "placed (per object)",
+       "selection score", "critic prefers demo", "first close offset / height (cm)", "lifted", "placed (per object)",
        "success", "Wilson 95%"],
       [(r["demos"], _trained_on(r), r["seed"], r["step"], r["train_loss"], r["heldout_mse"],
-        r["heldout_mse_per_dim"][6], r["selection_score"],
+        r["heldout_mse_per_dim"][6], r["selection_score"], r.get("critic_prefers_demo", "n/a"),
         f"{r['first_close_offset_cm']} / {r['first_close_height_cm']}",
         f"{r['lift_rate']:.0%}", " / ".join(f"{rate:.0%}" for rate in r["placed_rates"]),
         f"{r['success_rate']:.0%} of {r['episodes']}",

@@ -202,20 +202,36 @@ class _Heldout:
                            split_at) for name in measures}
 
 
+def heldout_measures(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
+                     measures: tuple[str, ...], chunk_size: int = 256) -> dict[str, list]:
+  """{measure: one (T_i, ...) array per trajectory} of an agent state: "q", the ensemble minimum
+  of Q(s_t, a_t) at the demonstrated actions; "action", the deterministic policy's actions;
+  "q_actor", the ensemble minimum of Q at those actions."""
+  if agent_config.kind != "cql" and {"q", "q_actor"} & set(measures):
+    raise ValueError(f"measuring {measures} needs a critic; a {agent_config.kind!r} agent has "
+                     "none (BC checkpoints are scored by their held-out action MSE, "
+                     "`action_errors`)")
+  return _Heldout.put(trajectories, chunk_size).measure(state, agent_config, tuple(measures))
+
+
+def critic_prefers_demo(q: Sequence[np.ndarray], q_actor: Sequence[np.ndarray]) -> float:
+  """The fraction of held-out steps at which Q(s, a_demo) > Q(s, a_actor) (CheckpointScore)."""
+  return float(np.mean(np.concatenate(q) > np.concatenate(q_actor)))
+
+
 def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
              chunk_size: int = 256) -> list[np.ndarray]:
   """min over the ensemble of Q(s_t, a_t) for every step of every trajectory: (T_i,) arrays."""
-  if agent_config.kind != "cql":
-    raise ValueError(f"q_curves needs a critic; a {agent_config.kind!r} agent has none (BC "
-                     "checkpoints are scored by their held-out action MSE, `action_errors`)")
-  return _Heldout.put(trajectories, chunk_size).measure(state, agent_config, ("q",))["q"]
+  return heldout_measures(state, trajectories, agent_config=agent_config, measures=("q",),
+                          chunk_size=chunk_size)["q"]
 
 
 def action_errors(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
                   chunk_size: int = 256) -> list[np.ndarray]:
   """The deterministic policy's squared action error, mean over the action dimensions, at every
   step of every trajectory: (T_i,) arrays, in the normalised [-1, 1] action space."""
-  actions = _Heldout.put(trajectories, chunk_size).measure(state, agent_config, ("action",))
+  actions = heldout_measures(state, trajectories, agent_config=agent_config,
+                             measures=("action",), chunk_size=chunk_size)
   return [_squared_errors(predicted, trajectory).mean(axis=-1)
           for predicted, trajectory in zip(actions["action"], trajectories)]
 
@@ -260,8 +276,7 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
     per_dim = np.mean(trajectory_dims, axis=0).tolist()
     if agent_config.kind == "cql":
       score, per_trajectory = selection_score(measured["q"])
-      prefers_demo = float(np.mean(np.concatenate(measured["q"])
-                                   > np.concatenate(measured["q_actor"])))
+      prefers_demo = critic_prefers_demo(measured["q"], measured["q_actor"])
       scores.append(CheckpointScore(step, score, per_trajectory, measured["q"], action_mse,
                                     prefers_demo, per_dim, measured["action"]))
     else:
