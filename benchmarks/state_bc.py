@@ -531,7 +531,10 @@ def main(argv):
           progress=False)
       low, high = result.interval
       rows.append({
-          "task": task, "learner": FLAGS.learner, "features": FLAGS.features,
+          "suite": FLAGS.suite, "task": task, "learner": FLAGS.learner,
+          "agent_override": list(FLAGS.agent_override),
+          "learning_rate": FLAGS.learning_rate if FLAGS.learner == "bc" else None,
+          "features": FLAGS.features,
           "hold_vertical": FLAGS.hold_vertical, "demo_config": list(FLAGS.demo_config),
           "demos": count, "training": training,
           "tau": FLAGS.tau if training != "target" else None,
