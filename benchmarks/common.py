@@ -63,7 +63,7 @@ def apply_overrides(config, overrides) -> None:
   for override in overrides:
     key, sep, text = override.partition("=")
     if not sep:
-      raise ValueError(f"--set {override!r}: expected KEY=VALUE")
+      raise ValueError(f"config override {override!r}: expected KEY=VALUE")
     try:
       value = ast.literal_eval(text)
     except (ValueError, SyntaxError):

@@ -60,7 +60,7 @@ def test_config_overrides_parse_literals_and_refuse_bad_input():
   config = ml_collections.ConfigDict(dict(encoder=dict(norm="group", num_groups=4),
                                           augment=dict(enabled=True)))
   common.apply_overrides(config, ["encoder.norm=none", "encoder.num_groups=8",
-                                       "augment.enabled=False"])
+                                  "augment.enabled=False"])
   assert (config.encoder.norm, config.encoder.num_groups, config.augment.enabled) == (
       "none", 8, False)
   with pytest.raises(ValueError, match="KEY=VALUE"):
