@@ -82,6 +82,7 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
       record["wall_seconds"] = train_seconds / len(todo) + time.perf_counter() - start
       record["seeds_trained_together"] = len(todo)
       record["device"] = jax.devices()[0].device_kind
+      record["date"] = datetime.datetime.now(datetime.timezone.utc).date().isoformat()
       record["train_steps"] = {
           "pretrain": config.pretrain.num_steps,
           "finetune": config.finetune.num_steps if config.finetune.enabled else 0}
@@ -165,6 +166,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
         "devices": sorted({run.get("device", "unknown") for run in runs}),
+        "dates": sorted({run["date"] for run in runs if run.get("date")}),  # UTC, when each ran
         "train_steps": sorted({_steps_text(run.get("train_steps")) for run in runs})})
   return rows
 
@@ -184,7 +186,8 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  paper: dict | None = None, target_tasks: Sequence[str] = (),
                  missing: Sequence[str] = (), curves_file: str | None = None,
                  selection_file: str | None = None, rollouts_file: str | None = None) -> str:
-  """<workdir>/report.md (the table, the target tasks, the device and the date) and report.png
+  """<workdir>/report.md (the table, the target tasks, the device, the dates the runs finished
+  (run.json's, absent in runs before 2026-12-22) and the date of writing) and report.png
   (bar chart), with the training-curves figure `curves_file`, the selection-vs-success figure
   `selection_file` and the rollout frames `rollouts_file` (all in workdir) linked when given.
   The device is the one each method-seed ran on (its run.json), so a report aggregated
@@ -192,8 +195,12 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   target_tasks: the suite's target tasks; a row evaluated on other tasks (`eval.tasks`) is marked
   as not comparable with the paper's numbers, which are shown only if some row is."""
   device = ", ".join(sorted({d for row in rows for d in row.get("devices", ())})) or "unknown"
+  dates = sorted({d for row in rows for d in row.get("dates", ())})
+  run_dates = ("not recorded" if not dates else dates[0] if len(dates) == 1
+               else f"{dates[0]} to {dates[-1]}")
   lines = [f"# {title}", "",
-           f"Scale: {scale}. Device: {device}. Date: {datetime.date.today().isoformat()}.", "",
+           f"Scale: {scale}. Device: {device}. Runs (UTC dates): {run_dates}. "
+           f"Report written: {datetime.date.today().isoformat()}.", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % "

@@ -2,6 +2,7 @@
 stops, metric logging, and the TF-free path. One tiny CQL agent, compiled once for all tests."""
 
 import dataclasses
+import datetime
 import json
 import os
 import subprocess
@@ -447,6 +448,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| n/a | n/a | n/a | n/a | n/a / n/a | n/a | n/a |" in text
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
+  assert "Runs (UTC dates): not recorded." in text  # these records carry no date
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
   # A method evaluated on other tasks than the suite's target is marked, and the paper's numbers
   # are left out when no row is comparable with them.
@@ -464,10 +466,12 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "Paper" not in text and "The suite's target tasks: sort both." in text
   assert reproduce.plot_selection_vs_success(str(tmp_path), records) is None
   # Rows from different machines name theirs.
-  mixed = reproduce.aggregate([dict(record("ptr", 0, 3, 0.5), device="H100"),
-                               dict(record("awbc", 0, 1, None), device="H200")])
+  mixed = reproduce.aggregate([dict(record("ptr", 0, 3, 0.5), device="H100", date="2026-12-21"),
+                               dict(record("awbc", 0, 1, None), device="H200", date="2026-12-19")])
   text = open(reproduce.write_report(mixed, str(tmp_path), title="t", scale="s")).read()
   assert "Device: H100, H200." in text and "Devices: ptr H100; awbc H200." in text
+  # The report dates the runs by their records, not by when it is written.
+  assert "Runs (UTC dates): 2026-12-19 to 2026-12-21." in text
   # rho(score, success) is the mean over the seeds where it is defined, and drawn per seed.
   for run, rho in zip(records[:3], (0.5, None, 0.1)):
     run.update(step=20, selection_vs_success={
@@ -681,6 +685,9 @@ def test_a_method_trains_its_seeds_together(tmp_path):
   assert [record["seed"] for record in records] == [0, 1]
   assert all(record["seeds_trained_together"] == 2 for record in records)
   assert all(record["train_steps"] == {"pretrain": 4, "finetune": 4} for record in records)
+  today = datetime.datetime.now(datetime.timezone.utc).date()
+  assert all(abs(datetime.date.fromisoformat(record["date"]) - today).days <= 1
+             for record in records)  # the UTC date the run finished
   for workdir in workdirs:
     assert checkpoints.all_steps(os.path.join(workdir, "finetune")) == [6, 8]
   # Finished seeds are read back, not retrained.
