@@ -82,7 +82,7 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
       record["wall_seconds"] = train_seconds / len(todo) + time.perf_counter() - start
       record["seeds_trained_together"] = len(todo)
       record["device"] = jax.devices()[0].device_kind
-      record["date"] = datetime.datetime.now(datetime.timezone.utc).date().isoformat()
+      record["date"] = _utc_today()
       record["train_steps"] = {
           "pretrain": config.pretrain.num_steps,
           "finetune": config.finetune.num_steps if config.finetune.enabled else 0}
@@ -171,6 +171,10 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
   return rows
 
 
+def _utc_today() -> str:
+  return datetime.datetime.now(datetime.timezone.utc).date().isoformat()
+
+
 def _steps_text(steps: dict | None) -> str:
   if not steps:
     return "n/a"
@@ -200,7 +204,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                else f"{dates[0]} to {dates[-1]}")
   lines = [f"# {title}", "",
            f"Scale: {scale}. Device: {device}. Runs (UTC dates): {run_dates}. "
-           f"Report written: {datetime.date.today().isoformat()}.", "",
+           f"Report written: {_utc_today()} (UTC).", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % "
