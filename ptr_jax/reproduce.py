@@ -200,7 +200,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   as not comparable with the paper's numbers, which are shown only if some row is."""
   device = ", ".join(sorted({d for row in rows for d in row.get("devices", ())})) or "unknown"
   dates = sorted({d for row in rows for d in row.get("dates", ())})
-  run_dates = ("not recorded" if not dates else dates[0] if len(dates) == 1
+  run_dates = ("not in their run.json" if not dates else dates[0] if len(dates) == 1
                else f"{dates[0]} to {dates[-1]}")
   lines = [f"# {title}", "",
            f"Scale: {scale}. Device: {device}. Runs (UTC dates): {run_dates}. "
@@ -289,8 +289,8 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
     lines += ["", "Training curves (mean over seeds, the seeds' range shaded; dotted: the end of "
               "pre-training):", "", f"![training curves]({curves_file})"]
   if selection_file:
-    lines += ["", "Selection score against success at every scored checkpoint (one line per "
-              "method-seed, the selected checkpoint ringed):", "",
+    lines += ["", "Selection score against success at every scored checkpoint (a panel per "
+              "method, a line per seed, the selected checkpoint ringed):", "",
               f"![selection vs success]({selection_file})"]
   if rollouts_file:
     lines += ["", "Rollouts (the first evaluation episode of each method's first seed; the "
@@ -383,32 +383,45 @@ def plot_training_curves(workdir: str, records: Sequence[dict]) -> str | None:
 def plot_selection_vs_success(workdir: str, records: Sequence[dict]) -> str | None:
   """<workdir>/selection_vs_success.png: for every method-seed evaluated at every checkpoint
   (eval.every_checkpoint), success rate against selection score over its checkpoints, the
-  selected one ringed. None (no file) when no record has that evaluation."""
-  runs = [record for record in records if record.get("selection_vs_success")]
-  if not runs:
+  selected one ringed; one panel per method, since the CQL and BC scores have different scales.
+  None (no file) when no record has that evaluation."""
+  panels = selection_panels(records)
+  if not panels:
     return None
-  figure = Figure(figsize=(4.6, 3.4), constrained_layout=True)
+  figure = Figure(figsize=(3.2 * len(panels) + 0.6, 3.4), constrained_layout=True)
   FigureCanvasAgg(figure)
-  ax = figure.subplots()
-  for record in runs:
-    measured = record["selection_vs_success"]
-    order = np.argsort(measured["scores"])
-    scores = np.asarray(measured["scores"])[order]
-    rates = 100 * np.asarray(measured["success_rates"])[order]
-    rho = measured["spearman"]
-    label = (f"{record['method']} seed {record['seed']}, rho "
-             + ("n/a" if rho is None else f"{rho:.2f}"))
-    line, = ax.plot(scores, rates, "o-", ms=3, lw=0.8, label=label)
-    if record["step"] in measured["steps"]:
-      index = measured["steps"].index(record["step"])
-      ax.plot(measured["scores"][index], 100 * measured["success_rates"][index], "o", ms=9,
-              mfc="none", color=line.get_color())
-  ax.set_xlabel("selection score (CQL: rho(Q, t); BC: -held-out action MSE)", fontsize=8)
-  ax.set_ylabel("success rate (%)")
-  ax.legend(fontsize=6)
+  axes = np.atleast_1d(figure.subplots(1, len(panels), sharey=True, squeeze=False)[0])
+  for ax, (method, runs) in zip(axes, panels.items()):
+    for record in runs:
+      measured = record["selection_vs_success"]
+      order = np.argsort(measured["scores"])
+      scores = np.asarray(measured["scores"])[order]
+      rates = 100 * np.asarray(measured["success_rates"])[order]
+      rho = measured["spearman"]
+      label = f"seed {record['seed']}, rho " + ("n/a" if rho is None else f"{rho:.2f}")
+      line, = ax.plot(scores, rates, "o-", ms=3, lw=0.8, label=label)
+      if record["step"] in measured["steps"]:
+        index = measured["steps"].index(record["step"])
+        ax.plot(measured["scores"][index], 100 * measured["success_rates"][index], "o", ms=9,
+                mfc="none", color=line.get_color())
+    ax.set_title(method, fontsize=9)
+    ax.set_xlabel("selection score", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=6)
+  axes[0].set_ylabel("success rate (%)")
   path = os.path.join(workdir, SELECTION_PLOT_FILE)
   figure.savefig(path, dpi=110)
   return path
+
+
+def selection_panels(records: Sequence[dict]) -> dict[str, list[dict]]:
+  """{method: its records with an every-checkpoint evaluation}, in the records' order of
+  methods: the panels of `plot_selection_vs_success`."""
+  panels: dict[str, list[dict]] = {}
+  for record in records:
+    if record.get("selection_vs_success"):
+      panels.setdefault(record["method"], []).append(record)
+  return panels
 
 
 def rollout_frames(workdir: str, records: Sequence[dict],

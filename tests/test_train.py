@@ -448,7 +448,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| n/a | n/a | n/a | n/a | n/a / n/a | n/a | n/a |" in text
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
-  assert "Runs (UTC dates): not recorded." in text  # these records carry no date
+  assert "Runs (UTC dates): not in their run.json." in text  # these records carry no date
   assert os.path.exists(tmp_path / reproduce.CHART_FILE)
   # A method evaluated on other tasks than the suite's target is marked, and the paper's numbers
   # are left out when no row is comparable with them.
@@ -480,6 +480,14 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert reproduce.aggregate(records)[0]["selected_steps"] == [20, 20, 20]
   plot = reproduce.plot_selection_vs_success(str(tmp_path), records)
   assert plot == str(tmp_path / reproduce.SELECTION_PLOT_FILE) and os.path.getsize(plot) > 0
+  # A panel per method (their scores' scales differ), holding the seeds that were measured.
+  records[3].update(step=20, selection_vs_success={
+      "steps": [10, 20], "scores": [-0.3, -0.2], "success_rates": [0.0, 0.1], "spearman": 1.0})
+  panels = reproduce.selection_panels(records)
+  assert list(panels) == ["ptr", "bc_finetune"]
+  assert [run["seed"] for run in panels["ptr"]] == [0, 1, 2]
+  assert panels["bc_finetune"] == [records[3]]
+  assert reproduce.plot_selection_vs_success(str(tmp_path), records) == plot
 
 
 def test_table_methods_and_step_counts_come_from_the_command_line():
