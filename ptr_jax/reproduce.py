@@ -390,7 +390,7 @@ def plot_selection_vs_success(workdir: str, records: Sequence[dict]) -> str | No
     return None
   figure = Figure(figsize=(3.2 * len(panels) + 0.6, 3.4), constrained_layout=True)
   FigureCanvasAgg(figure)
-  axes = np.atleast_1d(figure.subplots(1, len(panels), sharey=True, squeeze=False)[0])
+  axes = figure.subplots(1, len(panels), sharey=True, squeeze=False)[0]
   for ax, (method, runs) in zip(axes, panels.items()):
     for record in runs:
       measured = record["selection_vs_success"]
