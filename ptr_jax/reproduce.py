@@ -154,7 +154,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_score": mean_recorded("selection_score"),
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         **{key: mean_recorded(key) for key in ("heldout_action_mse", "heldout_action_mse_per_dim",
-                                                "critic_prefers_demo")},
+                                                "critic_prefers_demo",
+                                                "critic_prefers_demo_gripper")},
         # The first grasp (EvalResult): where the gripper first closes, and how often the
         # task's first object is lifted.
         "first_close_offset": mean_over_tasks("median_first_close_offset"),
@@ -207,7 +208,8 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
            f"Report written: {_utc_today()} (UTC).", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "
-           "| held-out action MSE (last dimension) | critic prefers demo % "
+           "| held-out action MSE (last dimension) | critic prefers demo % (to its gripper "
+           "flipped) "
            "| first close offset / height (cm) | lifted % | placed % (per object) "
            "| training steps | wall time / seed |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -227,6 +229,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   def mse(row):  # with the last dimension's (WidowX's gripper) in brackets when recorded
     per_dim = row.get("heldout_action_mse_per_dim")
     return number(row.get("heldout_action_mse")) + (f" ({per_dim[-1]:.2f})" if per_dim else "")
+
+  def prefers(row):  # with the flipped gripper's comparison in brackets when recorded
+    gripper = row.get("critic_prefers_demo_gripper")
+    return (percent_or_na(row.get("critic_prefers_demo"))
+            + ("" if gripper is None else f" ({percent_or_na(gripper)})"))
   other_tasks = [row for row in rows
                  if target_tasks and row.get("tasks") and list(row["tasks"]) != list(target_tasks)]
   for row in rows:
@@ -238,7 +245,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"{row['episodes']} | {number(row['selection_score'])} | "
                  f"{number(row['selection_vs_success'])} | "
                  f"{mse(row)} | "
-                 f"{percent_or_na(row.get('critic_prefers_demo'))} | "
+                 f"{prefers(row)} | "
                  f"{centimetres(row.get('first_close_offset'))} / "
                  f"{centimetres(row.get('first_close_height'))} | "
                  f"{percent_or_na(row.get('lift_rate'))} | "
@@ -254,7 +261,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "command on the WidowX: a wrong sign costs 4). Critic prefers demo % "
             "(CQL methods): the share of those demos' steps at which the selected critic "
             "values the demonstrated action above its actor's deterministic one; high with a "
-            "poor action MSE, the actor falls short of what its critic ranks first. First close "
+            "poor action MSE, the actor falls short of what its critic ranks first; in "
+            "brackets, the share at which it values the demonstrated action above the same "
+            "action with the gripper command flipped (open for close): high with a poor "
+            "gripper MSE, the critic knows when to grasp and the actor does not follow. "
+            "First close "
             "offset / height: how far (horizontally) the EEF is from the centre of the task's "
             "first object when the policy first commands the gripper to close, and how high "
             "above it (negative: below), medians over the episodes that close it, mean over "

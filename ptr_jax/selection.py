@@ -69,7 +69,10 @@ METRICS = {"cql": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out traje
                  "on held-out trajectories"}
 BC_METRICS = ("heldout_action_mse", "last")
 # The selected checkpoint's held-out measures that selection.json records as selected_<name>.
-SELECTED_MEASURES = ("action_mse", "action_mse_per_dim", "critic_prefers_demo")
+SELECTED_MEASURES = ("action_mse", "action_mse_per_dim", "critic_prefers_demo",
+                     "critic_prefers_demo_gripper")
+# The held-out measures that need a critic (`heldout_measures`).
+Q_MEASURES = ("q", "q_actor", "q_flipped")
 
 
 def ranks(values: np.ndarray) -> np.ndarray:
@@ -126,8 +129,12 @@ class CheckpointScore:
   with a poor action MSE, the actor is not reaching what its critic ranks first; low, the critic
   itself ranks the actor's actions above the demonstrations'. action_mse_per_dim: the held-out
   MSE of each action dimension (mean over trajectories; their mean is action_mse), which tells
-  the arm's error from the gripper's (WidowX's last dimension, a +-1 command). actions: each
-  trajectory's deterministic policy actions (T_i, A), for plots (not written to JSON)."""
+  the arm's error from the gripper's (WidowX's last dimension, a +-1 command).
+  critic_prefers_demo_gripper (CQL only): the fraction of held-out steps at which the critic
+  values the demonstrated action above the same action with its gripper command flipped
+  (`flip_gripper`): whether the critic knows when to open and close. High while the actor's
+  gripper MSE is poor, the actor does not follow its critic there. actions: each trajectory's
+  deterministic policy actions (T_i, A), for plots (not written to JSON)."""
 
   step: int
   score: float
@@ -137,19 +144,23 @@ class CheckpointScore:
   critic_prefers_demo: float | None = None
   action_mse_per_dim: list[float] | None = None
   actions: list[np.ndarray] | None = dataclasses.field(default=None, repr=False)
+  critic_prefers_demo_gripper: float | None = None
 
   def to_json(self) -> dict:
     return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
             "q_curves": [curve.tolist() for curve in self.q_curves],
             "action_mse": self.action_mse, "action_mse_per_dim": self.action_mse_per_dim,
-            "critic_prefers_demo": self.critic_prefers_demo}
+            "critic_prefers_demo": self.critic_prefers_demo,
+            "critic_prefers_demo_gripper": self.critic_prefers_demo_gripper}
 
 
 @functools.lru_cache(maxsize=None)
 def _compiled_measures(config_json: str, measures: tuple[str, ...]):
   """jit of (state, images, states, tasks, actions) -> {measure: per-step values} for the
   `measures` asked: "q", the ensemble minimum of Q(s, a), (B,); "action", the deterministic
-  policy's action, (B, A); "q_actor", the ensemble minimum of Q at that action, (B,)."""
+  policy's action, (B, A); "q_actor", the ensemble minimum of Q at that action, (B,);
+  "q_flipped", that of Q at the demonstrated action with its gripper flipped, (B,). Any Q
+  measure brings "q" with it."""
   config = checkpoints.config_from_json(json.loads(config_json))
   sample_actions = agents.get_agent(config.kind).sample_actions
 
@@ -159,14 +170,23 @@ def _compiled_measures(config_json: str, measures: tuple[str, ...]):
       predicted = sample_actions(state, images, states, tasks, config=config)
       if "action" in measures:
         values["action"] = predicted
-    if "q_actor" in measures:  # both action sets on one encoding of the images
-      q = cql.q_values(state, images, states, tasks, jnp.stack([actions, predicted]),
+    scored = {"q": actions}
+    if "q_actor" in measures:
+      scored["q_actor"] = predicted
+    if "q_flipped" in measures:
+      scored["q_flipped"] = flip_gripper(actions)
+    if set(Q_MEASURES) & set(measures):  # every action set on one encoding of the images
+      q = cql.q_values(state, images, states, tasks, jnp.stack(list(scored.values())),
                        config=config).min(axis=0)
-      values["q"], values["q_actor"] = q[0], q[1]
-    elif "q" in measures:
-      values["q"] = cql.q_values(state, images, states, tasks, actions, config=config).min(axis=0)
+      values.update(zip(scored, q))
     return values
   return jax.jit(fn)
+
+
+def flip_gripper(actions: jax.Array) -> jax.Array:
+  """The normalised actions with the last dimension, the WidowX gripper's command (-1 closed,
+  +1 open), negated: the opposite command."""
+  return actions.at[..., -1].multiply(-1.0)
 
 
 @dataclasses.dataclass
@@ -206,17 +226,19 @@ def heldout_measures(state: AgentState, trajectories: Sequence[Batch], *, agent_
                      measures: tuple[str, ...], chunk_size: int = 256) -> dict[str, list]:
   """{measure: one (T_i, ...) array per trajectory} of an agent state: "q", the ensemble minimum
   of Q(s_t, a_t) at the demonstrated actions; "action", the deterministic policy's actions;
-  "q_actor", the ensemble minimum of Q at those actions."""
-  if agent_config.kind != "cql" and {"q", "q_actor"} & set(measures):
+  "q_actor", the ensemble minimum of Q at those actions; "q_flipped", that at the demonstrated
+  actions with their gripper flipped (`flip_gripper`)."""
+  if agent_config.kind != "cql" and set(Q_MEASURES) & set(measures):
     raise ValueError(f"measuring {measures} needs a critic; a {agent_config.kind!r} agent has "
                      "none (BC checkpoints are scored by their held-out action MSE, "
                      "`action_errors`)")
   return _Heldout.put(trajectories, chunk_size).measure(state, agent_config, tuple(measures))
 
 
-def critic_prefers_demo(q: Sequence[np.ndarray], q_actor: Sequence[np.ndarray]) -> float:
-  """The fraction of held-out steps at which Q(s, a_demo) > Q(s, a_actor) (CheckpointScore)."""
-  return float(np.mean(np.concatenate(q) > np.concatenate(q_actor)))
+def critic_prefers_demo(q: Sequence[np.ndarray], q_other: Sequence[np.ndarray]) -> float:
+  """The fraction of held-out steps at which Q(s, a_demo) > Q(s, a_other), the other action
+  being the actor's or the flipped gripper's (CheckpointScore)."""
+  return float(np.mean(np.concatenate(q) > np.concatenate(q_other)))
 
 
 def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
@@ -263,7 +285,7 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   template = checkpoints.abstract_state(agent_config, vocab_size=vocab_size,
                                         image_size=int(metadata["image_size"]))
   heldout = _Heldout.put(trajectories)
-  measures = ("action",) + (("q", "q_actor") if agent_config.kind == "cql" else ())
+  measures = ("action",) + (Q_MEASURES if agent_config.kind == "cql" else ())
   scores = []
   for step in tqdm.tqdm(sorted(steps), desc="score checkpoints", disable=not progress,
                         dynamic_ncols=True):
@@ -276,9 +298,10 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
     per_dim = np.mean(trajectory_dims, axis=0).tolist()
     if agent_config.kind == "cql":
       score, per_trajectory = selection_score(measured["q"])
-      prefers_demo = critic_prefers_demo(measured["q"], measured["q_actor"])
-      scores.append(CheckpointScore(step, score, per_trajectory, measured["q"], action_mse,
-                                    prefers_demo, per_dim, measured["action"]))
+      scores.append(CheckpointScore(
+          step, score, per_trajectory, measured["q"], action_mse,
+          critic_prefers_demo(measured["q"], measured["q_actor"]), per_dim, measured["action"],
+          critic_prefers_demo_gripper=critic_prefers_demo(measured["q"], measured["q_flipped"])))
     else:
       scores.append(CheckpointScore(step, -action_mse, [-error for error in errors], [],
                                     action_mse, action_mse_per_dim=per_dim,

@@ -185,7 +185,8 @@ def test_state_probe_fits_both_phases_and_measures_the_last(learner):
     actions = agent.act(target.features, target.tasks)
     assert actions.shape == (5, 7) and np.all(np.abs(actions) <= 1)
     scores = agent.score([target], float(((actions - target.actions) ** 2).mean()))
-    assert set(scores) == ({"selection_score", "critic_prefers_demo"} if learner == "cql" else
+    assert set(scores) == ({"selection_score", "critic_prefers_demo", "critic_prefers_demo_gripper"}
+                           if learner == "cql" else
                            {"selection_score"}) and np.all(np.isfinite(list(scores.values())))
     measured[step] = actions
 

@@ -3,6 +3,7 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -30,6 +31,12 @@ def test_trajectory_score_on_hand_built_curves(curve, expected):
   assert selection.trajectory_score(curve) == pytest.approx(expected)
   # Invariant to the scale and offset of Q.
   assert selection.trajectory_score(1e3 * curve - 7.0) == pytest.approx(expected)
+
+
+def test_flip_gripper_negates_only_the_last_dimension():
+  actions = jnp.array([[0.5, -0.25, 1.0], [0.125, 0.75, -1.0]])
+  np.testing.assert_array_equal(selection.flip_gripper(actions),
+                                [[0.5, -0.25, -1.0], [0.125, 0.75, 1.0]])
 
 
 def test_selection_score_averages_trajectories_and_selects_the_best():
@@ -108,6 +115,18 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
     fractions.append(expected)
     assert score.critic_prefers_demo == pytest.approx(expected)
   assert any(0 < fraction < 1 for fraction in fractions)  # a mixed ranking: direction checked
+  # And against the demonstrated action with the gripper command (the last dimension) negated.
+  for score in scores:
+    checkpoint = states[score.step]
+    demo_q, flipped_q = [], []
+    for t in trajectories:
+      flipped = np.asarray(t.actions).copy()
+      flipped[:, -1] *= -1.0
+      for q, actions in ((demo_q, t.actions), (flipped_q, flipped)):
+        q.append(cql.q_values(checkpoint, t.images, t.states, t.tasks, actions,
+                              config=config).min(axis=0))
+    assert score.critic_prefers_demo_gripper == pytest.approx(
+        np.mean(np.concatenate(demo_q) > np.concatenate(flipped_q)))
   # The actor's actions themselves, kept for actions.png (not for the JSON).
   np.testing.assert_allclose(scores[0].actions[1], cql.sample_actions(
       state, trajectory.images, trajectory.states, trajectory.tasks, config=config),
@@ -124,6 +143,9 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   assert stored["metric"] == selection.METRICS["cql"]
   assert stored["selected_action_mse"] == pytest.approx(expected_mse, rel=1e-5)
   assert stored["selected_critic_prefers_demo"] == best.critic_prefers_demo
+  assert stored["selected_critic_prefers_demo_gripper"] == best.critic_prefers_demo_gripper
+  assert stored["checkpoints"][0]["critic_prefers_demo_gripper"] == (
+      scores[0].critic_prefers_demo_gripper)
   assert stored["selected_action_mse_per_dim"] == best.action_mse_per_dim
   assert "actions" not in stored["checkpoints"][0]
   for plot in (selection.PLOT_FILE, selection.ACTIONS_PLOT_FILE):
