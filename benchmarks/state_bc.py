@@ -569,8 +569,9 @@ def main(argv):
         f"{rows[0]['demos_first_close_height_cm']} cm above it (medians)")
   print(markdown_table(
       ["demos", "trained on", "seed", "step", "final train loss", "held-out MSE", "gripper MSE",
-       "selection score", "critic prefers demo (to its gripper flipped)", "first close offset / height (cm)", "lifted",
-       "placed (per object)", "success", "Wilson 95%"],
+       "selection score", "critic prefers demo (to its gripper flipped)",
+       "first close offset / height (cm)", "lifted", "placed (per object)", "success",
+       "Wilson 95%"],
       [(r["demos"], _trained_on(r), r["seed"], r["step"], r["train_loss"], r["heldout_mse"],
         r["heldout_mse_per_dim"][6], r["selection_score"],
         f"{r.get('critic_prefers_demo', 'n/a')} ({r.get('critic_prefers_demo_gripper', 'n/a')})",
