@@ -373,18 +373,21 @@ class CQLAgent:
   def score(self, heldout: list[Transitions], action_mse: float) -> dict[str, float]:
     """The table's CQL selection score, the mean over held-out demos of Spearman's rho between
     min_i Q_i(s_t, a_t) and t, and how often the critic values the demonstrated action above
-    the actor's and above itself with the gripper flipped (`ptr_jax.selection`)."""
+    the actor's and above itself with the gripper flipped, and how often its gradient at the
+    actor's action points toward the demonstrated one (`ptr_jax.selection`)."""
     from ptr_jax import selection
 
     del action_mse
-    measured = selection.heldout_measures(self.state, [self._batch(t) for t in heldout],
-                                          agent_config=self.config,
-                                          measures=selection.Q_MEASURES)
+    batches = [self._batch(t) for t in heldout]
+    measured = selection.heldout_measures(self.state, batches, agent_config=self.config,
+                                          measures=("action",) + selection.Q_MEASURES)
     return {"selection_score": selection.selection_score(measured["q"])[0],
             "critic_prefers_demo": selection.critic_prefers_demo(measured["q"],
                                                                  measured["q_actor"]),
             "critic_prefers_demo_gripper": selection.critic_prefers_demo(measured["q"],
-                                                                         measured["q_flipped"])}
+                                                                         measured["q_flipped"]),
+            "critic_pulls_to_demo": selection.critic_pulls_to_demo(
+                measured["q_grad"], measured["action"], [batch.actions for batch in batches])}
 
 
 LEARNERS = {"bc": MSEPolicy, "cql": CQLAgent}
@@ -569,12 +572,13 @@ def main(argv):
         f"{rows[0]['demos_first_close_height_cm']} cm above it (medians)")
   print(markdown_table(
       ["demos", "trained on", "seed", "step", "final train loss", "held-out MSE", "gripper MSE",
-       "selection score", "critic prefers demo (to its gripper flipped)",
+       "selection score", "critic prefers demo (to its gripper flipped; pulls to it)",
        "first close offset / height (cm)", "lifted", "placed (per object)", "success",
        "Wilson 95%"],
       [(r["demos"], _trained_on(r), r["seed"], r["step"], r["train_loss"], r["heldout_mse"],
         r["heldout_mse_per_dim"][6], r["selection_score"],
-        f"{r.get('critic_prefers_demo', 'n/a')} ({r.get('critic_prefers_demo_gripper', 'n/a')})",
+        f"{r.get('critic_prefers_demo', 'n/a')} ({r.get('critic_prefers_demo_gripper', 'n/a')}; "
+        f"{r.get('critic_pulls_to_demo', 'n/a')})",
         f"{r['first_close_offset_cm']} / {r['first_close_height_cm']}",
         f"{r['lift_rate']:.0%}", " / ".join(f"{rate:.0%}" for rate in r["placed_rates"]),
         f"{r['success_rate']:.0%} of {r['episodes']}",

@@ -31,7 +31,8 @@ def selected_step(phase_dir: str) -> tuple[int, float | None]:
 _HELDOUT_MEASURES = {"heldout_action_mse": "action_mse",
                      "heldout_action_mse_per_dim": "action_mse_per_dim",
                      "critic_prefers_demo": "critic_prefers_demo",
-                     "critic_prefers_demo_gripper": "critic_prefers_demo_gripper"}
+                     "critic_prefers_demo_gripper": "critic_prefers_demo_gripper",
+                     "critic_pulls_to_demo": "critic_pulls_to_demo"}
 
 
 def _selected(phase_dir: str) -> tuple[int, float | None, dict]:

@@ -155,7 +155,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
         **{key: mean_recorded(key) for key in ("heldout_action_mse", "heldout_action_mse_per_dim",
                                                 "critic_prefers_demo",
-                                                "critic_prefers_demo_gripper")},
+                                                "critic_prefers_demo_gripper",
+                                                "critic_pulls_to_demo")},
         # The first grasp (EvalResult): where the gripper first closes, and how often the
         # task's first object is lifted.
         "first_close_offset": mean_over_tasks("median_first_close_offset"),
@@ -209,10 +210,10 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % (to its gripper "
-           "flipped) "
+           "flipped) | critic pulls actor to demo % "
            "| first close offset / height (cm) | lifted % | placed % (per object) "
            "| training steps | wall time / seed |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
   def number(value):
     return "n/a" if value is None else f"{value:.3f}"
@@ -245,7 +246,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"{row['episodes']} | {number(row['selection_score'])} | "
                  f"{number(row['selection_vs_success'])} | "
                  f"{mse(row)} | "
-                 f"{prefers(row)} | "
+                 f"{prefers(row)} | {percent_or_na(row.get('critic_pulls_to_demo'))} | "
                  f"{centimetres(row.get('first_close_offset'))} / "
                  f"{centimetres(row.get('first_close_height'))} | "
                  f"{percent_or_na(row.get('lift_rate'))} | "
@@ -264,8 +265,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "poor action MSE, the actor falls short of what its critic ranks first; in "
             "brackets, the share at which it values the demonstrated action above the same "
             "action with the gripper command flipped (open for close): high with a poor "
-            "gripper MSE, the critic knows when to grasp and the actor does not follow. "
-            "First close "
+            "gripper MSE, the critic knows when to grasp and the actor does not follow. Critic "
+            "pulls actor to demo % (CQL methods): the share of those steps at which the "
+            "critic's gradient dQ/da at the actor's action points toward the demonstrated "
+            "action; low while the critic prefers the demo, gradient ascent on Q, the actor's "
+            "update, does not lead it there. First close "
             "offset / height: how far (horizontally) the EEF is from the centre of the task's "
             "first object when the policy first commands the gripper to close, and how high "
             "above it (negative: below), medians over the episodes that close it, mean over "

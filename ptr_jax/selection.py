@@ -70,9 +70,9 @@ METRICS = {"cql": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out traje
 BC_METRICS = ("heldout_action_mse", "last")
 # The selected checkpoint's held-out measures that selection.json records as selected_<name>.
 SELECTED_MEASURES = ("action_mse", "action_mse_per_dim", "critic_prefers_demo",
-                     "critic_prefers_demo_gripper")
+                     "critic_prefers_demo_gripper", "critic_pulls_to_demo")
 # The held-out measures that need a critic (`heldout_measures`).
-Q_MEASURES = ("q", "q_actor", "q_flipped")
+Q_MEASURES = ("q", "q_actor", "q_flipped", "q_grad")
 
 
 def ranks(values: np.ndarray) -> np.ndarray:
@@ -133,8 +133,13 @@ class CheckpointScore:
   critic_prefers_demo_gripper (CQL only): the fraction of held-out steps at which the critic
   values the demonstrated action above the same action with its gripper command flipped
   (`flip_gripper`): whether the critic knows when to open and close. High while the actor's
-  gripper MSE is poor, the actor does not follow its critic there. actions: each trajectory's
-  deterministic policy actions (T_i, A), for plots (not written to JSON)."""
+  gripper MSE is poor, the actor does not follow its critic there. critic_pulls_to_demo (CQL
+  only): the fraction of held-out steps at which the critic's gradient dQ/da at the actor's
+  action points toward the demonstrated action (a positive inner product with a_demo -
+  a_actor), i.e. where a small step of the actor's update moves it toward the demo. Low while
+  the critic prefers the demo, the critic's landscape between the two has a valley that
+  gradient ascent does not cross. actions: each trajectory's deterministic policy actions
+  (T_i, A), for plots (not written to JSON)."""
 
   step: int
   score: float
@@ -145,13 +150,15 @@ class CheckpointScore:
   action_mse_per_dim: list[float] | None = None
   actions: list[np.ndarray] | None = dataclasses.field(default=None, repr=False)
   critic_prefers_demo_gripper: float | None = None
+  critic_pulls_to_demo: float | None = None
 
   def to_json(self) -> dict:
     return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
             "q_curves": [curve.tolist() for curve in self.q_curves],
             "action_mse": self.action_mse, "action_mse_per_dim": self.action_mse_per_dim,
             "critic_prefers_demo": self.critic_prefers_demo,
-            "critic_prefers_demo_gripper": self.critic_prefers_demo_gripper}
+            "critic_prefers_demo_gripper": self.critic_prefers_demo_gripper,
+            "critic_pulls_to_demo": self.critic_pulls_to_demo}
 
 
 @functools.lru_cache(maxsize=None)
@@ -159,14 +166,15 @@ def _compiled_measures(config_json: str, measures: tuple[str, ...]):
   """jit of (state, images, states, tasks, actions) -> {measure: per-step values} for the
   `measures` asked: "q", the ensemble minimum of Q(s, a), (B,); "action", the deterministic
   policy's action, (B, A); "q_actor", the ensemble minimum of Q at that action, (B,);
-  "q_flipped", that of Q at the demonstrated action with its gripper flipped, (B,). Any Q
-  measure brings "q" with it."""
+  "q_flipped", that of Q at the demonstrated action with its gripper flipped, (B,); "q_grad",
+  the gradient of the ensemble minimum of Q with respect to the action at the policy's action,
+  (B, A). "q_actor" and "q_flipped" bring "q" with them."""
   config = checkpoints.config_from_json(json.loads(config_json))
   sample_actions = agents.get_agent(config.kind).sample_actions
 
   def fn(state, images, states, tasks, actions):
     values = {}
-    if "action" in measures or "q_actor" in measures:
+    if {"action", "q_actor", "q_grad"} & set(measures):
       predicted = sample_actions(state, images, states, tasks, config=config)
       if "action" in measures:
         values["action"] = predicted
@@ -175,10 +183,13 @@ def _compiled_measures(config_json: str, measures: tuple[str, ...]):
       scored["q_actor"] = predicted
     if "q_flipped" in measures:
       scored["q_flipped"] = flip_gripper(actions)
-    if set(Q_MEASURES) & set(measures):  # every action set on one encoding of the images
+    if {"q", "q_actor", "q_flipped"} & set(measures):  # every action set on one encoding
       q = cql.q_values(state, images, states, tasks, jnp.stack(list(scored.values())),
                        config=config).min(axis=0)
       values.update(zip(scored, q))
+    if "q_grad" in measures:  # where the actor's update pulls it (losses.actor_loss's min Q)
+      values["q_grad"] = jax.grad(lambda a: cql.q_values(
+          state, images, states, tasks, a, config=config).min(axis=0).sum())(predicted)
     return values
   return jax.jit(fn)
 
@@ -227,7 +238,8 @@ def heldout_measures(state: AgentState, trajectories: Sequence[Batch], *, agent_
   """{measure: one (T_i, ...) array per trajectory} of an agent state: "q", the ensemble minimum
   of Q(s_t, a_t) at the demonstrated actions; "action", the deterministic policy's actions;
   "q_actor", the ensemble minimum of Q at those actions; "q_flipped", that at the demonstrated
-  actions with their gripper flipped (`flip_gripper`)."""
+  actions with their gripper flipped (`flip_gripper`); "q_grad", dQ/da at the policy's
+  actions."""
   if agent_config.kind != "cql" and set(Q_MEASURES) & set(measures):
     raise ValueError(f"measuring {measures} needs a critic; a {agent_config.kind!r} agent has "
                      "none (BC checkpoints are scored by their held-out action MSE, "
@@ -239,6 +251,16 @@ def critic_prefers_demo(q: Sequence[np.ndarray], q_other: Sequence[np.ndarray]) 
   """The fraction of held-out steps at which Q(s, a_demo) > Q(s, a_other), the other action
   being the actor's or the flipped gripper's (CheckpointScore)."""
   return float(np.mean(np.concatenate(q) > np.concatenate(q_other)))
+
+
+def critic_pulls_to_demo(q_grad: Sequence[np.ndarray], actions: Sequence[np.ndarray],
+                         demo_actions: Sequence[np.ndarray]) -> float:
+  """The fraction of held-out steps at which <dQ/da(s, a_actor), a_demo - a_actor> > 0: the
+  critic's gradient at the actor's action points toward the demonstrated one
+  (CheckpointScore). Each argument: one (T_i, A) array per trajectory."""
+  gradients, actions = np.concatenate(q_grad), np.concatenate(actions)
+  return float(np.mean(np.sum(gradients * (np.concatenate(demo_actions) - actions), axis=-1)
+                       > 0))
 
 
 def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
@@ -301,7 +323,9 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
       scores.append(CheckpointScore(
           step, score, per_trajectory, measured["q"], action_mse,
           critic_prefers_demo(measured["q"], measured["q_actor"]), per_dim, measured["action"],
-          critic_prefers_demo_gripper=critic_prefers_demo(measured["q"], measured["q_flipped"])))
+          critic_prefers_demo_gripper=critic_prefers_demo(measured["q"], measured["q_flipped"]),
+          critic_pulls_to_demo=critic_pulls_to_demo(measured["q_grad"], measured["action"],
+                                                    [t.actions for t in trajectories])))
     else:
       scores.append(CheckpointScore(step, -action_mse, [-error for error in errors], [],
                                     action_mse, action_mse_per_dim=per_dim,

@@ -39,6 +39,14 @@ def test_flip_gripper_negates_only_the_last_dimension():
                                 [[0.5, -0.25, -1.0], [0.125, 0.75, 1.0]])
 
 
+def test_critic_pulls_to_demo_counts_gradients_pointing_at_the_demo():
+  actions = [np.array([[0.0, 0.0], [0.5, 0.5]]), np.array([[1.0, -1.0]])]
+  demos = [np.array([[1.0, 0.0], [0.5, 0.0]]), np.array([[0.0, -1.0]])]
+  # Toward the demo (+x), away from it (+y against -y), and orthogonal (+y against -x).
+  gradients = [np.array([[2.0, 0.0], [0.0, 1.0]]), np.array([[0.0, 1.0]])]
+  assert selection.critic_pulls_to_demo(gradients, actions, demos) == pytest.approx(1 / 3)
+
+
 def test_selection_score_averages_trajectories_and_selects_the_best():
   rising, noisy_rise = np.linspace(-1, 9, 8), np.array([0.0, 2.0, 1.0, 3.0, 5.0, 4.0])
   score, per_trajectory = selection.selection_score([rising, noisy_rise])
@@ -127,6 +135,21 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
                               config=config).min(axis=0))
     assert score.critic_prefers_demo_gripper == pytest.approx(
         np.mean(np.concatenate(demo_q) > np.concatenate(flipped_q)))
+  # And whether dQ/da at the actor's action points toward the demonstrated action, the gradient
+  # taken by central differences along a_demo - a_actor.
+  for score in scores:
+    checkpoint = states[score.step]
+    pulls = []
+    for t in trajectories:
+      actor_actions = np.asarray(cql.sample_actions(checkpoint, t.images, t.states, t.tasks,
+                                                    config=config))
+      toward = (np.asarray(t.actions) - actor_actions) * 1e-2
+      q_ahead, q_behind = [cql.q_values(checkpoint, t.images, t.states, t.tasks,
+                                        actor_actions + sign * toward, config=config).min(axis=0)
+                           for sign in (1.0, -1.0)]
+      pulls.append(np.asarray(q_ahead - q_behind) > 0)
+    assert score.critic_pulls_to_demo == pytest.approx(np.mean(np.concatenate(pulls)))
+  assert any(0 < score.critic_pulls_to_demo < 1 for score in scores)
   # The actor's actions themselves, kept for actions.png (not for the JSON).
   np.testing.assert_allclose(scores[0].actions[1], cql.sample_actions(
       state, trajectory.images, trajectory.states, trajectory.tasks, config=config),
@@ -144,6 +167,7 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   assert stored["selected_action_mse"] == pytest.approx(expected_mse, rel=1e-5)
   assert stored["selected_critic_prefers_demo"] == best.critic_prefers_demo
   assert stored["selected_critic_prefers_demo_gripper"] == best.critic_prefers_demo_gripper
+  assert stored["selected_critic_pulls_to_demo"] == best.critic_pulls_to_demo
   assert stored["checkpoints"][0]["critic_prefers_demo_gripper"] == (
       scores[0].critic_prefers_demo_gripper)
   assert stored["selected_action_mse_per_dim"] == best.action_mse_per_dim
