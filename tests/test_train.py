@@ -577,8 +577,8 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   reproduce.report_table(table, str(tmp_path))
   text = (tmp_path / reproduce.REPORT_FILE).read_text()
   assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
-  # rho(score, success) of the one measured seed; no held-out action MSE or critic preference.
-  assert "| 1.000 | n/a | n/a | n/a / n/a | n/a | n/a | 6000 + 3000 |" in text
+  # rho(score, success) of the one measured seed; no held-out action MSE or critic measures.
+  assert "| 1.000 | n/a | n/a | n/a | n/a / n/a | n/a | n/a | 6000 + 3000 |" in text
   assert "Selected checkpoints (step, per seed): ptr 3000; bc_finetune n/a." in text
   # The launcher prints strict JSON lines: one seed's undefined interval is null, not NaN.
   result = subprocess.run(
