@@ -37,8 +37,9 @@ _HELDOUT_MEASURES = {"heldout_action_mse": "action_mse",
 
 def _selected(phase_dir: str) -> tuple[int, float | None, dict]:
   """`selected_step` plus the selected checkpoint's held-out measures: its action MSE, overall
-  and per action dimension, and (CQL) the fraction of held-out steps where its critic prefers
-  the demonstrated action to the actor's (None when unscored)."""
+  and per action dimension, and (CQL) the fractions of held-out steps where its critic prefers
+  the demonstrated action to the actor's and to itself with the gripper flipped, and where
+  its gradient pulls the actor toward it (None when unscored; `selection.CheckpointScore`)."""
   record = _selection_record(phase_dir)
   if record is not None:
     return (int(record["selected_step"]), record["selected_score"],
