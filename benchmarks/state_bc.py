@@ -382,12 +382,7 @@ class CQLAgent:
     measured = selection.heldout_measures(self.state, batches, agent_config=self.config,
                                           measures=("action",) + selection.Q_MEASURES)
     return {"selection_score": selection.selection_score(measured["q"])[0],
-            "critic_prefers_demo": selection.critic_prefers_demo(measured["q"],
-                                                                 measured["q_actor"]),
-            "critic_prefers_demo_gripper": selection.critic_prefers_demo(measured["q"],
-                                                                         measured["q_flipped"]),
-            "critic_pulls_to_demo": selection.critic_pulls_to_demo(
-                measured["q_grad"], measured["action"], [batch.actions for batch in batches])}
+            **selection.critic_shares(measured, [batch.actions for batch in batches])}
 
 
 LEARNERS = {"bc": MSEPolicy, "cql": CQLAgent}

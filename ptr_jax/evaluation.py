@@ -30,9 +30,7 @@ def selected_step(phase_dir: str) -> tuple[int, float | None]:
 # eval.json's names for the selected checkpoint's held-out measures (selection.SELECTED_MEASURES).
 _HELDOUT_MEASURES = {"heldout_action_mse": "action_mse",
                      "heldout_action_mse_per_dim": "action_mse_per_dim",
-                     "critic_prefers_demo": "critic_prefers_demo",
-                     "critic_prefers_demo_gripper": "critic_prefers_demo_gripper",
-                     "critic_pulls_to_demo": "critic_pulls_to_demo"}
+                     **{name: name for name in selection.CRITIC_SHARES}}
 
 
 def _selected(phase_dir: str) -> tuple[int, float | None, dict]:

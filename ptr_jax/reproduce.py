@@ -153,10 +153,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "pooled_wilson_95": wilson_interval(successes, episodes), "episodes": episodes,
         "selection_score": mean_recorded("selection_score"),
         "selection_vs_success": float(np.mean(predictive)) if predictive else None,
-        **{key: mean_recorded(key) for key in ("heldout_action_mse", "heldout_action_mse_per_dim",
-                                                "critic_prefers_demo",
-                                                "critic_prefers_demo_gripper",
-                                                "critic_pulls_to_demo")},
+        **{key: mean_recorded(key) for key in ("heldout_action_mse", "heldout_action_mse_per_dim")
+           + selection.CRITIC_SHARES},
         # The first grasp (EvalResult): where the gripper first closes, and how often the
         # task's first object is lifted.
         "first_close_offset": mean_over_tasks("median_first_close_offset"),

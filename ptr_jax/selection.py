@@ -69,8 +69,9 @@ METRICS = {"cql": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out traje
                  "on held-out trajectories"}
 BC_METRICS = ("heldout_action_mse", "last")
 # The selected checkpoint's held-out measures that selection.json records as selected_<name>.
-SELECTED_MEASURES = ("action_mse", "action_mse_per_dim", "critic_prefers_demo",
-                     "critic_prefers_demo_gripper", "critic_pulls_to_demo")
+# A CQL checkpoint's critic measures on the held-out demos (`critic_shares`, CheckpointScore).
+CRITIC_SHARES = ("critic_prefers_demo", "critic_prefers_demo_gripper", "critic_pulls_to_demo")
+SELECTED_MEASURES = ("action_mse", "action_mse_per_dim") + CRITIC_SHARES
 # The held-out measures that need a critic (`heldout_measures`).
 Q_MEASURES = ("q", "q_actor", "q_flipped", "q_grad")
 
@@ -156,9 +157,7 @@ class CheckpointScore:
     return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
             "q_curves": [curve.tolist() for curve in self.q_curves],
             "action_mse": self.action_mse, "action_mse_per_dim": self.action_mse_per_dim,
-            "critic_prefers_demo": self.critic_prefers_demo,
-            "critic_prefers_demo_gripper": self.critic_prefers_demo_gripper,
-            "critic_pulls_to_demo": self.critic_pulls_to_demo}
+            **{name: getattr(self, name) for name in CRITIC_SHARES}}
 
 
 @functools.lru_cache(maxsize=None)
@@ -168,7 +167,7 @@ def _compiled_measures(config_json: str, measures: tuple[str, ...]):
   policy's action, (B, A); "q_actor", the ensemble minimum of Q at that action, (B,);
   "q_flipped", that of Q at the demonstrated action with its gripper flipped, (B,); "q_grad",
   the gradient of the ensemble minimum of Q with respect to the action at the policy's action,
-  (B, A). "q_actor" and "q_flipped" bring "q" with them."""
+  (B, A). "q_actor" and "q_flipped" bring "q" with them, "q_grad" both "q" and "q_actor"."""
   config = checkpoints.config_from_json(json.loads(config_json))
   sample_actions = agents.get_agent(config.kind).sample_actions
 
@@ -178,18 +177,25 @@ def _compiled_measures(config_json: str, measures: tuple[str, ...]):
       predicted = sample_actions(state, images, states, tasks, config=config)
       if "action" in measures:
         values["action"] = predicted
+    if not set(Q_MEASURES) & set(measures):
+      return values
     scored = {"q": actions}
-    if "q_actor" in measures:
+    if {"q_actor", "q_grad"} & set(measures):
       scored["q_actor"] = predicted
     if "q_flipped" in measures:
       scored["q_flipped"] = flip_gripper(actions)
-    if {"q", "q_actor", "q_flipped"} & set(measures):  # every action set on one encoding
-      q = cql.q_values(state, images, states, tasks, jnp.stack(list(scored.values())),
-                       config=config).min(axis=0)
-      values.update(zip(scored, q))
+
+    def min_q(actor_actions):  # every action set on one encoding of the images
+      sets = {**scored, "q_actor": actor_actions} if "q_actor" in scored else scored
+      q = dict(zip(sets, cql.q_values(state, images, states, tasks, jnp.stack(list(sets.values())),
+                                      config=config).min(axis=0)))
+      return q.get("q_actor", q["q"]).sum(), q
+
     if "q_grad" in measures:  # where the actor's update pulls it (losses.actor_loss's min Q)
-      values["q_grad"] = jax.grad(lambda a: cql.q_values(
-          state, images, states, tasks, a, config=config).min(axis=0).sum())(predicted)
+      values["q_grad"], q = jax.grad(min_q, has_aux=True)(predicted)
+    else:
+      q = min_q(scored.get("q_actor"))[1]
+    values.update(q)
     return values
   return jax.jit(fn)
 
@@ -263,6 +269,15 @@ def critic_pulls_to_demo(q_grad: Sequence[np.ndarray], actions: Sequence[np.ndar
                        > 0))
 
 
+def critic_shares(measured: dict[str, list], demo_actions: Sequence[np.ndarray]) -> dict:
+  """The CRITIC_SHARES of `heldout_measures` taken with "action" and Q_MEASURES, for
+  trajectories with those demonstrated actions (one (T_i, A) array each)."""
+  return {"critic_prefers_demo": critic_prefers_demo(measured["q"], measured["q_actor"]),
+          "critic_prefers_demo_gripper": critic_prefers_demo(measured["q"], measured["q_flipped"]),
+          "critic_pulls_to_demo": critic_pulls_to_demo(measured["q_grad"], measured["action"],
+                                                       demo_actions)}
+
+
 def q_curves(state: AgentState, trajectories: Sequence[Batch], *, agent_config,
              chunk_size: int = 256) -> list[np.ndarray]:
   """min over the ensemble of Q(s_t, a_t) for every step of every trajectory: (T_i,) arrays."""
@@ -321,11 +336,9 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
     if agent_config.kind == "cql":
       score, per_trajectory = selection_score(measured["q"])
       scores.append(CheckpointScore(
-          step, score, per_trajectory, measured["q"], action_mse,
-          critic_prefers_demo(measured["q"], measured["q_actor"]), per_dim, measured["action"],
-          critic_prefers_demo_gripper=critic_prefers_demo(measured["q"], measured["q_flipped"]),
-          critic_pulls_to_demo=critic_pulls_to_demo(measured["q_grad"], measured["action"],
-                                                    [t.actions for t in trajectories])))
+          step, score, per_trajectory, measured["q"], action_mse, action_mse_per_dim=per_dim,
+          actions=measured["action"],
+          **critic_shares(measured, [t.actions for t in trajectories])))
     else:
       scores.append(CheckpointScore(step, -action_mse, [-error for error in errors], [],
                                     action_mse, action_mse_per_dim=per_dim,
