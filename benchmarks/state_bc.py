@@ -373,8 +373,9 @@ class CQLAgent:
   def score(self, heldout: list[Transitions], action_mse: float) -> dict[str, float]:
     """The table's CQL selection score, the mean over held-out demos of Spearman's rho between
     min_i Q_i(s_t, a_t) and t, and how often the critic values the demonstrated action above
-    the actor's and above itself with the gripper flipped, and how often its gradient at the
-    actor's action points toward the demonstrated one (`ptr_jax.selection`)."""
+    the actor's and above itself with the gripper flipped, how often its gradient at the
+    actor's action points toward the demonstrated one (`ptr_jax.selection`), and its mean
+    min_i Q_i(s_t, a_t) over those demos' steps (heldout_q_demo)."""
     from ptr_jax import selection
 
     del action_mse
@@ -382,6 +383,7 @@ class CQLAgent:
     measured = selection.heldout_measures(self.state, batches, agent_config=self.config,
                                           measures=("action",) + selection.Q_MEASURES)
     return {"selection_score": selection.selection_score(measured["q"])[0],
+            "heldout_q_demo": float(np.mean(np.concatenate(measured["q"]))),
             **selection.critic_shares(measured, [batch.actions for batch in batches])}
 
 

@@ -123,6 +123,12 @@ def test_bellman_target_uses_max_over_sampled_next_actions(batch):
   value = q.min(axis=0).max(axis=0)
   expected = batch.rewards + config.discount * batch.masks * value
   np.testing.assert_allclose(np.asarray(prepared.target_q), expected, rtol=1e-4, atol=1e-5)
+  # cql.target_q_range clips that target; bounds inside its spread clip some rows at each end.
+  low, high = (float(v) for v in np.quantile(expected, [0.25, 0.75]))
+  config.cql.target_q_range = (low, high)
+  _, clipped = cql._prepare(state, batch, config)
+  np.testing.assert_allclose(np.asarray(clipped.target_q), np.clip(expected, low, high),
+                             rtol=1e-4, atol=1e-5)
 
 
 def test_polyak_update():

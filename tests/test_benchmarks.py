@@ -185,7 +185,8 @@ def test_state_probe_fits_both_phases_and_measures_the_last(learner):
     actions = agent.act(target.features, target.tasks)
     assert actions.shape == (5, 7) and np.all(np.abs(actions) <= 1)
     scores = agent.score([target], float(((actions - target.actions) ** 2).mean()))
-    critic_scores = {"critic_prefers_demo", "critic_prefers_demo_gripper", "critic_pulls_to_demo"}
+    critic_scores = {"critic_prefers_demo", "critic_prefers_demo_gripper", "critic_pulls_to_demo",
+                     "heldout_q_demo"}
     assert set(scores) == {"selection_score"} | (critic_scores if learner == "cql" else set())
     assert np.all(np.isfinite(list(scores.values())))
     measured[step] = actions

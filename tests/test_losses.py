@@ -54,6 +54,20 @@ def test_td_target_matches_numpy(backup):
   np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5, atol=1e-6)
 
 
+def test_td_target_clips_to_the_value_range():
+  rewards, masks = np.array([-1.0, 10.0, -1.0, -1.0]), np.array([1.0, 0.0, 1.0, 1.0])
+  next_q = np.array([[[-80.0, 3.0, 20.0, -40.0]], [[-70.0, 2.0, 30.0, -45.0]]])  # (2, 1, 4)
+  args = (jnp.asarray(rewards), jnp.asarray(masks), jnp.asarray(next_q), jnp.zeros((1, 4)), 1.0)
+  unclipped = rewards + 0.98 * masks * np.minimum(next_q[0, 0], next_q[1, 0])
+  got = losses.td_target(*args, discount=0.98, backup="max", value_range=(-50.0, 10.0))
+  np.testing.assert_allclose(np.asarray(got), np.clip(unclipped, -50.0, 10.0), rtol=1e-6)
+  assert unclipped.min() < -50.0 and unclipped.max() > 10.0  # both ends are exercised
+  np.testing.assert_allclose(np.asarray(losses.td_target(*args, discount=0.98, backup="max")),
+                             unclipped, rtol=1e-6)
+  with pytest.raises(ValueError, match="target_q_range"):
+    losses.td_target(*args, discount=0.98, backup="max", value_range=(10.0, -50.0))
+
+
 def test_critic_loss_sums_bellman_and_weighted_gap():
   rng = np.random.default_rng(3)
   q_data, target, gap = rng.normal(size=(2, 8)), rng.normal(size=8), rng.normal(size=2)

@@ -76,6 +76,8 @@ def cql_config(architecture: str = "resnet34") -> ml_collections.ConfigDict:
       temperature=1.0,               # logsumexp temperature
       backup="max",                  # max | mean | entropy
       num_backup_actions=4,          # actions sampled at s' for the max backup
+      target_q_range=(),             # (lo, hi): clip the Bellman target to the returns the
+                                     # rewards allow (not in PTR: () = off, the default)
       actor_bc_weight=0.0,           # > 0 adds weight * ||tanh(mean) - a_data||^2 to the actor
                                      # loss (TD3+BC-style; not in PTR: off by default)
   )

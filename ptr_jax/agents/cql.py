@@ -133,7 +133,7 @@ def _prepare(state: AgentState, batch: Batch, config) -> tuple[jax.Array, _Prepa
                    common.critic_states(config, batch.next_states), config)
   target_q = losses.td_target(batch.rewards, batch.masks, next_q, next_log_probs,
                               jnp.exp(params["temperature"]), discount=config.discount,
-                              backup=cql.backup)
+                              backup=cql.backup, value_range=cql.target_q_range)
   alpha = jnp.exp(params["lagrange"]) if cql.lagrange else jnp.asarray(cql.alpha, jnp.float32)
   uniform_key, policy_sample_key, next_sample_key = jax.random.split(cql_key, 3)
   return rng, _Prepared(images, next_images, target_q, next_mean, next_log_std,

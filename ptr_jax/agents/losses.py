@@ -12,8 +12,10 @@ import jax.numpy as jnp
 
 
 def td_target(rewards, masks, next_q, next_log_probs, temperature, *, discount: float,
-              backup: str):
-  """Bellman target y = r + gamma * mask * V(s'), no gradient.
+              backup: str, value_range: tuple[float, ...] = ()):
+  """Bellman target y = r + gamma * mask * V(s'), no gradient, clipped to `value_range`
+  (lo, hi) unless it is empty: the returns the rewards allow, e.g. (r_min / (1 - gamma), r_max)
+  for rewards in [r_min, r_max] whose r_max steps are terminal.
 
   next_q: (num_qs, S, B) target-critic values of S actions sampled from pi(.|s');
   next_log_probs: (S, B). V(s') takes the min over critics, then over the S samples:
@@ -30,7 +32,13 @@ def td_target(rewards, masks, next_q, next_log_probs, temperature, *, discount: 
     value = (q - temperature * next_log_probs).mean(axis=0)
   else:
     raise ValueError(f"unknown backup {backup!r}; expected max|mean|entropy")
-  return jax.lax.stop_gradient(rewards + discount * masks * value)
+  target = rewards + discount * masks * value
+  if value_range:
+    if len(value_range) != 2 or value_range[0] > value_range[1]:
+      raise ValueError(f"cql.target_q_range must be () or (lo, hi) with lo <= hi, got "
+                       f"{value_range!r}")
+    target = jnp.clip(target, *value_range)
+  return jax.lax.stop_gradient(target)
 
 
 def cql_gap(q_data, q_uniform, q_policy, policy_log_probs, action_dim: int, *,
