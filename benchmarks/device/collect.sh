@@ -6,6 +6,8 @@
 # written by the repository's .venv if there is one (make test builds it), else by `python`.
 #   bash benchmarks/device/collect.sh /work/.device/12 /work/.device/13
 #   SUITE=retarget bash benchmarks/device/collect.sh /work/.device/4
+#   W=runs/gpu_table_full KEPT=benchmarks/results/gpu_table_full bash \
+#     benchmarks/device/collect.sh /work/.device/1 /work/.device/2  # the configs' 12k + 6k rows
 # The reply folders do not outlive a session, so commit benchmarks/results/gpu_table: a later
 # session's calls add the methods still missing (a later <method>.tgz replaces an earlier one,
 # so give the arguments oldest first) and the report covers them all.
