@@ -47,8 +47,10 @@ success over the checkpoints; --json_rows writes the rows.
 from __future__ import annotations
 
 import functools
+import hashlib
 import itertools
 import os
+import pickle
 import time
 from typing import NamedTuple
 
@@ -106,6 +108,10 @@ flags.DEFINE_integer("episodes", 50, "Evaluation episodes per seed.")
 flags.DEFINE_integer("data_seed", 0, "Generation seed of the training demos (the table's: 0).")
 flags.DEFINE_integer("eval_seed", 0, "Seed of the evaluation initial states (the table's: 0).")
 flags.DEFINE_integer("workers", 2, "Processes recording demonstrations.")
+flags.DEFINE_string(
+    "cache_dir", "runs/state_bc_cache", "Where recorded demonstrations are kept for the next "
+    "run, one file per set of jobs, seed, --demo_config, MuJoCo version and envs/ source (any "
+    "change records them again); empty: record every time.")
 flags.DEFINE_string("video_dir", "", "If set, GIFs of each policy's first episodes go here.")
 flags.DEFINE_string("json_rows", "", "If set, write the rows as JSON here.")
 
@@ -206,11 +212,39 @@ def record_prior(suite, per_setup: int, seed: int):
 
 
 def _record(jobs, seed: int, description: str):
+  """generation.record_jobs without rendering, read from --cache_dir when these jobs were
+  recorded before with the same seed, demonstrator config and simulator."""
   from envs import generation
 
-  return generation.record_jobs(jobs, seed=seed, image_size=None, workers=FLAGS.workers,
-                                description=f"{description} seed {seed}",
-                                demo_config=demo_config(FLAGS.demo_config))
+  config = demo_config(FLAGS.demo_config)
+  path = _cache_path(jobs, seed, config) if FLAGS.cache_dir else None
+  if path and os.path.exists(path):
+    with open(path, "rb") as file:
+      return pickle.load(file)
+  results = generation.record_jobs(jobs, seed=seed, image_size=None, workers=FLAGS.workers,
+                                   description=f"{description} seed {seed}", demo_config=config)
+  if path:
+    os.makedirs(FLAGS.cache_dir, exist_ok=True)
+    with open(path + ".tmp", "wb") as file:
+      pickle.dump(results, file)
+    os.replace(path + ".tmp", path)  # a run killed mid-write leaves no half file
+  return results
+
+
+def _cache_path(jobs, seed: int, config) -> str:
+  """The cache file of a recording: a digest of the jobs, seed and DemoConfig, the MuJoCo
+  version and the source of every module under envs/ (the simulator and the demonstrator)."""
+  import mujoco
+
+  import envs
+
+  digest = hashlib.sha256(repr((list(jobs), seed, config, mujoco.__version__)).encode())
+  root = os.path.dirname(envs.__file__)
+  for name in sorted(os.listdir(root)):
+    if name.endswith(".py"):
+      with open(os.path.join(root, name), "rb") as file:
+        digest.update(name.encode() + file.read())
+  return os.path.join(FLAGS.cache_dir, f"demos_{digest.hexdigest()[:20]}.pkl")
 
 
 def _training_pairs(results):

@@ -165,6 +165,37 @@ def test_state_probe_selection_summary_picks_the_best_score_and_correlates():
   assert summary["rho_score_first_placed"] == pytest.approx(-0.5)
 
 
+def test_state_probe_reads_recordings_from_its_cache_until_an_input_changes(tmp_path,
+                                                                            monkeypatch):
+  from absl import flags
+  from absl.testing import flagsaver
+
+  from benchmarks import state_bc
+  from envs import generation, suites
+
+  if not flags.FLAGS.is_parsed():
+    flags.FLAGS.mark_as_parsed()
+  calls = []
+  record_jobs = generation.record_jobs
+  monkeypatch.setattr(generation, "record_jobs",
+                      lambda *args, **kwargs: calls.append(kwargs["seed"]) or record_jobs(
+                          *args, **kwargs))
+  jobs = generation.dataset_jobs(suites.get_suite("retarget").target, "full")[:1]
+  with flagsaver.flagsaver(cache_dir=str(tmp_path), workers=1):
+    first = state_bc._record(jobs, 0, "test")
+    again = state_bc._record(jobs, 0, "test")
+    assert calls == [0] and len(list(tmp_path.iterdir())) == 1
+    np.testing.assert_array_equal(again[0][1].actions, first[0][1].actions)
+    np.testing.assert_array_equal(again[0][1].states, first[0][1].states)
+    state_bc._record(jobs, 1, "test")  # another seed
+    with flagsaver.flagsaver(demo_config=["pause_probability=0"]):
+      state_bc._record(jobs, 0, "test")  # another demonstrator
+    assert calls == [0, 1, 0] and len(list(tmp_path.iterdir())) == 3
+  with flagsaver.flagsaver(cache_dir="", workers=1):
+    state_bc._record(jobs, 0, "test")
+  assert calls == [0, 1, 0, 0]  # no cache: recorded again
+
+
 @pytest.mark.parametrize("learner", ["bc", "cql"])
 def test_state_probe_fits_both_phases_and_measures_the_last(learner):
   from absl import flags
