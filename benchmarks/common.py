@@ -34,11 +34,12 @@ def markdown_table(header, rows) -> str:
   return "\n".join(lines + ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows])
 
 
-def write_json(path: str, rows) -> None:
-  """The rows as indented JSON at `path`; nothing when `path` is empty (the --json_out flags)."""
+def write_json(path: str, rows, indent: int | None = 1) -> None:
+  """The rows as JSON at `path` (indented; `indent=None`: on one line, for bulky rows);
+  nothing when `path` is empty (the --json_out flags)."""
   if path:
     with open(path, "w") as f:
-      json.dump(rows, f, indent=1)
+      json.dump(rows, f, indent=indent)
 
 
 def time_steps(step, state, batch, *, steps: int, repeats: int, warmup: int = 3):

@@ -41,7 +41,8 @@ evenly spaced steps of the last phase, measures its action MSE and the table's s
 (generation seed + 1, as the table's selection) and evaluates its deterministic action on the
 task's evaluation initial states (the table's, C back end). Prints a markdown table, with more
 than one checkpoint also the checkpoint the score selects and the score's rank correlation with
-success over the checkpoints; --json_rows writes the rows.
+success over the checkpoints; --json_rows writes the rows (a CQL learner's with its held-out
+Q curves and the demos' returns, which `benchmarks/selection_rules.py` reads).
 """
 
 from __future__ import annotations
@@ -409,7 +410,9 @@ class CQLAgent:
     min_i Q_i(s_t, a_t) and t, and how often the critic values the demonstrated action above
     the actor's and above itself with the gripper flipped, how often its gradient at the
     actor's action points toward the demonstrated one (`ptr_jax.selection`), and its mean
-    min_i Q_i(s_t, a_t) over those demos' steps (heldout_q_demo)."""
+    min_i Q_i(s_t, a_t) over those demos' steps (heldout_q_demo); under "curves", per demo,
+    Q at the demonstrated and at the actor's actions and the demo's discounted return, for
+    comparing selection rules offline (`benchmarks/selection_rules.py`)."""
     from ptr_jax import selection
 
     del action_mse
@@ -418,7 +421,18 @@ class CQLAgent:
                                           measures=("action",) + selection.Q_MEASURES)
     return {"selection_score": selection.selection_score(measured["q"])[0],
             "heldout_q_demo": float(np.mean(np.concatenate(measured["q"]))),
-            **selection.critic_shares(measured, [batch.actions for batch in batches])}
+            **selection.critic_shares(measured, [batch.actions for batch in batches]),
+            "curves": {"q_demo": measured["q"], "q_actor": measured["q_actor"],
+                       "return": [discounted_returns(t, self.config.discount) for t in heldout]}}
+
+
+def discounted_returns(demo: Transitions, discount: float) -> np.ndarray:
+  """(T,) G_t = r_t + discount * mask_t * G_{t+1} along one demo (its last step is terminal):
+  the value a valid Q(s_t, a_t) estimates on a demonstration that succeeds."""
+  returns, future = np.zeros(len(demo.rewards)), 0.0
+  for t in reversed(range(len(demo.rewards))):
+    future = returns[t] = demo.rewards[t] + discount * demo.masks[t] * future
+  return returns
 
 
 LEARNERS = {"bc": MSEPolicy, "cql": CQLAgent}
@@ -567,6 +581,8 @@ def main(argv):
           video_dir=os.path.join(FLAGS.video_dir, name) if FLAGS.video_dir else None,
           progress=False)
       low, high = result.interval
+      scores = learner.score(heldout, float(per_dim.mean()))
+      curves = scores.pop("curves", {})
       rows.append({
           "suite": FLAGS.suite, "task": task, "learner": FLAGS.learner,
           "agent_override": list(FLAGS.agent_override),
@@ -580,8 +596,7 @@ def main(argv):
           "steps": FLAGS.train_steps, "step": step, "seed": seed,
           "heldout_mse": round(float(per_dim.mean()), 4),
           "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
-          **{name: round(value, 4)
-             for name, value in learner.score(heldout, float(per_dim.mean())).items()},
+          **{name: round(value, 4) for name, value in scores.items()},
           "first_close_offset_cm": _cm(result.median_first_close_offset),
           "first_close_height_cm": _cm(result.median_first_close_height),
           "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,
@@ -592,6 +607,9 @@ def main(argv):
           "ci95": [round(low, 3), round(high, 3)],
           "seconds": round(time.perf_counter() - start, 1)})
       print(rows[-1], flush=True)
+      rows[-1]["heldout_curves"] = {name: [np.round(np.asarray(curve, np.float64), 3).tolist()
+                                           for curve in values]
+                                    for name, values in curves.items()}
 
     train_loss = fit(phases, seed, measure)
     for row in rows:
@@ -622,7 +640,7 @@ def main(argv):
           f"{s['selected_success']:.0%}", f"{s['best_success']:.0%}",
           f"{s['rho_score_success']:.2f}", f"{s['rho_score_first_placed']:.2f}")
          for s in selection_summary(rows)]))
-  write_json(FLAGS.json_rows, rows)
+  write_json(FLAGS.json_rows, rows, indent=None)  # the held-out curves make the rows bulky
 
 
 if __name__ == "__main__":

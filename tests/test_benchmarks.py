@@ -218,6 +218,13 @@ def test_state_probe_fits_both_phases_and_measures_the_last(learner):
     scores = agent.score([target], float(((actions - target.actions) ** 2).mean()))
     critic_scores = {"critic_prefers_demo", "critic_prefers_demo_gripper", "critic_pulls_to_demo",
                      "heldout_q_demo"}
+    if learner == "cql":  # per held-out demo: Q at its and the actor's actions, its return
+      curves = scores.pop("curves")
+      assert {name: [len(curve) for curve in values] for name, values in curves.items()} == {
+          "q_demo": [5], "q_actor": [5], "return": [5]}
+      np.testing.assert_allclose(curves["return"][0],
+                                 state_bc.discounted_returns(target, agent.config.discount))
+      assert np.mean(curves["q_demo"][0]) == pytest.approx(scores["heldout_q_demo"])
     assert set(scores) == {"selection_score"} | (critic_scores if learner == "cql" else set())
     assert np.all(np.isfinite(list(scores.values())))
     measured[step] = actions
@@ -227,6 +234,45 @@ def test_state_probe_fits_both_phases_and_measures_the_last(learner):
     loss = state_bc.fit([([prior], [1.0], 2), ([prior, target], [0.5, 0.5], 6)], 0, measure)
   assert list(measured) == [2, 4, 6] and np.isfinite(loss)
   assert not np.allclose(measured[2], measured[6])  # the policy trains between checkpoints
+
+
+def test_state_probe_discounted_returns_follow_the_rewards_and_stop_at_terminals():
+  from benchmarks import state_bc
+
+  features = [np.zeros((5, 1), np.float32)]
+  demo = state_bc.transitions(features, [_demo_labels(5)], [np.ones(1, np.float32)])
+  # Rewards -1, -1, 10, 10, 10 with the last three terminal (masks 1, 1, 0, 0, 0).
+  np.testing.assert_allclose(state_bc.discounted_returns(demo, 0.5), [-1.5 + 2.5, 4.0, 10, 10, 10])
+
+
+def test_selection_rules_pick_per_rule_and_skip_runs_that_never_succeed():
+  from benchmarks import selection_rules
+
+  def row(seed, step, score, mse, success, q=None, actor=None):
+    curves = None if q is None else {"q_demo": [q], "q_actor": [actor],
+                                     "return": [[-3.0, -2.0, 10.0]]}
+    return dict(learner="cql", demos=5, training="finetune", seed=seed, step=step,
+                selection_score=score, heldout_mse=mse, success_rate=success,
+                heldout_curves=curves)
+
+  rows = [row(0, 1, 0.50, 0.3, 0.1, [0.0, 1.0, 2.0], [2.0, 1.0, 0.0]),   # linear: r < 1
+          row(0, 2, 0.50, 0.1, 0.3, [0.0, 0.1, 9.0], [0.0, 1.0, 2.0]),   # shaped like G
+          row(0, 3, 0.51, 0.2, 0.2, [0.0, 1.0, 2.0], [0.0, 1.0, 0.5]),
+          row(1, 1, 0.9, 0.1, 0.0), row(1, 2, 0.2, 0.1, 0.0)]             # never succeeds
+  (name, group), = selection_rules.runs({"a.json": rows})
+  assert name == "a.json finetune 5 demos seed 0" and [r["step"] for r in group] == [1, 2, 3]
+  picks = {rule: selection_rules.pick(rule, group, margin=0.02) for rule in selection_rules.RULES}
+  assert picks == {"spearman": 2, "spearman_early": 0, "return_pearson": 1,
+                   "actor_spearman": 1, "heldout_mse": 1, "last": 2}
+  assert selection_rules.pick("return_pearson", group[:1] + [row(0, 4, 0.5, 0.1, 0.2)],
+                              margin=0.02) is None  # a row written without the curves
+  summary = {s["rule"]: s for s in selection_rules.summarise([(name, group)], margin=0.02)}
+  assert summary["heldout_mse"]["picked_success"] == pytest.approx(0.3)
+  assert summary["last"]["random_success"] == pytest.approx(0.2)
+  assert summary["last"]["best_success"] == pytest.approx(0.3)
+  assert summary["last"]["mean_rho_value_success"] == pytest.approx(0.5)
+  assert selection_rules.pearson([1, 2, 3], [2, 4, 6]) == pytest.approx(1.0)
+  assert selection_rules.pearson([1, 1, 1], [2, 4, 6]) == 0.0
 
 
 def test_state_probe_agent_override_sets_the_cql_config():

@@ -1,6 +1,6 @@
 # The data of SUITE (default bin_sort; SIZE=full, or smoke for a CPU check of these scripts) in
 # $D, which is git-ignored, so a warm machine keeps it between calls; the generation is
-# deterministic, so a copy made by an earlier call is the same data.
+# deterministic on one machine, so a copy made by an earlier call is the same data.
 SIZE=${SIZE:-full}
 SUITE=${SUITE:-bin_sort}
 D=$PWD/runs/device_sim_data$([ $SUITE = bin_sort ] || echo _$SUITE)
