@@ -10,15 +10,15 @@ the rule's value and success. The rules (higher is picked):
   spearman_early  the earliest checkpoint whose score is within --early_margin of the run's best
   return_pearson  mean over held-out demos of Pearson's r between Q(s_t, a_t) and the demo's
                   discounted return G_t: "Q resembles a valid Q-function" with its shape, not
-                  only its order (needs rows written with the held-out curves, since
-                  session 33)
+                  only its order (needs rows that hold the held-out curves, which the
+                  probe writes since 2026-12-22)
   actor_spearman  the table's score with Q at the actor's actions instead of the demo's (idem)
   heldout_mse     minus the actor's held-out action MSE (the paper's rule for BC)
   last            the last checkpoint
 and two references: a random checkpoint (the mean over them) and the best one (an upper bound
 that binomial noise inflates).
 
-  python -m benchmarks.selection_rules benchmarks/results/state_probe/retarget_ptr*.json
+  python -m benchmarks.selection_rules benchmarks/results/state_probe/*_8ckpt.json
 """
 
 from __future__ import annotations
