@@ -83,14 +83,23 @@ def runs(rows_by_file: dict[str, list[dict]]) -> list[tuple[str, list[dict]]]:
   return found
 
 
-def pick(rule: str, group: list[dict], margin: float) -> int | None:
-  """The index of the checkpoint `rule` selects in `group`, None where a row lacks its value."""
+def _values(rule: str, group: list[dict]) -> list[float] | None:
+  """`rule`'s value at each checkpoint of `group` (spearman_early reads the score), None where a
+  row lacks it."""
   values = [VALUES["spearman" if rule == "spearman_early" else rule](row) for row in group]
-  if any(value is None for value in values):
-    return None
+  return None if any(value is None for value in values) else values
+
+
+def _chosen(rule: str, values: list[float], margin: float) -> int:
   if rule == "spearman_early":
     return next(i for i, value in enumerate(values) if value >= max(values) - margin)
   return int(np.argmax(values))
+
+
+def pick(rule: str, group: list[dict], margin: float) -> int | None:
+  """The index of the checkpoint `rule` selects in `group`, None where a row lacks its value."""
+  values = _values(rule, group)
+  return None if values is None else _chosen(rule, values, margin)
 
 
 def summarise(found, margin: float) -> list[dict]:
@@ -101,20 +110,18 @@ def summarise(found, margin: float) -> list[dict]:
   for rule in RULES:
     picked, randomly, best, rhos = [], [], [], []
     for _, group in found:
-      index = pick(rule, group, margin)
-      if index is None:
+      values = _values(rule, group)
+      if values is None:
         continue
       successes = [row["success_rate"] for row in group]
-      picked.append(successes[index])
+      picked.append(successes[_chosen(rule, values, margin)])
       randomly.append(np.mean(successes))
       best.append(max(successes))
-      values = [VALUES["spearman" if rule == "spearman_early" else rule](row) for row in group]
       rhos.append(selection.spearman(values, successes))
-    summary.append({"rule": rule, "runs": len(picked),
-                    "picked_success": float(np.mean(picked)) if picked else None,
-                    "random_success": float(np.mean(randomly)) if picked else None,
-                    "best_success": float(np.mean(best)) if picked else None,
-                    "mean_rho_value_success": float(np.mean(rhos)) if picked else None})
+    mean = lambda values: float(np.mean(values)) if picked else None
+    summary.append({"rule": rule, "runs": len(picked), "picked_success": mean(picked),
+                    "random_success": mean(randomly), "best_success": mean(best),
+                    "mean_rho_value_success": mean(rhos)})
   return summary
 
 

@@ -139,8 +139,8 @@ class CheckpointScore:
   action points toward the demonstrated action (a positive inner product with a_demo -
   a_actor), i.e. where a small step of the actor's update moves it toward the demo. Low while
   the critic prefers the demo, the actor's update does not lead it to what its critic ranks
-  first (for instance across a dip in Q between the two). actions: each trajectory's deterministic policy actions
-  (T_i, A), for plots (not written to JSON)."""
+  first (for instance across a dip in Q between the two). actions: each trajectory's
+  deterministic policy actions (T_i, A), for plots (not written to JSON)."""
 
   step: int
   score: float
