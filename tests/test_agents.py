@@ -64,6 +64,45 @@ def test_actor_bc_weight_adds_the_actors_squared_error_to_the_actor_loss_alone(c
     np.testing.assert_allclose(float(weighted[term]), float(plain[term]), rtol=1e-6)
 
 
+@pytest.mark.parametrize("share_encoder", [True, False])
+def test_actor_on_critic_embedding_reads_the_critics_encoder_and_trains_only_its_head(
+    batch, share_encoder):
+  """cql.actor_on_critic_embedding: the policy has no encoder of its own, its actions follow the
+  first critic's encoder, and the actor's loss reaches neither the critic nor its encoder."""
+  overrides = {"critic.share_encoder": share_encoder}
+  plain_config = tiny_cql_config(**overrides)
+  config = tiny_cql_config(**overrides, **{"cql.actor_on_critic_embedding": True})
+  plain, state = (cql.create(c, jax.random.key(0), batch) for c in (plain_config, config))
+  assert "image_encoder" in plain.params["policy"]
+  assert set(state.params["policy"]) == set(plain.params["policy"]) - {"image_encoder"}
+  _, prepared = cql._prepare(state, batch, config)
+  grads = jax.grad(lambda p: cql.loss_terms(p, state, batch, prepared, config=config)[0]
+                   ["actor"])(state.params)
+  assert {name for name, g in grads.items() if _max_abs(g) > 0} == {"policy"}
+  # Perturbing the critic's encoder (of critic 0 alone when the critics have their own) moves
+  # the actions; the critic's head and, with independent encoders, critic 1 do not.
+  act = lambda s, c: np.asarray(cql.sample_actions(s, batch.images, batch.states, batch.tasks,
+                                                   config=c))
+  def perturbed(s, part, index=None):
+    def bump(x):
+      return x + 0.5 if index is None else x.at[index].add(0.5)
+    critic = dict(s.params["critic"], **{part: jax.tree.map(bump, s.params["critic"][part])})
+    return s.replace(params=dict(s.params, critic=critic))
+  first = None if share_encoder else 0
+  assert np.abs(act(perturbed(state, "image_encoder", first), config)
+                - act(state, config)).max() > 1e-3
+  np.testing.assert_array_equal(act(perturbed(state, "critic_head"), config), act(state, config))
+  if not share_encoder:
+    np.testing.assert_array_equal(act(perturbed(state, "image_encoder", 1), config),
+                                  act(state, config))
+  # Without the option the actions ignore the critic entirely.
+  np.testing.assert_array_equal(act(perturbed(plain, "image_encoder", first), plain_config),
+                                act(plain, plain_config))
+  new_state, metrics = jitted_update(cql, config)(state, batch)
+  assert np.isfinite(float(metrics["actor_loss"]))
+  assert not _tree_equal(new_state.params["policy"], state.params["policy"])
+
+
 def test_lagrange_loss_reaches_only_alpha(batch):
   config = tiny_cql_config(**{"cql.lagrange": True})
   state = cql.create(config, jax.random.key(0), batch)

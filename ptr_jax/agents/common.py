@@ -88,11 +88,13 @@ def adam(learning_rate: float, grad_clip: float) -> optax.GradientTransformation
   return optax.adam(learning_rate)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def init_variables(module: nn.Module, rngs, *args):
-  """module.init, run eagerly (jitting it saved little: 6.4 s against 8.7 s for the first tiny
-  CQL agent on 2 CPU cores, 2026-12-20; later ones take 0.1 s either way)."""
-  return module.init(rngs, *args)
+@functools.partial(jax.jit, static_argnums=0, static_argnames="method")
+def init_variables(module: nn.Module, rngs, *args, method: Callable | None = None):
+  """module.init (of `method`, default __call__) under jit, compiled once per module
+  configuration (modules are hashable config). Against running it eagerly this saved little:
+  6.4 s against 8.7 s for the first tiny CQL agent on 2 CPU cores, 2026-12-20; later ones take
+  0.1 s either way."""
+  return module.init(rngs, *args, method=method)
 
 
 def split_variables(variables) -> tuple[PyTree, PyTree]:

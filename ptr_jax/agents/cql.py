@@ -9,7 +9,8 @@ encodes s, the target ensemble encodes s'. All critic evaluations (data action, 
 samples) share the embedding of s and run as one decoder batch; the actor reuses that embedding
 with the critic held fixed. One `value_and_grad` over all subtrees is exact because every loss only
 reaches its own subtree (the others enter through stop_gradient); each subtree then takes a step of
-its own optimiser.
+its own optimiser. With `cql.actor_on_critic_embedding` the policy has no encoder: it reads the first
+critic's embedding of s (and the online critic encodes s' for it) through stop_gradient.
 """
 
 from __future__ import annotations
@@ -52,6 +53,25 @@ def _optimizers(config):
   return txs
 
 
+def policy_distribution(policy, critic, params, stats, images, states, tasks, *, config,
+                        embeddings=None, update_stats: bool = False):
+  """((mean, log_std) of pi(.|s), the policy's batch_stats) for `params` and `stats` holding
+  "policy" and "critic". The policy encodes `images` itself, or with
+  `cql.actor_on_critic_embedding` reads the first critic's embedding of them (`embeddings`, the
+  output of `critic.encode`, when the caller has it) through stop_gradient, so that no actor
+  gradient reaches the critic's encoder."""
+  if not config.cql.actor_on_critic_embedding:
+    return common.apply(policy, params["policy"], stats["policy"], images, states, tasks,
+                        update_stats=update_stats)
+  if embeddings is None:
+    embeddings, _ = common.apply(critic, params["critic"], stats["critic"], images,
+                                 method=type(critic).encode)
+  if not config.critic.share_encoder:
+    embeddings = embeddings[0]  # (num_qs, B, D) -> the first critic's
+  return common.apply(policy, params["policy"], stats["policy"], jax.lax.stop_gradient(embeddings),
+                      states, tasks, method=type(policy).head, update_stats=update_stats)
+
+
 def create(config, rng, batch: Batch) -> AgentState:
   """Initialises critic ensemble, policy, temperature and targets from a batch's shapes."""
   if config.kind != "cql":
@@ -66,8 +86,15 @@ def create(config, rng, batch: Batch) -> AgentState:
   critic_params, critic_stats = common.split_variables(common.init_variables(critic, 
       critic_key, example.images, example.tasks, example.actions,
       common.critic_states(config, example.states)))
-  policy_params, policy_stats = common.split_variables(common.init_variables(policy, 
-      policy_key, example.images, example.states, example.tasks))
+  if config.cql.actor_on_critic_embedding:  # the policy's head alone, on the critic's embedding
+    embeddings, _ = common.apply(critic, critic_params, critic_stats, example.images,
+                                 method=type(critic).encode)
+    policy_inputs = (embeddings if config.critic.share_encoder else embeddings[0],)
+    policy_method = type(policy).head
+  else:
+    policy_inputs, policy_method = (example.images,), None
+  policy_params, policy_stats = common.split_variables(common.init_variables(
+      policy, policy_key, *policy_inputs, example.states, example.tasks, method=policy_method))
   params = dict(critic=critic_params, policy=policy_params,
                 temperature=jnp.log(jnp.asarray(config.init_temperature, jnp.float32)))
   if config.cql.lagrange:
@@ -120,8 +147,9 @@ def _prepare(state: AgentState, batch: Batch, config) -> tuple[jax.Array, _Prepa
   params, stats, cql = state.params, state.batch_stats, config.cql
   images = augment(augment_key, batch.images, config.augment)
   next_images = augment(next_augment_key, batch.next_images, config.augment)
-  (next_mean, next_log_std), _ = common.apply(policy, params["policy"], stats["policy"],
-                                              next_images, batch.next_states, batch.tasks)
+  (next_mean, next_log_std), _ = policy_distribution(policy, critic, params, stats, next_images,
+                                                     batch.next_states, batch.tasks,
+                                                     config=config)
   num_backup = cql.num_backup_actions if cql.backup == "max" else 1
   next_actions, next_log_probs = TanhGaussian.sample(next_mean, next_log_std, backup_key,
                                                      num_backup)
@@ -155,11 +183,11 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
   critic_states = common.critic_states(config, batch.states)
   num_samples = cql.num_sampled_actions
 
-  (mean, log_std), policy_stats = common.apply(policy, params["policy"], stats["policy"],
-                                               p.images, batch.states, batch.tasks,
-                                               update_stats=True)
   embeddings, critic_stats = common.apply(critic, params["critic"], stats["critic"], p.images,
                                           method=type(critic).encode, update_stats=True)
+  (mean, log_std), policy_stats = policy_distribution(policy, critic, params, stats, p.images,
+                                                      batch.states, batch.tasks, config=config,
+                                                      embeddings=embeddings, update_stats=True)
   # Every action the critic scores at s, as one (S, B, A) decoder batch on one embedding.
   groups = [batch.actions[None]]
   if _cql_active(config):
@@ -243,8 +271,10 @@ def sample_actions(state: AgentState, images, states, tasks, rng=None, *, config
   deterministic: tanh(mean), as PTR evaluates; else one sample (rng required).
   """
   policy = common.make_policy(config, config.action_dim, train=False)
-  (mean, log_std), _ = common.apply(policy, state.params["policy"], state.batch_stats["policy"],
-                                    jnp.asarray(images, jnp.float32) / 255.0, states, tasks)
+  critic = common.make_critic(config, train=False)
+  (mean, log_std), _ = policy_distribution(policy, critic, state.params, state.batch_stats,
+                                           jnp.asarray(images, jnp.float32) / 255.0, states,
+                                           tasks, config=config)
   if deterministic:
     return TanhGaussian.mode(mean)
   if rng is None:
