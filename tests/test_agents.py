@@ -360,8 +360,10 @@ def test_bc_overfits_a_tiny_dataset(kind):
   assert np.abs(predicted - batch.actions).max() < tolerance
 
 
-def test_awbc_weights_come_from_the_frozen_critic_and_it_stays_frozen(batch):
-  cql_config = tiny_cql_config()
+@pytest.mark.parametrize("actor_on_critic_embedding", [False, True])
+def test_awbc_weights_come_from_the_frozen_critic_and_it_stays_frozen(
+    batch, actor_on_critic_embedding):
+  cql_config = tiny_cql_config(**{"cql.actor_on_critic_embedding": actor_on_critic_embedding})
   frozen = cql.create(cql_config, jax.random.key(5), batch)
   config = tiny_bc_config("deterministic")
   config.awbc.enabled = True

@@ -53,6 +53,12 @@ def _optimizers(config):
   return txs
 
 
+def _actor_embedding(embeddings, config):
+  """The critic's embedding that the actor reads: (B, D), the first critic's without a shared
+  encoder ((num_qs, B, D) -> (B, D))."""
+  return embeddings if config.critic.share_encoder else embeddings[0]
+
+
 def policy_distribution(policy, critic, params, stats, images, states, tasks, *, config,
                         embeddings=None, update_stats: bool = False):
   """((mean, log_std) of pi(.|s), the policy's batch_stats) for `params` and `stats` holding
@@ -66,10 +72,9 @@ def policy_distribution(policy, critic, params, stats, images, states, tasks, *,
   if embeddings is None:
     embeddings, _ = common.apply(critic, params["critic"], stats["critic"], images,
                                  method=type(critic).encode)
-  if not config.critic.share_encoder:
-    embeddings = embeddings[0]  # (num_qs, B, D) -> the first critic's
-  return common.apply(policy, params["policy"], stats["policy"], jax.lax.stop_gradient(embeddings),
-                      states, tasks, method=type(policy).head, update_stats=update_stats)
+  return common.apply(policy, params["policy"], stats["policy"],
+                      jax.lax.stop_gradient(_actor_embedding(embeddings, config)), states, tasks,
+                      method=type(policy).head, update_stats=update_stats)
 
 
 def create(config, rng, batch: Batch) -> AgentState:
@@ -89,7 +94,7 @@ def create(config, rng, batch: Batch) -> AgentState:
   if config.cql.actor_on_critic_embedding:  # the policy's head alone, on the critic's embedding
     embeddings, _ = common.apply(critic, critic_params, critic_stats, example.images,
                                  method=type(critic).encode)
-    policy_inputs = (embeddings if config.critic.share_encoder else embeddings[0],)
+    policy_inputs = (_actor_embedding(embeddings, config),)
     policy_method = type(policy).head
   else:
     policy_inputs, policy_method = (example.images,), None
