@@ -20,17 +20,22 @@ import time
 from absl import app, flags
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("suite", "bin_sort", "Simulation suite.")
-flags.DEFINE_string("task", "put the red cube in the left bin", "A task of the suite; a "
-                    "pre-training task is evaluated in its first setup's domain.")
-flags.DEFINE_list("along", ["0.005", "0.01", "0.02", "0.03"],
-                  "Errors [m] along the fingers' closing axis.")
-flags.DEFINE_list("across", ["0.005", "0.01", "0.02", "0.03"],
-                  "Errors [m] across the closing axis.")
-flags.DEFINE_list("up", ["0.01", "0.02", "0.03", "0.04", "0.05"], "Errors [m] upwards.")
-flags.DEFINE_integer("episodes", 50, "Evaluation episodes per error.")
-flags.DEFINE_integer("seed", 0, "Seed of the initial states and the demonstrator's noise.")
-flags.DEFINE_string("json_rows", "", "If set, write the rows as JSON here.")
+
+
+def _define_flags():
+  """Defined when run as a program only: tests import `error_grid` beside benchmarks.state_bc,
+  whose --suite, --task, --episodes and --json_rows would otherwise clash with these."""
+  flags.DEFINE_string("suite", "bin_sort", "Simulation suite.")
+  flags.DEFINE_string("task", "put the red cube in the left bin", "A task of the suite; a "
+                      "pre-training task is evaluated in its first setup's domain.")
+  flags.DEFINE_list("along", ["0.005", "0.01", "0.02", "0.03"],
+                    "Errors [m] along the fingers' closing axis.")
+  flags.DEFINE_list("across", ["0.005", "0.01", "0.02", "0.03"],
+                    "Errors [m] across the closing axis.")
+  flags.DEFINE_list("up", ["0.01", "0.02", "0.03", "0.04", "0.05"], "Errors [m] upwards.")
+  flags.DEFINE_integer("episodes", 50, "Evaluation episodes per error.")
+  flags.DEFINE_integer("seed", 0, "Seed of the initial states and the demonstrator's noise.")
+  flags.DEFINE_string("json_rows", "", "If set, write the rows as JSON here.")
 
 
 def error_grid(along, across, up) -> list[tuple[float, float, float]]:
@@ -67,4 +72,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

@@ -599,6 +599,7 @@ def main(argv):
           **{name: round(value, 4) for name, value in scores.items()},
           "first_close_offset_cm": _cm(result.median_first_close_offset),
           "first_close_height_cm": _cm(result.median_first_close_height),
+          "first_close_step": result.median_first_close_step,
           "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,
           "placed_rates": result.placed_rates,
           "demos_first_close_offset_cm": _cm(demo_offset),

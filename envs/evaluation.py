@@ -63,8 +63,10 @@ class EvalResult:
   (1 while solved); first_success_step: (E,) int, -1 when never solved; first_close_offset:
   (E,) float, the horizontal distance [m] from the EEF to the centre of the task's first object
   when the gripper is first commanded to close, NaN when it never is; first_close_height: (E,)
-  float, the EEF's height [m] above that centre then (NaN likewise); lifted: (E,) bool, the task's
-  first object rose LIFT_HEIGHT above its start at some step. The last three are privileged
+  float, the EEF's height [m] above that centre then (NaN likewise); first_close_step: (E,) int,
+  the control step of that first close command (0: the first action), -1 when there is none;
+  lifted: (E,) bool, the task's first object rose LIFT_HEIGHT above its start at some step. The
+  last four are privileged
   diagnostics of the first grasp: the scripted demonstrator closes within about 1 cm of the
   centre, horizontally and vertically, and lifts the object in every successful episode.
   placed: (E, M) bool, each of the task's M object -> container moves held at some step (a
@@ -78,6 +80,7 @@ class EvalResult:
   first_success_step: np.ndarray
   first_close_offset: np.ndarray
   first_close_height: np.ndarray
+  first_close_step: np.ndarray
   lifted: np.ndarray
   placed: np.ndarray
   video_paths: list[str]
@@ -100,6 +103,12 @@ class EvalResult:
   def median_first_close_height(self) -> float | None:
     """Median over the episodes that close the gripper at all [m]; None if none does."""
     closed = self.first_close_height[np.isfinite(self.first_close_height)]
+    return float(np.median(closed)) if closed.size else None
+
+  @property
+  def median_first_close_step(self) -> float | None:
+    """Median over the episodes that close the gripper at all; None if none does."""
+    closed = self.first_close_step[self.first_close_step >= 0]
     return float(np.median(closed)) if closed.size else None
 
   @property
@@ -129,6 +138,7 @@ class EvalResult:
             "ci95_low": low, "ci95_high": high, "mean_return": float(self.returns.mean()),
             "median_first_close_offset": self.median_first_close_offset,
             "median_first_close_height": self.median_first_close_height,
+            "median_first_close_step": self.median_first_close_step,
             "closed_fraction": self.closed_fraction, "lift_rate": self.lift_rate,
             "placed_rates": self.placed_rates,
             "video_paths": list(self.video_paths)}
@@ -155,6 +165,7 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
   first_success = np.full(total, -1)
   first_close = np.full(total, np.nan)
   first_close_z = np.full(total, np.nan)
+  first_close_step = np.full(total, -1)
   lifted = np.zeros(total, bool)
   placed = np.zeros((total, len(setup.task.containers)), bool)
   videos = []
@@ -181,6 +192,7 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
         first_close[window] = np.where(closing, close_offset(states, poses), first_close[window])
         first_close_z[window] = np.where(closing, close_height(states, poses),
                                          first_close_z[window])
+        first_close_step[window] = np.where(closing, step, first_close_step[window])
         observation, rewards, now = env.step(actions)
         lifted[window] |= observation.object_poses[:real, 0, 2] > start_z + LIFT_HEIGHT
         placed[window] |= tasks_lib.objects_placed(setup, observation.object_poses[:real, :, :3])
@@ -198,8 +210,8 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
     bar.close()
     env.close()
   episodes = dict(successes=successes, returns=returns, first_success_step=first_success,
-                  first_close_offset=first_close, first_close_height=first_close_z, lifted=lifted,
-                  placed=placed)
+                  first_close_offset=first_close, first_close_height=first_close_z,
+                  first_close_step=first_close_step, lifted=lifted, placed=placed)
   return episodes, videos
 
 

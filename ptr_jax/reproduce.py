@@ -159,6 +159,7 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         # task's first object is lifted.
         "first_close_offset": mean_over_tasks("median_first_close_offset"),
         "first_close_height": mean_over_tasks("median_first_close_height"),
+        "first_close_step": mean_over_tasks("median_first_close_step"),
         "lift_rate": mean_over_tasks("lift_rate"),
         # Each object -> container move held at some step (a two-stage task's first stage).
         "placed_rates": mean_over_tasks("placed_rates"),
@@ -209,7 +210,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % (to its gripper "
            "flipped) | critic pulls actor to demo % "
-           "| first close offset / height (cm) | lifted % | placed % (per object) "
+           "| first close offset / height (cm) (control step) | lifted % | placed % (per object) "
            "| training steps | wall time / seed |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
@@ -229,6 +230,10 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
     per_dim = row.get("heldout_action_mse_per_dim")
     return number(row.get("heldout_action_mse")) + (f" ({per_dim[-1]:.2f})" if per_dim else "")
 
+  def close_step(row):  # the first close's control step in brackets when recorded
+    step = row.get("first_close_step")
+    return "" if step is None else f" ({step:.0f})"
+
   def prefers(row):  # with the flipped gripper's comparison in brackets when recorded
     gripper = row.get("critic_prefers_demo_gripper")
     return (percent_or_na(row.get("critic_prefers_demo"))
@@ -246,7 +251,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
                  f"{mse(row)} | "
                  f"{prefers(row)} | {percent_or_na(row.get('critic_pulls_to_demo'))} | "
                  f"{centimetres(row.get('first_close_offset'))} / "
-                 f"{centimetres(row.get('first_close_height'))} | "
+                 f"{centimetres(row.get('first_close_height'))}{close_step(row)} | "
                  f"{percent_or_na(row.get('lift_rate'))} | "
                  f"{placed(row.get('placed_rates'))} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
@@ -271,7 +276,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "offset / height: how far (horizontally) the EEF is from the centre of the task's "
             "first object when the policy first commands the gripper to close, and how high "
             "above it (negative: below), medians over the episodes that close it, mean over "
-            "tasks and seeds (the scripted demonstrator: within about 1 cm of it both ways). "
+            "tasks and seeds (the scripted demonstrator: within about 1 cm of it both ways); "
+            "in brackets the control step of that first close command (0: the first action), "
+            "median over those episodes, mean over tasks and seeds. "
             "Lifted %: the share of episodes that raise that object 3 cm or more above its "
             "start (the first grasp held), mean over tasks and seeds. Placed % (per object): "
             "for each of the task's object -> container moves in order, the share of episodes "

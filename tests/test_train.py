@@ -410,20 +410,23 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
 
   def record(method, seed, successes, score, task="sort both", mse=None, prefers=None,
              per_dim=None, close=None, height=None, lift=None, placed=None, gripper=None,
-             pulls=None):
+             pulls=None, close_step=None):
     return {"method": method, "seed": seed, "success_rate": successes / 10,
             "tasks": [{"task": task, "success_rate": successes / 10, "num_episodes": 10,
                        "median_first_close_offset": close,
-                       "median_first_close_height": height, "lift_rate": lift,
+                       "median_first_close_height": height,
+                       "median_first_close_step": close_step, "lift_rate": lift,
                        "placed_rates": placed}],
             "selection_score": score, "heldout_action_mse": mse, "critic_prefers_demo": prefers,
             "critic_prefers_demo_gripper": gripper, "critic_pulls_to_demo": pulls,
             "heldout_action_mse_per_dim": per_dim,
             "wall_seconds": 60.0}
   records = [record("ptr", 0, 3, 0.5, mse=0.2, prefers=0.9, per_dim=[0.1, 0.3], close=0.02,
-                    height=-0.04, lift=0.2, placed=[0.2, 0.0], gripper=0.95, pulls=0.5),
+                    height=-0.04, lift=0.2, placed=[0.2, 0.0], gripper=0.95, pulls=0.5,
+                    close_step=30),
              record("ptr", 1, 5, 0.7, mse=0.4, prefers=0.7, per_dim=[0.3, 0.5], close=0.03,
-                    height=-0.02, lift=0.6, placed=[0.4, 0.1], gripper=0.85, pulls=0.3),
+                    height=-0.02, lift=0.6, placed=[0.4, 0.1], gripper=0.85, pulls=0.3,
+                    close_step=41),
              record("ptr", 2, 4, 0.6), record("bc_finetune", 0, 1, None)]
   rows = reproduce.aggregate(records)
   assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
@@ -445,6 +448,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   # The first-close offset: the mean over the seeds whose episodes closed the gripper.
   assert ptr["first_close_offset"] == pytest.approx(0.025) and bc["first_close_offset"] is None
   assert ptr["first_close_height"] == pytest.approx(-0.03) and bc["first_close_height"] is None
+  assert ptr["first_close_step"] == pytest.approx(35.5) and bc["first_close_step"] is None
   assert ptr["lift_rate"] == pytest.approx(0.4) and bc["lift_rate"] is None
   assert ptr["placed_rates"] == pytest.approx([0.3, 0.05]) and bc["placed_rates"] is None
   assert ptr["selected_steps"] == [None] * 3  # these records name no step
@@ -454,7 +458,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   # Selection score, no every-checkpoint evaluation, held-out action MSE, critic preference.
   # (the last action dimension's MSE in brackets, and the preference over the flipped gripper)
-  assert "| 0.600 | n/a | 0.300 (0.40) | 80 (90) | 40 | 2.5 / -3.0 | 40 | 30 / 5 |" in text
+  assert "| 0.600 | n/a | 0.300 (0.40) | 80 (90) | 40 | 2.5 / -3.0 (36) | 40 | 30 / 5 |" in text
   assert "| n/a | n/a | n/a | n/a | n/a | n/a / n/a | n/a | n/a |" in text
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given

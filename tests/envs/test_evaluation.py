@@ -36,6 +36,8 @@ def test_evaluate_a_policy_and_write_videos(tmp_path):
   assert result.to_dict()["placed_rates"] == [0.0]
   assert result.to_dict()["median_first_close_offset"] is None
   assert result.to_dict()["median_first_close_height"] is None
+  np.testing.assert_array_equal(result.first_close_step, -1)
+  assert result.to_dict()["median_first_close_step"] is None
   assert result.to_dict()["lift_rate"] == 0.0
   low, high = result.interval
   assert low == 0.0 and 0.4 < high < 0.75
@@ -57,6 +59,8 @@ def test_a_gripper_closed_at_the_start_closes_high_above_the_object():
   assert np.all(result.first_close_height > 0.1) and np.all(result.first_close_offset > 0.02)
   assert result.lift_rate == 0.0 and result.closed_fraction == 1.0
   assert result.median_first_close_height == pytest.approx(np.median(result.first_close_height))
+  np.testing.assert_array_equal(result.first_close_step, 0)   # closed at its first action
+  assert result.to_dict()["median_first_close_step"] == 0.0
 
 
 def test_rollouts_do_not_depend_on_the_batch_size():
@@ -91,6 +95,9 @@ def test_demonstrator_solves_the_evaluation_task():
   # and lifts the object.
   assert np.all(result.first_close_offset < 0.01)
   assert np.all(np.abs(result.first_close_height) < 0.01)
+  # ... after its approach: well into the episode, before the first success.
+  assert np.all(result.first_close_step > 5)
+  assert np.all(result.first_close_step < result.first_success_step)
   assert result.to_dict()["closed_fraction"] == 1.0 and result.lift_rate == 1.0
   assert result.placed_rates == [1.0]
 
