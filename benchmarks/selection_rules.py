@@ -31,21 +31,12 @@ import numpy as np
 from absl import app, flags
 
 from ptr_jax import selection
+from ptr_jax.selection import pearson
 
 flags.DEFINE_float("early_margin", 0.01,
                    "spearman_early: how far below the run's best score still counts.")
 flags.DEFINE_string("summary_json", "", "If set, write the per-rule summary as JSON here.")
 FLAGS = flags.FLAGS
-
-
-def pearson(x, y) -> float:
-  """Pearson's r of two (T,) sequences; 0 when either is constant or T < 2."""
-  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-  if x.shape != y.shape or x.ndim != 1:
-    raise ValueError(f"pearson: expected two (T,) sequences, got {x.shape} and {y.shape}")
-  x, y = x - x.mean(), y - y.mean()
-  norm = np.sqrt((x * x).sum() * (y * y).sum())
-  return float((x * y).sum() / norm) if norm > 0 else 0.0
 
 
 def _curves_mean(row, measure) -> float | None:

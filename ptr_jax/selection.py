@@ -89,8 +89,19 @@ def ranks(values: np.ndarray) -> np.ndarray:
   return result
 
 
+def pearson(x, y) -> float:
+  """Pearson's r of two (T,) sequences; 0 when either is constant or T < 2."""
+  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+  if x.shape != y.shape or x.ndim != 1:
+    raise ValueError(f"pearson: expected two (T,) sequences, got {x.shape} and {y.shape}")
+  x, y = x - x.mean(), y - y.mean()
+  denominator = np.sqrt((x * x).sum() * (y * y).sum())
+  return float((x * y).sum() / denominator) if denominator > 0 else 0.0
+
+
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
-  """Spearman's rank correlation of two (T,) sequences; 0 when either is constant or T < 2.
+  """Spearman's rank correlation of two (T,) sequences (Pearson's r of their ranks); 0 when
+  either is constant or T < 2.
 
   Raises ValueError for sequences of different lengths or with NaN/Inf values.
   """
@@ -101,9 +112,7 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
     raise ValueError("spearman: the sequences contain NaN or Inf")
   if x.shape[0] < 2:
     return 0.0
-  rank_x, rank_y = ranks(x) - (x.shape[0] - 1) / 2, ranks(y) - (y.shape[0] - 1) / 2
-  denominator = np.sqrt((rank_x ** 2).sum() * (rank_y ** 2).sum())
-  return float((rank_x * rank_y).sum() / denominator) if denominator > 0 else 0.0
+  return pearson(ranks(x), ranks(y))
 
 
 def trajectory_score(q_values: np.ndarray) -> float:
