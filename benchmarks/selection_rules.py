@@ -87,12 +87,6 @@ def _chosen(rule: str, values: list[float], margin: float) -> int:
   return int(np.argmax(values))
 
 
-def pick(rule: str, group: list[dict], margin: float) -> int | None:
-  """The index of the checkpoint `rule` selects in `group`, None where a row lacks its value."""
-  values = _values(rule, group)
-  return None if values is None else _chosen(rule, values, margin)
-
-
 def summarise(found, margin: float) -> list[dict]:
   """Per rule: the runs it applies to, the mean success of its picks, the mean over those runs
   of a random checkpoint's and the best checkpoint's success, and the mean rho(value, success)

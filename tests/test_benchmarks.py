@@ -261,13 +261,16 @@ def test_selection_rules_pick_per_rule_and_skip_runs_that_never_succeed():
           row(1, 1, 0.9, 0.1, 0.0), row(1, 2, 0.2, 0.1, 0.0)]             # never succeeds
   (name, group), = selection_rules.runs({"a.json": rows})
   assert name == "a.json finetune 5 demos seed 0" and [r["step"] for r in group] == [1, 2, 3]
-  picks = {rule: selection_rules.pick(rule, group, margin=0.02) for rule in selection_rules.RULES}
-  assert picks == {"spearman": 2, "spearman_early": 0, "return_pearson": 1,
-                   "actor_spearman": 1, "heldout_mse": 1, "last": 2}
-  assert selection_rules.pick("return_pearson", group[:1] + [row(0, 4, 0.5, 0.1, 0.2)],
-                              margin=0.02) is None  # a row written without the curves
   summary = {s["rule"]: s for s in selection_rules.summarise([(name, group)], margin=0.02)}
-  assert summary["heldout_mse"]["picked_success"] == pytest.approx(0.3)
+  # The checkpoints' successes (0.1, 0.3, 0.2) tell which one each rule picked.
+  assert {rule: s["picked_success"] for rule, s in summary.items()} == pytest.approx(
+      {"spearman": 0.2, "spearman_early": 0.1, "return_pearson": 0.3, "actor_spearman": 0.3,
+       "heldout_mse": 0.3, "last": 0.2})
+  without_curves = {s["rule"]: s for s in selection_rules.summarise(
+      [(name, group[:1] + [row(0, 4, 0.5, 0.1, 0.2)])], margin=0.02)}
+  assert without_curves["return_pearson"]["runs"] == 0  # a row written without the curves
+  assert without_curves["return_pearson"]["picked_success"] is None
+  assert without_curves["spearman"]["runs"] == 1
   assert summary["last"]["random_success"] == pytest.approx(0.2)
   assert summary["last"]["best_success"] == pytest.approx(0.3)
   assert summary["last"]["mean_rho_value_success"] == pytest.approx(0.5)
