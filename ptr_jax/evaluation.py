@@ -36,7 +36,8 @@ _HELDOUT_MEASURES = {"heldout_action_mse": "action_mse",
 def _selected(phase_dir: str) -> tuple[int, float | None, dict]:
   """`selected_step` plus the selected checkpoint's held-out measures: its action MSE, overall
   and per action dimension, and (CQL) the fractions of held-out steps where its critic prefers
-  the demonstrated action to the actor's and to itself with the gripper flipped, and where
+  the demonstrated action to the actor's and to itself with the gripper flipped (on all steps
+  and on the approach before the first close), and where
   its gradient pulls the actor toward it (None when unscored; `selection.CheckpointScore`)."""
   record = _selection_record(phase_dir)
   if record is not None:

@@ -209,7 +209,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % (to its gripper "
-           "flipped) | critic pulls actor to demo % "
+           "flipped; on the approach) | critic pulls actor to demo % "
            "| first close offset / height (cm) (control step) | lifted % | placed % (per object) "
            "| training steps | wall time / seed |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -234,10 +234,12 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
     step = row.get("first_close_step")
     return "" if step is None else f" ({step:.0f})"
 
-  def prefers(row):  # with the flipped gripper's comparison in brackets when recorded
+  def prefers(row):  # with the flipped gripper's comparisons in brackets when recorded
     gripper = row.get("critic_prefers_demo_gripper")
+    approach = row.get("critic_prefers_demo_gripper_approach")
     return (percent_or_na(row.get("critic_prefers_demo"))
-            + ("" if gripper is None else f" ({percent_or_na(gripper)})"))
+            + ("" if gripper is None else f" ({percent_or_na(gripper)}"
+               + ("" if approach is None else f"; {percent_or_na(approach)}") + ")"))
   other_tasks = [row for row in rows
                  if target_tasks and row.get("tasks") and list(row["tasks"]) != list(target_tasks)]
   for row in rows:
@@ -268,7 +270,10 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
             "poor action MSE, the actor falls short of what its critic ranks first; in "
             "brackets, the share at which it values the demonstrated action above the same "
             "action with the gripper command flipped (open for close): high with a poor "
-            "gripper MSE, the critic knows when to grasp and the actor does not follow. Critic "
+            "gripper MSE, the critic knows when to grasp and the actor does not follow; after "
+            "the semicolon, that share over the demos' approach alone, the steps before their "
+            "first close command, where one step's close costs little (the next can open "
+            "again): low, the critic leaves its actor free to close early. Critic "
             "pulls actor to demo % (CQL methods): the share of those steps at which the "
             "critic's gradient dQ/da at the actor's action points toward the demonstrated "
             "action; low while the critic prefers the demo, gradient ascent on Q, the actor's "

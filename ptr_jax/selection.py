@@ -70,7 +70,8 @@ METRICS = {"cql": "mean Spearman rho(min_i Q_i(s_t, a_t), t) over held-out traje
 BC_METRICS = ("heldout_action_mse", "last")
 # The selected checkpoint's held-out measures that selection.json records as selected_<name>.
 # A CQL checkpoint's critic measures on the held-out demos (`critic_shares`, CheckpointScore).
-CRITIC_SHARES = ("critic_prefers_demo", "critic_prefers_demo_gripper", "critic_pulls_to_demo")
+CRITIC_SHARES = ("critic_prefers_demo", "critic_prefers_demo_gripper",
+                 "critic_prefers_demo_gripper_approach", "critic_pulls_to_demo")
 SELECTED_MEASURES = ("action_mse", "action_mse_per_dim") + CRITIC_SHARES
 # The held-out measures that need a critic (`heldout_measures`).
 Q_MEASURES = ("q", "q_actor", "q_flipped", "q_grad")
@@ -143,7 +144,11 @@ class CheckpointScore:
   critic_prefers_demo_gripper (CQL only): the fraction of held-out steps at which the critic
   values the demonstrated action above the same action with its gripper command flipped
   (`flip_gripper`): whether the critic knows when to open and close. High while the actor's
-  gripper MSE is poor, the actor does not follow its critic there. critic_pulls_to_demo (CQL
+  gripper MSE is poor, the actor does not follow its critic there.
+  critic_prefers_demo_gripper_approach (CQL only): the same share over the steps of each demo's
+  approach, before its first close command (`approach_steps`), where a one-step "close" costs
+  little (the next step can open again) and an actor held only by its critic is free to close
+  early; None if no demo has such a step. critic_pulls_to_demo (CQL
   only): the fraction of held-out steps at which the critic's gradient dQ/da at the actor's
   action points toward the demonstrated action (a positive inner product with a_demo -
   a_actor), i.e. where a small step of the actor's update moves it toward the demo. Low while
@@ -161,6 +166,7 @@ class CheckpointScore:
   actions: list[np.ndarray] | None = dataclasses.field(default=None, repr=False)
   critic_prefers_demo_gripper: float | None = None
   critic_pulls_to_demo: float | None = None
+  critic_prefers_demo_gripper_approach: float | None = None
 
   def to_json(self) -> dict:
     return {"step": self.step, "score": self.score, "per_trajectory": self.per_trajectory,
@@ -268,6 +274,18 @@ def critic_prefers_demo(q: Sequence[np.ndarray], q_other: Sequence[np.ndarray]) 
   return float(np.mean(np.concatenate(q) > np.concatenate(q_other)))
 
 
+def approach_steps(demo_actions: Sequence[np.ndarray]) -> list[np.ndarray]:
+  """Per trajectory, a (T_i,) mask of the steps before its first close command (normalised
+  gripper, the last dimension, below 0): the approach with the gripper open; all steps of a
+  trajectory that never closes."""
+  masks = []
+  for actions in demo_actions:
+    closed = np.asarray(actions)[:, -1] < 0
+    first_close = int(np.argmax(closed)) if closed.any() else len(closed)
+    masks.append(np.arange(len(closed)) < first_close)
+  return masks
+
+
 def critic_pulls_to_demo(q_grad: Sequence[np.ndarray], actions: Sequence[np.ndarray],
                          demo_actions: Sequence[np.ndarray]) -> float:
   """The fraction of held-out steps at which <dQ/da(s, a_actor), a_demo - a_actor> > 0: the
@@ -281,8 +299,13 @@ def critic_pulls_to_demo(q_grad: Sequence[np.ndarray], actions: Sequence[np.ndar
 def critic_shares(measured: dict[str, list], demo_actions: Sequence[np.ndarray]) -> dict:
   """The CRITIC_SHARES of `heldout_measures` taken with "action" and Q_MEASURES, for
   trajectories with those demonstrated actions (one (T_i, A) array each)."""
+  approach = approach_steps(demo_actions)
+  on_approach = lambda values: [v[mask] for v, mask in zip(values, approach)]
   return {"critic_prefers_demo": critic_prefers_demo(measured["q"], measured["q_actor"]),
           "critic_prefers_demo_gripper": critic_prefers_demo(measured["q"], measured["q_flipped"]),
+          "critic_prefers_demo_gripper_approach": (
+              critic_prefers_demo(on_approach(measured["q"]), on_approach(measured["q_flipped"]))
+              if any(mask.any() for mask in approach) else None),
           "critic_pulls_to_demo": critic_pulls_to_demo(measured["q_grad"], measured["action"],
                                                        demo_actions)}
 

@@ -217,7 +217,7 @@ def test_state_probe_fits_both_phases_and_measures_the_last(learner):
     assert actions.shape == (5, 7) and np.all(np.abs(actions) <= 1)
     scores = agent.score([target], float(((actions - target.actions) ** 2).mean()))
     critic_scores = {"critic_prefers_demo", "critic_prefers_demo_gripper", "critic_pulls_to_demo",
-                     "heldout_q_demo"}
+                     "critic_prefers_demo_gripper_approach", "heldout_q_demo"}
     if learner == "cql":  # per held-out demo: Q at its and the actor's actions, its return
       curves = scores.pop("curves")
       assert {name: [len(curve) for curve in values] for name, values in curves.items()} == {

@@ -135,6 +135,17 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
                               config=config).min(axis=0))
     assert score.critic_prefers_demo_gripper == pytest.approx(
         np.mean(np.concatenate(demo_q) > np.concatenate(flipped_q)))
+    # And on each demo's approach alone: its steps before the first close (gripper < 0).
+    approach_demo, approach_flipped = [], []
+    for t, q, q_flip in zip(trajectories, demo_q, flipped_q):
+      gripper = np.asarray(t.actions)[:, -1]
+      first_close = next((i for i, g in enumerate(gripper) if g < 0), len(gripper))
+      approach_demo.append(np.asarray(q)[:first_close])
+      approach_flipped.append(np.asarray(q_flip)[:first_close])
+    approach_steps = sum(len(q) for q in approach_demo)
+    assert 0 < approach_steps < sum(len(q) for q in demo_q)  # a part of the steps: checked
+    assert score.critic_prefers_demo_gripper_approach == pytest.approx(
+        np.mean(np.concatenate(approach_demo) > np.concatenate(approach_flipped)))
   # And whether dQ/da at the actor's action points toward the demonstrated action, the gradient
   # taken by central differences along a_demo - a_actor.
   for score in scores:
@@ -168,6 +179,8 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   assert stored["selected_critic_prefers_demo"] == best.critic_prefers_demo
   assert stored["selected_critic_prefers_demo_gripper"] == best.critic_prefers_demo_gripper
   assert stored["selected_critic_pulls_to_demo"] == best.critic_pulls_to_demo
+  assert stored["selected_critic_prefers_demo_gripper_approach"] == (
+      best.critic_prefers_demo_gripper_approach)
   assert stored["checkpoints"][0]["critic_prefers_demo_gripper"] == (
       scores[0].critic_prefers_demo_gripper)
   assert stored["selected_action_mse_per_dim"] == best.action_mse_per_dim

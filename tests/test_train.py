@@ -410,7 +410,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
 
   def record(method, seed, successes, score, task="sort both", mse=None, prefers=None,
              per_dim=None, close=None, height=None, lift=None, placed=None, gripper=None,
-             pulls=None, close_step=None):
+             pulls=None, close_step=None, approach=None):
     return {"method": method, "seed": seed, "success_rate": successes / 10,
             "tasks": [{"task": task, "success_rate": successes / 10, "num_episodes": 10,
                        "median_first_close_offset": close,
@@ -419,14 +419,15 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
                        "placed_rates": placed}],
             "selection_score": score, "heldout_action_mse": mse, "critic_prefers_demo": prefers,
             "critic_prefers_demo_gripper": gripper, "critic_pulls_to_demo": pulls,
+            "critic_prefers_demo_gripper_approach": approach,
             "heldout_action_mse_per_dim": per_dim,
             "wall_seconds": 60.0}
   records = [record("ptr", 0, 3, 0.5, mse=0.2, prefers=0.9, per_dim=[0.1, 0.3], close=0.02,
                     height=-0.04, lift=0.2, placed=[0.2, 0.0], gripper=0.95, pulls=0.5,
-                    close_step=30),
+                    close_step=30, approach=0.2),
              record("ptr", 1, 5, 0.7, mse=0.4, prefers=0.7, per_dim=[0.3, 0.5], close=0.03,
                     height=-0.02, lift=0.6, placed=[0.4, 0.1], gripper=0.85, pulls=0.3,
-                    close_step=41),
+                    close_step=41, approach=0.4),
              record("ptr", 2, 4, 0.6), record("bc_finetune", 0, 1, None)]
   rows = reproduce.aggregate(records)
   assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
@@ -442,6 +443,8 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert ptr["critic_prefers_demo"] == pytest.approx(0.8) and bc["critic_prefers_demo"] is None
   assert ptr["critic_prefers_demo_gripper"] == pytest.approx(0.9)
   assert bc["critic_prefers_demo_gripper"] is None
+  assert ptr["critic_prefers_demo_gripper_approach"] == pytest.approx(0.3)
+  assert bc["critic_prefers_demo_gripper_approach"] is None
   assert ptr["critic_pulls_to_demo"] == pytest.approx(0.4) and bc["critic_pulls_to_demo"] is None
   assert ptr["heldout_action_mse_per_dim"] == pytest.approx([0.2, 0.4])
   assert bc["heldout_action_mse_per_dim"] is None
@@ -458,7 +461,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   # Selection score, no every-checkpoint evaluation, held-out action MSE, critic preference.
   # (the last action dimension's MSE in brackets, and the preference over the flipped gripper)
-  assert "| 0.600 | n/a | 0.300 (0.40) | 80 (90) | 40 | 2.5 / -3.0 (36) | 40 | 30 / 5 |" in text
+  assert "| 0.600 | n/a | 0.300 (0.40) | 80 (90; 30) | 40 | 2.5 / -3.0 (36) | 40 | 30 / 5 |" in text
   assert "| n/a | n/a | n/a | n/a | n/a | n/a / n/a | n/a | n/a |" in text
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
