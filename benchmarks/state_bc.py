@@ -408,8 +408,9 @@ class CQLAgent:
   def score(self, heldout: list[Transitions], action_mse: float) -> dict[str, float]:
     """The table's CQL selection score, the mean over held-out demos of Spearman's rho between
     min_i Q_i(s_t, a_t) and t, and how often the critic values the demonstrated action above
-    the actor's and above itself with the gripper flipped, how often its gradient at the
-    actor's action points toward the demonstrated one (`ptr_jax.selection`), and its mean
+    the actor's and above itself with the gripper flipped (on all steps and on the approach),
+    how often its gradient at the actor's action points toward the demonstrated one
+    (`ptr_jax.selection`), and its mean
     min_i Q_i(s_t, a_t) over those demos' steps (heldout_q_demo); under "curves", per demo,
     Q at the demonstrated and at the actor's actions and the demo's discounted return, for
     comparing selection rules offline (`benchmarks/selection_rules.py`)."""
@@ -596,7 +597,8 @@ def main(argv):
           "steps": FLAGS.train_steps, "step": step, "seed": seed,
           "heldout_mse": round(float(per_dim.mean()), 4),
           "heldout_mse_per_dim": [round(float(e), 4) for e in per_dim],
-          **{name: round(value, 4) for name, value in scores.items()},
+          **{name: None if value is None else round(value, 4)
+             for name, value in scores.items()},
           "first_close_offset_cm": _cm(result.median_first_close_offset),
           "first_close_height_cm": _cm(result.median_first_close_height),
           "first_close_step": result.median_first_close_step,
@@ -622,12 +624,14 @@ def main(argv):
         f"{rows[0]['demos_first_close_height_cm']} cm above it (medians)")
   print(markdown_table(
       ["demos", "trained on", "seed", "step", "final train loss", "held-out MSE", "gripper MSE",
-       "selection score", "critic prefers demo (to its gripper flipped; pulls to it)",
+       "selection score",
+       "critic prefers demo (to its gripper flipped; on the approach; pulls to it)",
        "first close offset / height (cm)", "lifted", "placed (per object)", "success",
        "Wilson 95%"],
       [(r["demos"], _trained_on(r), r["seed"], r["step"], r["train_loss"], r["heldout_mse"],
         r["heldout_mse_per_dim"][6], r["selection_score"],
         f"{r.get('critic_prefers_demo', 'n/a')} ({r.get('critic_prefers_demo_gripper', 'n/a')}; "
+        f"{r.get('critic_prefers_demo_gripper_approach', 'n/a')}; "
         f"{r.get('critic_pulls_to_demo', 'n/a')})",
         f"{r['first_close_offset_cm']} / {r['first_close_height_cm']}",
         f"{r['lift_rate']:.0%}", " / ".join(f"{rate:.0%}" for rate in r["placed_rates"]),
