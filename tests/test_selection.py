@@ -39,6 +39,13 @@ def test_flip_gripper_negates_only_the_last_dimension():
                                 [[0.5, -0.25, -1.0], [0.125, 0.75, 1.0]])
 
 
+def test_approach_steps_end_at_each_demos_first_close():
+  gripper = lambda *commands: np.stack([np.zeros(len(commands)), commands], axis=-1)
+  masks = selection.approach_steps([gripper(1, 1, -1, 1), gripper(-1, 1), gripper(1, 1)])
+  assert [mask.tolist() for mask in masks] == [[True, True, False, False], [False, False],
+                                               [True, True]]  # never closes: all its steps
+
+
 def test_critic_pulls_to_demo_counts_gradients_pointing_at_the_demo():
   actions = [np.array([[0.0, 0.0], [0.5, 0.5]]), np.array([[1.0, -1.0]])]
   demos = [np.array([[1.0, 0.0], [0.5, 0.0]]), np.array([[0.0, -1.0]])]
