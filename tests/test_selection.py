@@ -224,3 +224,25 @@ def test_bc_checkpoints_are_selected_by_their_heldout_action_mse(tmp_path, polic
   assert not (tmp_path / "selection" / selection.PLOT_FILE).exists()
   with pytest.raises(ValueError, match="unknown agent kind 'sac'"):
     selection.write_selection(str(tmp_path / "selection"), scores, best, kind="sac")
+
+
+def test_gripper_sweep_sets_only_the_gripper_on_the_approach_steps(tmp_path):
+  from benchmarks import gripper_q
+
+  config = tiny_cql_config()
+  trajectories, states = _heldout_and_checkpoints(tmp_path, cql, config, "critic", ((5, 1.0),))
+  state = states[5]
+  grid = np.array([-1.0, 0.0, 1.0])
+  masks = selection.approach_steps([t.actions for t in trajectories])
+  swept = gripper_q.gripper_sweep(state, config, trajectories, grid, base="demo")
+  assert swept.shape == (sum(int(mask.sum()) for mask in masks), 3)
+  # The first approach step's row: Q at the demo's arm action with each gripper value.
+  t, first = next((t, int(np.argmax(m))) for t, m in zip(trajectories, masks) if m.any())
+  for column, g in enumerate(grid):
+    action = np.asarray(t.actions[first:first + 1]).copy()
+    action[:, -1] = g
+    expected = cql.q_values(state, t.images[first:first + 1], t.states[first:first + 1],
+                            t.tasks[first:first + 1], action, config=config).min(axis=0)
+    assert swept[0, column] == pytest.approx(float(expected[0]), rel=1e-5, abs=1e-5)
+  actor = gripper_q.gripper_sweep(state, config, trajectories, grid, base="actor")
+  assert actor.shape == swept.shape and not np.allclose(actor, swept)  # the actor's arm differs
