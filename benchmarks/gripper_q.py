@@ -1,7 +1,7 @@
 r"""Q along the gripper command on the held-out demos' approach: is there a valley between
 "closed" and "open" that the actor's gradient ascent cannot cross?
 
-For each run's selected checkpoint (selection.json) and each step of the held-out demos'
+For each run's selected checkpoint (selection.json, else the latest) and each step of the held-out demos'
 approach (before their first close, `selection.approach_steps`), the critic's ensemble minimum
 Q(s, a) with a's gripper command (the last, normalised dimension) set to each of --points
 values from -1 (closed) to +1 (open), a being the actor's deterministic action or the demo's;
@@ -13,8 +13,6 @@ monotonically from -1 to +1.
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 
 import numpy as np
@@ -47,25 +45,20 @@ def gripper_sweep(state, agent_config, trajectories, grid, *, base: str) -> np.n
 
 
 def main(phase_dirs, points: int = 9):
-  from ptr_jax import checkpoints, train
+  from ptr_jax import checkpoints, evaluation, selection
   from ptr_jax.data.vocab import TaskVocabulary
 
   grid = np.linspace(-1.0, 1.0, points)
   print("g:", " ".join(f"{g:+.2f}" for g in grid))
   for phase_dir in phase_dirs:
-    with open(os.path.join(phase_dir, "selection.json"), encoding="utf-8") as file:
-      step = json.load(file)["selected_step"]
-    metadata = checkpoints.restore_metadata(phase_dir, step)
-    config = checkpoints.config_from_json(metadata["config"])
+    step, _ = evaluation.selected_step(phase_dir)
+    state, metadata, _ = checkpoints.restore(phase_dir, step=step)
+    trajectories = selection.heldout_trajectories(
+        checkpoints.config_from_json(metadata["config"]),
+        TaskVocabulary.from_dict(metadata["vocab"]))
     agent_config = checkpoints.stored_agent_config(metadata)
-    _, _, heldout = train.load_datasets(config.data, include_prior=False)
-    heldout = train.with_vocabulary(heldout, TaskVocabulary.from_dict(metadata["vocab"]))
-    template = checkpoints.abstract_state(agent_config,
-                                          vocab_size=len(metadata["vocab"]["names"]),
-                                          image_size=int(metadata["image_size"]))
-    state, _, _ = checkpoints.restore(phase_dir, template, step=step)
     for base in ("actor", "demo"):
-      q = gripper_sweep(state, agent_config, heldout.trajectories(), grid, base=base)
+      q = gripper_sweep(state, agent_config, trajectories, grid, base=base)
       q = q - q[:, :1]
       rising = np.mean(np.all(np.diff(q, axis=1) >= 0, axis=1))
       print(f"{phase_dir} step {step}, {base}'s arm: Q(g) - Q(-1) "

@@ -146,9 +146,9 @@ class CheckpointScore:
   (`flip_gripper`): whether the critic knows when to open and close. High while the actor's
   gripper MSE is poor, the actor does not follow its critic there.
   critic_prefers_demo_gripper_approach (CQL only): the same share over the steps of each demo's
-  approach, before its first close command (`approach_steps`), where a one-step "close" costs
-  little (the next step can open again) and an actor held only by its critic is free to close
-  early; None if no demo has such a step. critic_pulls_to_demo (CQL
+  approach, before its first close command (`approach_steps`): high while the actor closes
+  early, the actor does not follow its critic on the approach (`benchmarks/gripper_q.py` looks
+  at Q along the gripper command there); None if no demo has such a step. critic_pulls_to_demo (CQL
   only): the fraction of held-out steps at which the critic's gradient dQ/da at the actor's
   action points toward the demonstrated action (a positive inner product with a_demo -
   a_actor), i.e. where a small step of the actor's update moves it toward the demo. Low while
@@ -507,6 +507,20 @@ def write_selection(out_dir: str, scores: Sequence[CheckpointScore], best: Check
   return record
 
 
+def heldout_trajectories(config, vocab: TaskVocabulary) -> list[Batch]:
+  """The held-out target episodes that `config.data` names, each a Batch of its steps in time
+  order with one-hot tasks of `vocab` (a checkpoint's vocabulary); ValueError if it names
+  none."""
+  from ptr_jax import train  # pylint: disable=import-outside-toplevel
+  _, _, heldout = train.load_datasets(config.data, include_prior=False)
+  if heldout is None:
+    raise ValueError("checkpoint selection needs held-out target episodes: set "
+                     "config.data.heldout_path or config.data.heldout_fraction > 0"
+                     + ("" if config.agent.kind == "cql" else
+                        " (or config.selection.bc_metric='last' for the last checkpoint)"))
+  return train.with_vocabulary(heldout, vocab).trajectories()
+
+
 def run(config, workdir: str, *, progress: bool = True) -> dict:
   """What `launch.select_checkpoint` calls: score every checkpoint of the experiment's last
   phase (<workdir>/finetune if it exists, else <workdir>/pretrain) on the held-out target
@@ -532,15 +546,8 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
     with open(os.path.join(phase_dir, SELECTION_FILE), "w", encoding="utf-8") as file:
       json.dump(record, file, indent=1)
     return record
-  _, _, heldout = train.load_datasets(config.data, include_prior=False)
-  if heldout is None:
-    raise ValueError("checkpoint selection needs held-out target episodes: set "
-                     "config.data.heldout_path or config.data.heldout_fraction > 0"
-                     + ("" if kind == "cql" else
-                        " (or config.selection.bc_metric='last' for the last checkpoint)"))
   vocab = TaskVocabulary.from_dict(checkpoints.restore_metadata(phase_dir, steps[-1])["vocab"])
-  heldout = train.with_vocabulary(heldout, vocab)
-  trajectories = heldout.trajectories()
+  trajectories = heldout_trajectories(config, vocab)
   scores = score_checkpoints(phase_dir, trajectories, steps=steps, progress=progress)
   return write_selection(phase_dir, scores, select_best(scores), kind=kind,
                          demo_actions=[trajectory.actions for trajectory in trajectories])
