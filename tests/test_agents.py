@@ -7,6 +7,7 @@ import pytest
 
 from ptr_jax.agents import bc, common, cql, losses
 from ptr_jax.data.labels import TransitionConfig, label_episode
+from ptr_jax.networks import TanhGaussian
 from ptr_jax.types import Batch
 from tests.conftest import jitted_update, random_batch, tiny_bc_config, tiny_cql_config
 
@@ -62,6 +63,57 @@ def test_actor_bc_weight_adds_the_actors_squared_error_to_the_actor_loss_alone(c
                              rtol=1e-4)
   for term in ("critic", "temperature"):
     np.testing.assert_allclose(float(weighted[term]), float(plain[term]), rtol=1e-6)
+
+
+def test_gripper_choice_takes_the_gripper_out_of_dq_da_and_pulls_it_to_the_critics_pick(
+    cql_setup, batch):
+  """cql.gripper_choice_weight w: the actor's loss gains w * mean_b (tanh(mean_b)_g - g*_b)^2,
+  g* the gripper command in {-1, +1} that the critic ensemble's min values higher at the actor's
+  sampled arm action, and dQ/da no longer reaches the gripper's mean: scaling Q keeps every pick
+  and leaves that gradient as it is, and moves it without the option."""
+  config, state = cql_setup
+  choice_config = tiny_cql_config(**{"cql.gripper_choice_weight": 2.0})
+  _, prepared = cql._prepare(state, batch, config)
+  def terms_of(c, critic_params=state.params["critic"]):
+    params = dict(state.params, critic=critic_params)
+    return cql.loss_terms(params, state, batch, prepared, config=c)
+  (plain, _), (choice, (metrics, _)) = terms_of(config), terms_of(choice_config)
+
+  critic, policy = common.make_critic(config, train=True), common.make_policy(config, 7, train=True)
+  (mean, log_std), _ = common.apply(policy, state.params["policy"], state.batch_stats["policy"],
+                                    prepared.images, batch.states, batch.tasks)
+  actions, _ = TanhGaussian.sample(mean, log_std, prepared.actor_key, 1)
+  def picks(critic_params):
+    embeddings, _ = common.apply(critic, critic_params, state.batch_stats["critic"],
+                                 prepared.images, method=type(critic).encode)
+    q_closed, q_open = np.asarray(cql._decode(
+        critic, critic_params, state.batch_stats["critic"], embeddings, batch.tasks,
+        cql._gripper_choices(actions[0]), None, config)).min(axis=0)
+    return np.where(q_open > q_closed, 1.0, -1.0)
+  chosen = picks(state.params["critic"])
+  expected = 2.0 * np.mean((np.tanh(np.asarray(mean[:, -1], np.float64)) - chosen) ** 2)
+  assert expected > 0.1
+  np.testing.assert_allclose(float(choice["actor"] - plain["actor"]), expected, rtol=1e-4)
+  np.testing.assert_allclose(float(metrics["gripper_choice_open"]), np.mean(chosen > 0))
+  np.testing.assert_allclose(float(metrics["data_gripper_open"]),
+                             np.mean(batch.actions[:, -1] > 0))
+  for term in ("critic", "temperature"):
+    np.testing.assert_allclose(float(choice[term]), float(plain[term]), rtol=1e-6)
+
+  # Scaling every critic's output layer by 1.5 scales Q and dQ/da and keeps every pick.
+  scaled = jax.tree_util.tree_map_with_path(
+      lambda path, x: 1.5 * x if "'q'" in jax.tree_util.keystr(path) else x,
+      state.params["critic"])
+  np.testing.assert_array_equal(picks(scaled), chosen)
+  def gripper_mean_grad(c, critic_params):
+    grads = jax.grad(lambda p: cql.loss_terms(dict(state.params, policy=p, critic=critic_params),
+                                              state, batch, prepared, config=c)[0]["actor"])(
+        state.params["policy"])
+    return float(grads["mean_layer"]["bias"][-1])
+  before, after = (gripper_mean_grad(choice_config, c) for c in (state.params["critic"], scaled))
+  np.testing.assert_allclose(after, before, rtol=1e-5, atol=1e-7)
+  before, after = (gripper_mean_grad(config, c) for c in (state.params["critic"], scaled))
+  assert abs(after - before) > 0.1 * abs(before) > 0
 
 
 @pytest.mark.parametrize("share_encoder", [True, False])

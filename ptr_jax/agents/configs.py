@@ -80,6 +80,10 @@ def cql_config(architecture: str = "resnet34") -> ml_collections.ConfigDict:
                                      # rewards allow (not in PTR: () = off, the default)
       actor_bc_weight=0.0,           # > 0 adds weight * ||tanh(mean) - a_data||^2 to the actor
                                      # loss (TD3+BC-style; not in PTR: off by default)
+      gripper_choice_weight=0.0,     # > 0: the actor's gripper (the last dimension) leaves
+                                     # dQ/da and weight * (tanh(mean) - g*)^2 pulls it to
+                                     # g* = argmax over {-1, +1} of min_i Q at the actor's arm
+                                     # (the data's gripper is binary; not in PTR: off)
       actor_on_critic_embedding=False,  # the actor reads the first critic's image embedding
                                      # through stop_gradient instead of its own encoder (the
                                      # DrQ/SAC-AE layout; not in PTR: off by default)

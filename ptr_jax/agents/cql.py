@@ -38,6 +38,12 @@ def _target_entropy(config, action_dim: int) -> float:
   return config.target_entropy or -float(action_dim)
 
 
+def _gripper_choices(actions):
+  """(B, A) actions -> (2, B, A): each with its gripper command (the last dimension, the
+  data's only values: -1 closed, +1 open) set to closed, then to open."""
+  return jnp.stack([actions.at[:, -1].set(g) for g in (-1.0, 1.0)])
+
+
 def _cql_active(config) -> bool:
   # No dead losses: with alpha = 0 and no Lagrange tuning the CQL samples are never drawn.
   return config.cql.lagrange or config.cql.alpha > 0
@@ -220,16 +226,26 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
 
   # Actor: the critic is fixed (stop_gradient on its params and on the embedding of s).
   actions, log_probs = TanhGaussian.sample(mean, log_std, p.actor_key, 1)
-  q_actor = _decode(critic, jax.lax.stop_gradient(params["critic"]), stats["critic"],
-                    jax.lax.stop_gradient(embeddings), batch.tasks, actions, critic_states,
-                    config)[:, 0]
-  temperature = jnp.exp(params["temperature"])
   deterministic = TanhGaussian.mode(mean)  # the action PTR evaluates
   actor_bc = losses.weighted_mse(deterministic, batch.actions, jnp.ones((batch_size,)))
+  choice = cql.gripper_choice_weight > 0
+  if choice:  # the gripper leaves dQ/da: the critic picks it over {-1, +1} at the actor's arm
+    actions = actions.at[..., -1].set(jax.lax.stop_gradient(actions[..., -1]))
+    actions = jnp.concatenate([actions, _gripper_choices(jax.lax.stop_gradient(actions[0]))])
+  q_actor = _decode(critic, jax.lax.stop_gradient(params["critic"]), stats["critic"],
+                    jax.lax.stop_gradient(embeddings), batch.tasks, actions, critic_states,
+                    config)
+  actor = cql.actor_bc_weight * actor_bc
+  if choice:
+    q_closed, q_open = q_actor[:, 1:].min(axis=0)
+    chosen = jnp.where(q_open > q_closed, 1.0, -1.0)
+    actor += cql.gripper_choice_weight * jnp.mean((deterministic[:, -1] - chosen) ** 2)
+  q_actor = q_actor[:, 0]
+  temperature = jnp.exp(params["temperature"])
   terms = dict(
       critic=critic_loss,
       actor=(losses.actor_loss(q_actor, log_probs[0], jax.lax.stop_gradient(temperature))
-             + cql.actor_bc_weight * actor_bc),
+             + actor),
       temperature=losses.temperature_loss(params["temperature"], log_probs[0],
                                           _target_entropy(config, action_dim)))
   if cql.lagrange:
@@ -241,6 +257,9 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
                  actor_at_bound=_at_bound(deterministic), data_at_bound=_at_bound(batch.actions),
                  temperature=temperature, alpha=p.alpha,
                  target_q=p.target_q.mean(), reward=batch.rewards.mean())
+  if choice:  # how often the critic picks "open" at the actor's arm, beside the data's share
+    metrics.update(gripper_choice_open=(chosen > 0).mean(),
+                   data_gripper_open=(batch.actions[:, -1] > 0).mean())
   if _cql_active(config):
     metrics.update(q_uniform=q_all[:, 1:1 + num_samples].mean(),
                    q_policy=q_all[:, 1 + num_samples:1 + 2 * num_samples].mean())
