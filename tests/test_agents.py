@@ -65,6 +65,28 @@ def test_actor_bc_weight_adds_the_actors_squared_error_to_the_actor_loss_alone(c
     np.testing.assert_allclose(float(weighted[term]), float(plain[term]), rtol=1e-6)
 
 
+def test_uniform_gripper_samples_draw_the_penalty_samples_gripper_from_u_minus1_1():
+  """cql.uniform_gripper_samples: the CQL penalty's policy samples keep the policy's arm and its
+  log-density but draw the gripper uniformly from [-1, 1] (density 1/2), whatever the policy's
+  gripper; without the option the gripper is the policy's."""
+  batch_size, num_samples = 16, 256
+  mean = jnp.concatenate([jnp.linspace(-1.0, 1.0, 6 * batch_size).reshape(batch_size, 6),
+                          jnp.full((batch_size, 1), 4.0)], -1)  # the policy's gripper: open
+  log_std = jnp.full((batch_size, 7), -1.0)
+  key = jax.random.key(3)
+  plain = cql._penalty_samples(mean, log_std, key, num_samples, tiny_cql_config())
+  actions, log_probs = cql._penalty_samples(
+      mean, log_std, key, num_samples, tiny_cql_config(**{"cql.uniform_gripper_samples": True}))
+  assert actions.shape == plain[0].shape and log_probs.shape == plain[1].shape
+  assert float(plain[0][..., -1].min()) > 0.9
+  gripper = np.asarray(actions[..., -1])
+  assert gripper.min() >= -1.0 and gripper.max() <= 1.0
+  assert 0.4 < np.mean(gripper < 0) < 0.6 and 0.4 < np.mean(np.abs(gripper) < 0.5) < 0.6
+  arm_log_probs = TanhGaussian.log_prob(mean[:, :-1], log_std[:, :-1], actions[..., :-1])
+  np.testing.assert_allclose(np.asarray(log_probs), np.asarray(arm_log_probs) - np.log(2.0),
+                             rtol=1e-4, atol=1e-3)
+
+
 def test_gripper_choice_takes_the_gripper_out_of_dq_da_and_pulls_it_to_the_critics_pick(
     cql_setup, batch):
   """cql.gripper_choice_weight w: the actor's loss gains w * mean_b (tanh(mean_b)_g - g*_b)^2,
@@ -294,15 +316,19 @@ def test_same_seed_same_result_and_no_nans(batch):
 
 
 def test_config_variants_train_together(batch):
-  """bf16 compute, the shared critic encoder, BatchNorm, policy samples at s', the entropy
-  backup and the Lagrange-tuned alpha in one update (one compile for all of them)."""
+  """bf16 compute, the shared critic encoder, BatchNorm, policy samples at s' (with the
+  penalty's gripper drawn uniformly), the entropy backup, the Lagrange-tuned alpha and the
+  critic's gripper choice in one update (one compile for all of them)."""
   config = tiny_cql_config(**{"compute_dtype": "bfloat16", "critic.share_encoder": True,
                               "encoder.norm": "batch", "cql.sample_next_actions": True,
+                              "cql.uniform_gripper_samples": True,
+                              "cql.gripper_choice_weight": 1.0,
                               "cql.backup": "entropy", "cql.lagrange": True})
   state = cql.create(config, jax.random.key(0), batch)
   new_state, metrics = jitted_update(cql, config)(state, batch)
   assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new_state.params))  # bf16 compute
   assert np.isfinite(float(metrics["critic_loss"])) and np.isfinite(float(metrics["alpha"]))
+  assert 0.0 <= float(metrics["gripper_choice_open"]) <= 1.0
   np.testing.assert_allclose(float(metrics["alpha"]), np.exp(float(state.params["lagrange"])))
   assert float(new_state.params["lagrange"]) != float(state.params["lagrange"])  # alpha is tuned
   assert not _tree_equal(new_state.batch_stats["critic"], state.batch_stats["critic"])

@@ -80,6 +80,8 @@ def cql_config(architecture: str = "resnet34") -> ml_collections.ConfigDict:
                                      # rewards allow (not in PTR: () = off, the default)
       actor_bc_weight=0.0,           # > 0 adds weight * ||tanh(mean) - a_data||^2 to the actor
                                      # loss (TD3+BC-style; not in PTR: off by default)
+      uniform_gripper_samples=False,  # the penalty's policy samples draw the gripper uniformly
+                                     # from [-1, 1], not from the policy (not in PTR: off)
       gripper_choice_weight=0.0,     # > 0: the actor's gripper (the last dimension) leaves
                                      # dQ/da and weight * (tanh(mean) - g*)^2 pulls it to
                                      # g* = argmax over {-1, +1} of min_i Q at the actor's arm

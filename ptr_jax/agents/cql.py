@@ -44,6 +44,19 @@ def _gripper_choices(actions):
   return jnp.stack([actions.at[:, -1].set(g) for g in (-1.0, 1.0)])
 
 
+def _penalty_samples(mean, log_std, key, num_samples: int, config):
+  """The CQL penalty's policy samples (S, B, A) and their proposal log-densities (S, B). With
+  `cql.uniform_gripper_samples` the gripper command (the last dimension) is drawn uniformly from
+  [-1, 1] instead of from the policy, its density 1/2, so that the penalty does not concentrate
+  at the actor's own gripper command."""
+  if not config.cql.uniform_gripper_samples:
+    return TanhGaussian.sample(mean, log_std, key, num_samples)
+  arm_key, gripper_key = jax.random.split(key)
+  arm, arm_log_probs = TanhGaussian.sample(mean[:, :-1], log_std[:, :-1], arm_key, num_samples)
+  gripper = jax.random.uniform(gripper_key, arm.shape[:-1] + (1,), minval=-1.0, maxval=1.0)
+  return jnp.concatenate([arm, gripper], -1), arm_log_probs - jnp.log(2.0)
+
+
 def _cql_active(config) -> bool:
   # No dead losses: with alpha = 0 and no Lagrange tuning the CQL samples are never drawn.
   return config.cql.lagrange or config.cql.alpha > 0
@@ -204,12 +217,12 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
   if _cql_active(config):
     uniform = jax.random.uniform(p.uniform_key, (num_samples, batch_size, action_dim),
                                  minval=-1.0, maxval=1.0)
-    policy_actions, policy_log_probs = TanhGaussian.sample(
-        *jax.lax.stop_gradient((mean, log_std)), p.policy_sample_key, num_samples)
+    policy_actions, policy_log_probs = _penalty_samples(
+        *jax.lax.stop_gradient((mean, log_std)), p.policy_sample_key, num_samples, config)
     groups += [uniform, policy_actions]
     if cql.sample_next_actions:  # pi(.|s') samples scored at s [reference CQL]
-      extra, extra_log_probs = TanhGaussian.sample(p.next_mean, p.next_log_std,
-                                                   p.next_sample_key, num_samples)
+      extra, extra_log_probs = _penalty_samples(p.next_mean, p.next_log_std, p.next_sample_key,
+                                                num_samples, config)
       groups.append(extra)
       policy_log_probs = jnp.concatenate([policy_log_probs, extra_log_probs], axis=0)
   q_all = _decode(critic, params["critic"], stats["critic"], embeddings, batch.tasks,
