@@ -248,17 +248,17 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
   q_actor = _decode(critic, jax.lax.stop_gradient(params["critic"]), stats["critic"],
                     jax.lax.stop_gradient(embeddings), batch.tasks, actions, critic_states,
                     config)
-  actor = cql.actor_bc_weight * actor_bc
+  actor_terms = cql.actor_bc_weight * actor_bc  # beside SAC's: the BC anchor, the choice
   if choice:
     q_closed, q_open = q_actor[:, 1:].min(axis=0)
     chosen = jnp.where(q_open > q_closed, 1.0, -1.0)
-    actor += cql.gripper_choice_weight * jnp.mean((deterministic[:, -1] - chosen) ** 2)
+    actor_terms += cql.gripper_choice_weight * jnp.mean((deterministic[:, -1] - chosen) ** 2)
   q_actor = q_actor[:, 0]
   temperature = jnp.exp(params["temperature"])
   terms = dict(
       critic=critic_loss,
       actor=(losses.actor_loss(q_actor, log_probs[0], jax.lax.stop_gradient(temperature))
-             + actor),
+             + actor_terms),
       temperature=losses.temperature_loss(params["temperature"], log_probs[0],
                                           _target_entropy(config, action_dim)))
   if cql.lagrange:
