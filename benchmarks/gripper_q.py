@@ -1,12 +1,12 @@
 r"""Q along the gripper command on the held-out demos' approach: is there a valley between
 "closed" and "open" that the actor's gradient ascent cannot cross?
 
-For each run's selected checkpoint (selection.json, else the latest) and each step of the held-out demos'
-approach (before their first close, `selection.approach_steps`), the critic's ensemble minimum
-Q(s, a) with a's gripper command (the last, normalised dimension) set to each of --points
-values from -1 (closed) to +1 (open), a being the actor's deterministic action or the demo's;
-prints the mean over those steps of Q(g) - Q(-1), and the share of steps at which Q rises
-monotonically from -1 to +1.
+For each run's selected checkpoint (selection.json, else the latest) and each step of the
+held-out demos' approach (before their first close, `selection.approach_steps`), the critic's
+ensemble minimum Q(s, a) with a's gripper command (the last, normalised dimension) set to each
+of 9 evenly spaced values from -1 (closed) to +1 (open), a being the actor's deterministic
+action or the demo's; prints the mean over those steps of Q(g) - Q(-1), and the share of steps
+at which Q rises monotonically from -1 to +1.
 
   python -m benchmarks.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs]
 """
@@ -34,13 +34,9 @@ def gripper_sweep(state, agent_config, trajectories, grid, *, base: str) -> np.n
                              trajectory.tasks[index])
     actions = (np.asarray(cql.sample_actions(state, images, states, tasks, config=agent_config))
                if base == "actor" else np.asarray(trajectory.actions[index]))
-    values = []
-    for g in grid:
-      swept = actions.copy()
-      swept[:, -1] = g
-      values.append(np.asarray(cql.q_values(state, images, states, tasks, swept,
-                                            config=agent_config)).min(axis=0))
-    rows.append(np.stack(values, axis=-1))
+    q = cql.q_values(state, images, states, tasks, cql.with_gripper(actions, grid),
+                     config=agent_config)  # one encoding of the images for the whole grid
+    rows.append(np.asarray(q).min(axis=0).T)
   return np.concatenate(rows)
 
 

@@ -110,7 +110,7 @@ def test_gripper_choice_takes_the_gripper_out_of_dq_da_and_pulls_it_to_the_criti
                                  prepared.images, method=type(critic).encode)
     q_closed, q_open = np.asarray(cql._decode(
         critic, critic_params, state.batch_stats["critic"], embeddings, batch.tasks,
-        cql._gripper_choices(actions[0]), None, config)).min(axis=0)
+        cql.with_gripper(actions[0], (-1.0, 1.0)), None, config)).min(axis=0)
     return np.where(q_open > q_closed, 1.0, -1.0)
   chosen = picks(state.params["critic"])
   expected = 2.0 * np.mean((np.tanh(np.asarray(mean[:, -1], np.float64)) - chosen) ** 2)

@@ -38,10 +38,10 @@ def _target_entropy(config, action_dim: int) -> float:
   return config.target_entropy or -float(action_dim)
 
 
-def _gripper_choices(actions):
-  """(B, A) actions -> (2, B, A): each with its gripper command (the last dimension, the
-  data's only values: -1 closed, +1 open) set to closed, then to open."""
-  return jnp.stack([actions.at[:, -1].set(g) for g in (-1.0, 1.0)])
+def with_gripper(actions, commands):
+  """(B, A) actions -> (len(commands), B, A): the actions with their gripper command (the last
+  dimension: -1 closed, +1 open, the data's only values) set to each of `commands`."""
+  return jnp.stack([jnp.asarray(actions).at[:, -1].set(g) for g in commands])
 
 
 def _penalty_samples(mean, log_std, key, num_samples: int, config):
@@ -244,7 +244,7 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
   choice = cql.gripper_choice_weight > 0
   if choice:  # the gripper leaves dQ/da: the critic picks it over {-1, +1} at the actor's arm
     actions = actions.at[..., -1].set(jax.lax.stop_gradient(actions[..., -1]))
-    actions = jnp.concatenate([actions, _gripper_choices(jax.lax.stop_gradient(actions[0]))])
+    actions = jnp.concatenate([actions, with_gripper(jax.lax.stop_gradient(actions[0]), (-1.0, 1.0))])
   q_actor = _decode(critic, jax.lax.stop_gradient(params["critic"]), stats["critic"],
                     jax.lax.stop_gradient(embeddings), batch.tasks, actions, critic_states,
                     config)
