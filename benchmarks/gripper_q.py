@@ -1,51 +1,95 @@
-r"""Q along the gripper command on the held-out demos' approach: is there a valley between
-"closed" and "open" that the actor's gradient ascent cannot cross?
+r"""Q along the gripper command, and along the segment from the actor's action to the demo's, on
+the held-out demos: is there a valley that the actor's gradient ascent cannot cross?
 
-For each run's selected checkpoint (selection.json, else the latest) and each step of the
-held-out demos' approach (before their first close, `selection.approach_steps`), the critic's
-ensemble minimum Q(s, a) with a's gripper command (the last, normalised dimension) set to each
-of 9 evenly spaced values from -1 (closed) to +1 (open), a being the actor's deterministic
-action or the demo's; prints the mean over those steps of Q(g) - Q(-1), and the share of steps
-at which Q rises monotonically from -1 to +1.
+For each run's selected checkpoint (selection.json, else the latest), the critic's ensemble
+minimum Q(s, a):
+- at each step of the held-out demos' approach (before their first close,
+  `selection.approach_steps`), with a's gripper command (the last, normalised dimension) set to
+  each of 9 evenly spaced values from -1 (closed) to +1 (open), a being the actor's deterministic
+  action or the demo's; prints the mean over those steps of Q(g) - Q(-1), and the share of steps
+  at which Q rises monotonically from -1 to +1;
+- at each held-out step (and on the approach alone), at a = (1 - l) a_actor + l a_demo for 9
+  evenly spaced l from 0 (the actor's action) to 1 (the demo's); prints the mean of Q(l) - Q(0),
+  the share of steps where the critic prefers the demo's action (Q(1) > Q(0)) and, of those, the
+  share where Q rises monotonically along the segment (which dQ/da could climb) and the mean
+  depth of the dip below Q(0) on the way.
 
   python -m benchmarks.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs]
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 
 import numpy as np
 
 
-def gripper_sweep(state, agent_config, trajectories, grid, *, base: str) -> np.ndarray:
-  """(steps, len(grid)) min-ensemble Q on the approach steps of `trajectories`, the action's
-  gripper set to each grid value; base "actor" (the deterministic action) or "demo"."""
+def _sweep(state, agent_config, trajectories, actions_along, *, approach: bool) -> np.ndarray:
+  """(steps, S) min-ensemble Q over the held-out steps (approach: only those before each demo's
+  first close), `actions_along(actor, demo)` giving the (S, B, A) actions scored at B steps."""
   from ptr_jax import selection
   from ptr_jax.agents import cql
 
+  demo_actions = [t.actions for t in trajectories]
+  masks = (selection.approach_steps(demo_actions) if approach
+           else [np.ones(len(a), bool) for a in demo_actions])
   rows = []
-  for trajectory, mask in zip(trajectories,
-                              selection.approach_steps([t.actions for t in trajectories])):
+  for trajectory, mask in zip(trajectories, masks):
     index = np.nonzero(mask)[0]
     if not len(index):
       continue
     images, states, tasks = (trajectory.images[index], trajectory.states[index],
                              trajectory.tasks[index])
-    actions = (np.asarray(cql.sample_actions(state, images, states, tasks, config=agent_config))
-               if base == "actor" else np.asarray(trajectory.actions[index]))
-    q = cql.q_values(state, images, states, tasks, cql.with_gripper(actions, grid),
-                     config=agent_config)  # one encoding of the images for the whole grid
+    actor = np.asarray(cql.sample_actions(state, images, states, tasks, config=agent_config))
+    q = cql.q_values(state, images, states, tasks,
+                     actions_along(actor, np.asarray(trajectory.actions[index])),
+                     config=agent_config)  # one encoding of the images for all S action sets
     rows.append(np.asarray(q).min(axis=0).T)
   return np.concatenate(rows)
+
+
+def gripper_sweep(state, agent_config, trajectories, grid, *, base: str) -> np.ndarray:
+  """(steps, len(grid)) min-ensemble Q on the approach steps of `trajectories`, the action's
+  gripper set to each grid value; base "actor" (the deterministic action) or "demo"."""
+  from ptr_jax.agents import cql
+
+  return _sweep(state, agent_config, trajectories,
+                lambda actor, demo: cql.with_gripper(actor if base == "actor" else demo, grid),
+                approach=True)
+
+
+def line_sweep(state, agent_config, trajectories, weights, *, approach: bool,
+               demo_gripper: bool = False) -> np.ndarray:
+  """(steps, len(weights)) min-ensemble Q at (1 - l) a_actor + l a_demo for each l in `weights`,
+  at every step of `trajectories` (approach: only the steps before each demo's first close);
+  demo_gripper: the actor's action takes the demo's gripper command, so only the arm moves."""
+  def path(actor, demo):
+    if demo_gripper:
+      actor = np.concatenate([actor[:, :-1], demo[:, -1:]], axis=1)
+    return np.stack([(1.0 - w) * actor + w * demo for w in weights])
+
+  return _sweep(state, agent_config, trajectories, path, approach=approach)
+
+
+def line_summary(q: np.ndarray) -> dict:
+  """From line_sweep's rows: the mean Q(l) - Q(0), the share of steps preferring the demo's
+  action, and among those the share rising monotonically and the mean dip below Q(0)."""
+  q = q - q[:, :1]
+  prefers = q[:, -1] > 0
+  rising = np.all(np.diff(q, axis=1) >= 0, axis=1)
+  dip = q.min(axis=1)
+  return {"mean": q.mean(axis=0), "prefers_demo": float(prefers.mean()),
+          "rising_where_preferred": float(rising[prefers].mean()) if prefers.any() else float("nan"),
+          "dip_where_preferred": float(dip[prefers].mean()) if prefers.any() else float("nan")}
 
 
 def main(phase_dirs, points: int = 9):
   from ptr_jax import checkpoints, evaluation, selection
   from ptr_jax.data.vocab import TaskVocabulary
 
-  grid = np.linspace(-1.0, 1.0, points)
-  print("g:", " ".join(f"{g:+.2f}" for g in grid))
+  grid, weights = np.linspace(-1.0, 1.0, points), np.linspace(0.0, 1.0, points)
+  print("g:", " ".join(f"{g:+.2f}" for g in grid), "| l:", " ".join(f"{w:.3f}" for w in weights))
   for phase_dir in phase_dirs:
     step, _ = evaluation.selected_step(phase_dir)
     state, metadata, _ = checkpoints.restore(phase_dir, step=step)
@@ -59,6 +103,14 @@ def main(phase_dirs, points: int = 9):
       rising = np.mean(np.all(np.diff(q, axis=1) >= 0, axis=1))
       print(f"{phase_dir} step {step}, {base}'s arm: Q(g) - Q(-1) "
             + " ".join(f"{v:+.2f}" for v in q.mean(axis=0)) + f"; rising at {rising:.0%}")
+    for approach, demo_gripper in itertools.product((False, True), (False, True)):
+      line = line_summary(line_sweep(state, agent_config, trajectories, weights,
+                                     approach=approach, demo_gripper=demo_gripper))
+      print(f"{phase_dir} step {step}, actor -> demo ({'approach' if approach else 'all steps'}"
+            f"{', the demo gripper' if demo_gripper else ''}): "
+            "Q(l) - Q(0) " + " ".join(f"{v:+.2f}" for v in line["mean"])
+            + f"; prefers demo at {line['prefers_demo']:.0%}, of those rising at "
+            f"{line['rising_where_preferred']:.0%}, dip {line['dip_where_preferred']:+.2f}")
 
 
 if __name__ == "__main__":

@@ -246,3 +246,45 @@ def test_gripper_sweep_sets_only_the_gripper_on_the_approach_steps(tmp_path):
     assert swept[0, column] == pytest.approx(float(expected[0]), rel=1e-5, abs=1e-5)
   actor = gripper_q.gripper_sweep(state, config, trajectories, grid, base="actor")
   assert actor.shape == swept.shape and not np.allclose(actor, swept)  # the actor's arm differs
+
+
+def test_line_sweep_runs_from_the_actors_action_to_the_demos(tmp_path):
+  from benchmarks import gripper_q
+
+  config = tiny_cql_config()
+  trajectories, states = _heldout_and_checkpoints(tmp_path, cql, config, "critic", ((5, 1.0),))
+  state = states[5]
+  weights = np.array([0.0, 0.5, 1.0])
+  swept = gripper_q.line_sweep(state, config, trajectories, weights, approach=False)
+  assert swept.shape == (sum(len(t.actions) for t in trajectories), 3)
+  t = trajectories[1]  # its rows follow the first trajectory's
+  step = len(trajectories[0].actions) + 2
+  actor = np.asarray(cql.sample_actions(state, t.images[2:3], t.states[2:3], t.tasks[2:3],
+                                        config=config))
+  for column, action in enumerate((actor, (actor + t.actions[2:3]) / 2, t.actions[2:3])):
+    expected = cql.q_values(state, t.images[2:3], t.states[2:3], t.tasks[2:3], action,
+                            config=config).min(axis=0)
+    assert swept[step, column] == pytest.approx(float(expected[0]), rel=1e-5, abs=1e-5)
+  masks = selection.approach_steps([t.actions for t in trajectories])
+  approach = gripper_q.line_sweep(state, config, trajectories, weights, approach=True)
+  assert approach.shape == (sum(int(mask.sum()) for mask in masks), 3)
+  arm_only = gripper_q.line_sweep(state, config, trajectories, weights, approach=False,
+                                  demo_gripper=True)
+  start = np.concatenate([actor[:, :-1], t.actions[2:3, -1:]], axis=1)  # the demo's gripper
+  expected = cql.q_values(state, t.images[2:3], t.states[2:3], t.tasks[2:3], start,
+                          config=config).min(axis=0)
+  assert arm_only[step, 0] == pytest.approx(float(expected[0]), rel=1e-5, abs=1e-5)
+  np.testing.assert_allclose(arm_only[:, -1], swept[:, -1], rtol=1e-5, atol=1e-5)  # the demo's
+
+
+def test_line_summary_counts_the_steps_that_prefer_the_demo_and_their_dips():
+  from benchmarks import gripper_q
+
+  q = np.array([[0.0, -2.0, 1.0],    # prefers the demo, dips 2 below Q(0) on the way
+                [1.0, 2.0, 3.0],     # prefers the demo, rises all the way
+                [5.0, 4.0, 3.0]])    # prefers the actor
+  summary = gripper_q.line_summary(q)
+  np.testing.assert_allclose(summary["mean"], [0.0, -2.0 / 3.0, 1.0 / 3.0])  # Q(l) - Q(0)
+  assert summary["prefers_demo"] == pytest.approx(2 / 3)
+  assert summary["rising_where_preferred"] == pytest.approx(0.5)
+  assert summary["dip_where_preferred"] == pytest.approx(-1.0)
