@@ -1,18 +1,23 @@
 r"""Q along the gripper command, and along the segment from the actor's action to the demo's, on
-the held-out demos: is there a valley that the actor's gradient ascent cannot cross?
+the held-out demos: is there a valley that the actor's gradient ascent cannot cross, and when
+does the critic's gripper preference switch?
 
-For each run's selected checkpoint (selection.json, else the latest), the critic's ensemble
+For each run's selected checkpoint (selection.json, else the latest), with the critic's ensemble
 minimum Q(s, a):
 - at each step of the held-out demos' approach (before their first close,
-  `selection.approach_steps`), with a's gripper command (the last, normalised dimension) set to
+  `selection.approach_steps`), Q with a's gripper command (the last, normalised dimension) set to
   each of 9 evenly spaced values from -1 (closed) to +1 (open), a being the actor's deterministic
   action or the demo's; prints the mean over those steps of Q(g) - Q(-1), and the share of steps
   at which Q rises monotonically from -1 to +1;
-- at each held-out step (and on the approach alone), at a = (1 - l) a_actor + l a_demo for 9
+- at each held-out step (and on the approach alone), Q at a = (1 - l) a_actor + l a_demo for 9
   evenly spaced l from 0 (the actor's action) to 1 (the demo's); prints the mean of Q(l) - Q(0),
   the share of steps where the critic prefers the demo's action (Q(1) > Q(0)) and, of those, the
   share where Q rises monotonically along the segment (which dQ/da could climb) and the mean
-  depth of the dip below Q(0) on the way.
+  depth of the dip below Q(0) on the way; each also with the actor's gripper command replaced by
+  the demo's, so that only the arm moves;
+- along each held-out demo, the gripper command of the actor and the critic's choice between
+  closed and open at the actor's and at the demo's arm action: by how many steps each runs ahead
+  of the demo's command (`gripper_lead`).
 
   python -m benchmarks.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs]
 """
@@ -25,16 +30,15 @@ import sys
 import numpy as np
 
 
-def _sweep(state, agent_config, trajectories, actions_along, *, approach: bool) -> np.ndarray:
-  """(steps, S) min-ensemble Q over the held-out steps (approach: only those before each demo's
-  first close), `actions_along(actor, demo)` giving the (S, B, A) actions scored at B steps."""
+def _steps(state, agent_config, trajectories, *, approach: bool):
+  """Per held-out trajectory (approach: only its steps before the demo's first close; skipped if
+  none): (images, states, tasks, the actor's deterministic actions, the demo's actions)."""
   from ptr_jax import selection
   from ptr_jax.agents import cql
 
   demo_actions = [t.actions for t in trajectories]
   masks = (selection.approach_steps(demo_actions) if approach
            else [np.ones(len(a), bool) for a in demo_actions])
-  rows = []
   for trajectory, mask in zip(trajectories, masks):
     index = np.nonzero(mask)[0]
     if not len(index):
@@ -42,11 +46,60 @@ def _sweep(state, agent_config, trajectories, actions_along, *, approach: bool) 
     images, states, tasks = (trajectory.images[index], trajectory.states[index],
                              trajectory.tasks[index])
     actor = np.asarray(cql.sample_actions(state, images, states, tasks, config=agent_config))
-    q = cql.q_values(state, images, states, tasks,
-                     actions_along(actor, np.asarray(trajectory.actions[index])),
-                     config=agent_config)  # one encoding of the images for all S action sets
-    rows.append(np.asarray(q).min(axis=0).T)
-  return np.concatenate(rows)
+    yield images, states, tasks, actor, np.asarray(trajectory.actions[index])
+
+
+def _min_q(state, agent_config, images, states, tasks, actions) -> np.ndarray:
+  """(B, S) ensemble-minimum Q of S action sets (S, B, A), from one encoding of the images."""
+  from ptr_jax.agents import cql
+
+  q = cql.q_values(state, images, states, tasks, actions, config=agent_config)
+  return np.asarray(q).min(axis=0).T
+
+
+def _sweep(state, agent_config, trajectories, actions_along, *, approach: bool) -> np.ndarray:
+  """(steps, S) min-ensemble Q over the held-out steps, `actions_along(actor, demo)` giving the
+  (S, B, A) actions scored at a trajectory's B steps."""
+  return np.concatenate([_min_q(state, agent_config, images, states, tasks,
+                                actions_along(actor, demo))
+                         for images, states, tasks, actor, demo in
+                         _steps(state, agent_config, trajectories, approach=approach)])
+
+
+def gripper_commands(state, agent_config, trajectories) -> dict:
+  """Per held-out trajectory, (T,) booleans "open" at every step: the demo's command, the actor's,
+  and the critic's choice between closed and open at the actor's and at the demo's arm action."""
+  from ptr_jax.agents import cql
+
+  commands = {"demo": [], "actor": [], "critic at the actor's arm": [],
+              "critic at the demo's arm": []}
+  for images, states, tasks, actor, demo in _steps(state, agent_config, trajectories,
+                                                   approach=False):
+    q = _min_q(state, agent_config, images, states, tasks,
+               np.concatenate([cql.with_gripper(actor, [-1.0, 1.0]),
+                               cql.with_gripper(demo, [-1.0, 1.0])]))
+    commands["demo"].append(demo[:, -1] > 0)
+    commands["actor"].append(actor[:, -1] > 0)
+    commands["critic at the actor's arm"].append(q[:, 1] > q[:, 0])
+    commands["critic at the demo's arm"].append(q[:, 3] > q[:, 2])
+  return commands
+
+
+def gripper_lead(commands, demo_commands, max_shift: int = 15) -> tuple[int, float, float]:
+  """How far ahead of the demos a gripper command runs: the shift k in [-max_shift, max_shift]
+  at which `commands` at step t agree best with the demo's at t + k (the mean over trajectories
+  of the agreeing share of their overlapping steps); returns (k, agreement at k, agreement at 0).
+  k > 0: the command switches k steps before the demo's."""
+  agreement = {}
+  for shift in range(-max_shift, max_shift + 1):
+    shares = []
+    for command, demo in zip(commands, demo_commands):
+      lo, hi = max(0, -shift), min(len(demo), len(demo) - shift)
+      if hi > lo:
+        shares.append(np.mean(np.asarray(command)[lo:hi] == np.asarray(demo)[lo + shift:hi + shift]))
+    agreement[shift] = float(np.mean(shares))
+  best = max(agreement, key=lambda k: (agreement[k], -abs(k)))
+  return best, agreement[best], agreement[0]
 
 
 def gripper_sweep(state, agent_config, trajectories, grid, *, base: str) -> np.ndarray:
@@ -111,6 +164,11 @@ def main(phase_dirs, points: int = 9):
             "Q(l) - Q(0) " + " ".join(f"{v:+.2f}" for v in line["mean"])
             + f"; prefers demo at {line['prefers_demo']:.0%}, of those rising at "
             f"{line['rising_where_preferred']:.0%}, dip {line['dip_where_preferred']:+.2f}")
+    commands = gripper_commands(state, agent_config, trajectories)
+    for name in ("actor", "critic at the actor's arm", "critic at the demo's arm"):
+      shift, best, at_zero = gripper_lead(commands[name], commands["demo"])
+      print(f"{phase_dir} step {step}, the gripper of the {name} leads the demo's by {shift:+d} "
+            f"steps (agrees at {best:.0%}; at 0: {at_zero:.0%})")
 
 
 if __name__ == "__main__":

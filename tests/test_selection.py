@@ -288,3 +288,33 @@ def test_line_summary_counts_the_steps_that_prefer_the_demo_and_their_dips():
   assert summary["prefers_demo"] == pytest.approx(2 / 3)
   assert summary["rising_where_preferred"] == pytest.approx(0.5)
   assert summary["dip_where_preferred"] == pytest.approx(-1.0)
+
+
+def test_gripper_lead_finds_the_shift_of_a_command_that_switches_early():
+  from benchmarks import gripper_q
+
+  demos = [np.repeat([True, False, True], [8, 14, 10]), np.repeat([True, False], [6, 20])]
+  early = [np.concatenate([demo[3:], np.repeat(demo[-1:], 3)]) for demo in demos]  # 3 ahead
+  shift, best, at_zero = gripper_q.gripper_lead(early, demos)
+  assert shift == 3 and best == pytest.approx(1.0) and at_zero < 1.0
+  assert gripper_q.gripper_lead(demos, demos) == (0, 1.0, 1.0)
+  late = [np.concatenate([np.repeat(demo[:1], 2), demo[:-2]]) for demo in demos]
+  assert gripper_q.gripper_lead(late, demos)[0] == -2
+
+
+def test_gripper_commands_are_the_critics_choice_at_each_arm(tmp_path):
+  from benchmarks import gripper_q
+
+  config = tiny_cql_config()
+  trajectories, states = _heldout_and_checkpoints(tmp_path, cql, config, "critic", ((5, 1.0),))
+  state = states[5]
+  commands = gripper_q.gripper_commands(state, config, trajectories)
+  assert [len(c) for c in commands["actor"]] == [len(t.actions) for t in trajectories]
+  t = trajectories[1]
+  np.testing.assert_array_equal(commands["demo"][1], np.asarray(t.actions)[:, -1] > 0)
+  actor = np.asarray(cql.sample_actions(state, t.images, t.states, t.tasks, config=config))
+  np.testing.assert_array_equal(commands["actor"][1], actor[:, -1] > 0)
+  for name, arm in (("critic at the actor's arm", actor), ("critic at the demo's arm", t.actions)):
+    q = cql.q_values(state, t.images, t.states, t.tasks, cql.with_gripper(arm, [-1.0, 1.0]),
+                     config=config).min(axis=0)
+    np.testing.assert_array_equal(commands[name][1], np.asarray(q[1] > q[0]))
