@@ -2,6 +2,8 @@
 # bin_sort_100), then train, select and evaluate the table methods in METHODS (default ptr) for
 # SEEDS, one process per method running at the same time on the card, each with its seeds as one
 # seed-vmapped update (VMAP=True).
+# BUDGET: seconds for the whole call from here (default 480), the data generation included: the
+# training processes get what the generation leaves, so that the archives below still come back.
 # EXTRA: more --config flags for every process (with TABLE_DIR, another folder than
 # runs/device_table, for a variant outside the table); SIZE=smoke with TABLE=table,smoke checks the
 # script on a CPU. Each method's workdir comes back as
@@ -14,7 +16,9 @@
 # checkpoint is ~340 MiB; 3 seeds keep 12 each): once all seeds of a method have finished, its
 # checkpoints are deleted, except those of the methods in KEEP (default "ptr bc_finetune": AW-BC
 # reads PTR's, and the every-checkpoint evaluation of the selection score reads both).
+START=$SECONDS
 source benchmarks/device/sim_data.sh
+LEFT=$(( ${BUDGET:-480} - (SECONDS - START) ))
 STEP_FLAGS=${STEPS:+--config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+}}
 METHOD_LIST=$(echo ${METHODS:-ptr} | tr ',' ' ')
 N=$(echo $METHOD_LIST | wc -w)
@@ -23,7 +27,7 @@ W=$(realpath -m ${TABLE_DIR:-runs/device_table$([ $SUITE = bin_sort ] || echo _$
 for M in $METHOD_LIST; do
   mkdir -p $W/$M
   [ $M = awbc ] && ln -sfn ../ptr/ptr $W/awbc/ptr
-  timeout ${BUDGET:-480} python3 -m launch.reproduce \
+  timeout $LEFT python3 -m launch.reproduce \
     --config=experiments/configs/ptr_sim.py:${TABLE:-table},$SUITE --workdir=$W/$M \
     --config.data_dir=$D \
     --config.num_episodes=${EPISODES:-50} --config.methods=$M \
