@@ -16,8 +16,9 @@ minimum Q(s, a):
   depth of the dip below Q(0) on the way; each also with the actor's gripper command replaced by
   the demo's, so that only the arm moves;
 - along each held-out demo, the gripper command of the actor and the critic's choice between
-  closed and open at the actor's and at the demo's arm action: by how many steps each runs ahead
-  of the demo's command (`gripper_lead`).
+  closed and open at the actor's arm action, a still arm (0), the demo's, and the demo's arm
+  action of 7 steps earlier and later on the same frame: by how many steps each runs ahead of the demo's
+  command (`gripper_lead`).
 
   python -m benchmarks.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs]
 """
@@ -66,22 +67,29 @@ def _sweep(state, agent_config, trajectories, actions_along, *, approach: bool) 
                          _steps(state, agent_config, trajectories, approach=approach)])
 
 
-def gripper_commands(state, agent_config, trajectories) -> dict:
+def gripper_commands(state, agent_config, trajectories, arm_shift: int = 7) -> dict:
   """Per held-out trajectory, (T,) booleans "open" at every step: the demo's command, the actor's,
-  and the critic's choice between closed and open at the actor's and at the demo's arm action."""
+  and the critic's choice between closed and open at the actor's arm action, at a still arm (all
+  arm dimensions 0), at the demo's, and at the demo's arm action of `arm_shift` steps earlier
+  and later (clipped to the trajectory), always with the frame of step t: does the critic read
+  the gripper's phase off the image or off the arm action?"""
   from ptr_jax.agents import cql
 
-  commands = {"demo": [], "actor": [], "critic at the actor's arm": [],
-              "critic at the demo's arm": []}
+  arms = {"the actor's arm": "actor", "a still arm": "still", "the demo's arm": 0,
+          f"the demo's arm of t - {arm_shift}": -arm_shift,
+          f"the demo's arm of t + {arm_shift}": arm_shift}
+  commands = {"demo": [], "actor": [], **{f"critic at {name}": [] for name in arms}}
   for images, states, tasks, actor, demo in _steps(state, agent_config, trajectories,
                                                    approach=False):
+    steps = np.arange(len(demo))
+    bases = [actor if shift == "actor" else np.zeros_like(demo) if shift == "still"
+             else demo[np.clip(steps + shift, 0, len(demo) - 1)] for shift in arms.values()]
     q = _min_q(state, agent_config, images, states, tasks,
-               np.concatenate([cql.with_gripper(actor, [-1.0, 1.0]),
-                               cql.with_gripper(demo, [-1.0, 1.0])]))
+               np.concatenate([cql.with_gripper(base, [-1.0, 1.0]) for base in bases]))
     commands["demo"].append(demo[:, -1] > 0)
     commands["actor"].append(actor[:, -1] > 0)
-    commands["critic at the actor's arm"].append(q[:, 1] > q[:, 0])
-    commands["critic at the demo's arm"].append(q[:, 3] > q[:, 2])
+    for i, name in enumerate(arms):
+      commands[f"critic at {name}"].append(q[:, 2 * i + 1] > q[:, 2 * i])
   return commands
 
 
@@ -165,7 +173,7 @@ def main(phase_dirs, points: int = 9):
             + f"; prefers demo at {line['prefers_demo']:.0%}, of those rising at "
             f"{line['rising_where_preferred']:.0%}, dip {line['dip_where_preferred']:+.2f}")
     commands = gripper_commands(state, agent_config, trajectories)
-    for name in ("actor", "critic at the actor's arm", "critic at the demo's arm"):
+    for name in [name for name in commands if name != "demo"]:
       shift, best, at_zero = gripper_lead(commands[name], commands["demo"])
       print(f"{phase_dir} step {step}, the gripper of the {name} leads the demo's by {shift:+d} "
             f"steps (agrees at {best:.0%}; at 0: {at_zero:.0%})")
