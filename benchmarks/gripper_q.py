@@ -17,8 +17,8 @@ minimum Q(s, a):
   the demo's, so that only the arm moves;
 - along each held-out demo, the gripper command of the actor and the critic's choice between
   closed and open at the actor's arm action, a still arm (0), the demo's, and the demo's arm
-  action of 7 steps earlier and later on the same frame: by how many steps each runs ahead of the demo's
-  command (`gripper_lead`).
+  action of 7 steps earlier and later on the same frame: by how many steps each runs ahead of
+  the demo's command (`gripper_lead`).
 
   python -m benchmarks.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs]
 """
@@ -31,23 +31,30 @@ import sys
 import numpy as np
 
 
-def _steps(state, agent_config, trajectories, *, approach: bool):
-  """Per held-out trajectory (approach: only its steps before the demo's first close; skipped if
-  none): (images, states, tasks, the actor's deterministic actions, the demo's actions)."""
-  from ptr_jax import selection
+def actor_actions(state, agent_config, trajectories) -> list[np.ndarray]:
+  """The actor's deterministic (T, A) actions along each trajectory."""
   from ptr_jax.agents import cql
 
+  return [np.asarray(cql.sample_actions(state, t.images, t.states, t.tasks, config=agent_config))
+          for t in trajectories]
+
+
+def _steps(state, agent_config, trajectories, *, approach: bool, actors=None):
+  """Per held-out trajectory (approach: only its steps before the demo's first close; skipped if
+  none): (images, states, tasks, the actor's deterministic actions, the demo's actions);
+  `actors`: actor_actions' result if already computed."""
+  from ptr_jax import selection
+
+  actors = actor_actions(state, agent_config, trajectories) if actors is None else actors
   demo_actions = [t.actions for t in trajectories]
   masks = (selection.approach_steps(demo_actions) if approach
            else [np.ones(len(a), bool) for a in demo_actions])
-  for trajectory, mask in zip(trajectories, masks):
+  for trajectory, actor, mask in zip(trajectories, actors, masks):
     index = np.nonzero(mask)[0]
     if not len(index):
       continue
-    images, states, tasks = (trajectory.images[index], trajectory.states[index],
-                             trajectory.tasks[index])
-    actor = np.asarray(cql.sample_actions(state, images, states, tasks, config=agent_config))
-    yield images, states, tasks, actor, np.asarray(trajectory.actions[index])
+    yield (trajectory.images[index], trajectory.states[index], trajectory.tasks[index],
+           actor[index], np.asarray(trajectory.actions[index]))
 
 
 def _min_q(state, agent_config, images, states, tasks, actions) -> np.ndarray:
@@ -58,16 +65,19 @@ def _min_q(state, agent_config, images, states, tasks, actions) -> np.ndarray:
   return np.asarray(q).min(axis=0).T
 
 
-def _sweep(state, agent_config, trajectories, actions_along, *, approach: bool) -> np.ndarray:
+def _sweep(state, agent_config, trajectories, actions_along, *, approach: bool,
+           actors=None) -> np.ndarray:
   """(steps, S) min-ensemble Q over the held-out steps, `actions_along(actor, demo)` giving the
   (S, B, A) actions scored at a trajectory's B steps."""
   return np.concatenate([_min_q(state, agent_config, images, states, tasks,
                                 actions_along(actor, demo))
                          for images, states, tasks, actor, demo in
-                         _steps(state, agent_config, trajectories, approach=approach)])
+                         _steps(state, agent_config, trajectories, approach=approach,
+                                actors=actors)])
 
 
-def gripper_commands(state, agent_config, trajectories, arm_shift: int = 7) -> dict:
+def gripper_commands(state, agent_config, trajectories, arm_shift: int = 7,
+                     actors=None) -> dict:
   """Per held-out trajectory, (T,) booleans "open" at every step: the demo's command, the actor's,
   and the critic's choice between closed and open at the actor's arm action, at a still arm (all
   arm dimensions 0), at the demo's, and at the demo's arm action of `arm_shift` steps earlier
@@ -80,7 +90,7 @@ def gripper_commands(state, agent_config, trajectories, arm_shift: int = 7) -> d
           f"the demo's arm of t + {arm_shift}": arm_shift}
   commands = {"demo": [], "actor": [], **{f"critic at {name}": [] for name in arms}}
   for images, states, tasks, actor, demo in _steps(state, agent_config, trajectories,
-                                                   approach=False):
+                                                   approach=False, actors=actors):
     steps = np.arange(len(demo))
     bases = [actor if shift == "actor" else np.zeros_like(demo) if shift == "still"
              else demo[np.clip(steps + shift, 0, len(demo) - 1)] for shift in arms.values()]
@@ -104,24 +114,26 @@ def gripper_lead(commands, demo_commands, max_shift: int = 15) -> tuple[int, flo
     for command, demo in zip(commands, demo_commands):
       lo, hi = max(0, -shift), min(len(demo), len(demo) - shift)
       if hi > lo:
-        shares.append(np.mean(np.asarray(command)[lo:hi] == np.asarray(demo)[lo + shift:hi + shift]))
+        shares.append(np.mean(np.asarray(command)[lo:hi]
+                              == np.asarray(demo)[lo + shift:hi + shift]))
     agreement[shift] = float(np.mean(shares))
   best = max(agreement, key=lambda k: (agreement[k], -abs(k)))
   return best, agreement[best], agreement[0]
 
 
-def gripper_sweep(state, agent_config, trajectories, grid, *, base: str) -> np.ndarray:
+def gripper_sweep(state, agent_config, trajectories, grid, *, base: str,
+                  actors=None) -> np.ndarray:
   """(steps, len(grid)) min-ensemble Q on the approach steps of `trajectories`, the action's
   gripper set to each grid value; base "actor" (the deterministic action) or "demo"."""
   from ptr_jax.agents import cql
 
   return _sweep(state, agent_config, trajectories,
                 lambda actor, demo: cql.with_gripper(actor if base == "actor" else demo, grid),
-                approach=True)
+                approach=True, actors=actors)
 
 
 def line_sweep(state, agent_config, trajectories, weights, *, approach: bool,
-               demo_gripper: bool = False) -> np.ndarray:
+               demo_gripper: bool = False, actors=None) -> np.ndarray:
   """(steps, len(weights)) min-ensemble Q at (1 - l) a_actor + l a_demo for each l in `weights`,
   at every step of `trajectories` (approach: only the steps before each demo's first close);
   demo_gripper: the actor's action takes the demo's gripper command, so only the arm moves."""
@@ -130,7 +142,7 @@ def line_sweep(state, agent_config, trajectories, weights, *, approach: bool,
       actor = np.concatenate([actor[:, :-1], demo[:, -1:]], axis=1)
     return np.stack([(1.0 - w) * actor + w * demo for w in weights])
 
-  return _sweep(state, agent_config, trajectories, path, approach=approach)
+  return _sweep(state, agent_config, trajectories, path, approach=approach, actors=actors)
 
 
 def line_summary(q: np.ndarray) -> dict:
@@ -141,8 +153,8 @@ def line_summary(q: np.ndarray) -> dict:
   rising = np.all(np.diff(q, axis=1) >= 0, axis=1)
   dip = q.min(axis=1)
   return {"mean": q.mean(axis=0), "prefers_demo": float(prefers.mean()),
-          "rising_where_preferred": float(rising[prefers].mean()) if prefers.any() else float("nan"),
-          "dip_where_preferred": float(dip[prefers].mean()) if prefers.any() else float("nan")}
+          "rising_where_preferred": float(rising[prefers].mean()) if prefers.any() else np.nan,
+          "dip_where_preferred": float(dip[prefers].mean()) if prefers.any() else np.nan}
 
 
 def main(phase_dirs, points: int = 9):
@@ -158,21 +170,23 @@ def main(phase_dirs, points: int = 9):
         checkpoints.config_from_json(metadata["config"]),
         TaskVocabulary.from_dict(metadata["vocab"]))
     agent_config = checkpoints.stored_agent_config(metadata)
+    actors = actor_actions(state, agent_config, trajectories)  # once, for every sweep below
     for base in ("actor", "demo"):
-      q = gripper_sweep(state, agent_config, trajectories, grid, base=base)
+      q = gripper_sweep(state, agent_config, trajectories, grid, base=base, actors=actors)
       q = q - q[:, :1]
       rising = np.mean(np.all(np.diff(q, axis=1) >= 0, axis=1))
       print(f"{phase_dir} step {step}, {base}'s arm: Q(g) - Q(-1) "
             + " ".join(f"{v:+.2f}" for v in q.mean(axis=0)) + f"; rising at {rising:.0%}")
     for approach, demo_gripper in itertools.product((False, True), (False, True)):
       line = line_summary(line_sweep(state, agent_config, trajectories, weights,
-                                     approach=approach, demo_gripper=demo_gripper))
+                                     approach=approach, demo_gripper=demo_gripper,
+                                     actors=actors))
       print(f"{phase_dir} step {step}, actor -> demo ({'approach' if approach else 'all steps'}"
             f"{', the demo gripper' if demo_gripper else ''}): "
             "Q(l) - Q(0) " + " ".join(f"{v:+.2f}" for v in line["mean"])
             + f"; prefers demo at {line['prefers_demo']:.0%}, of those rising at "
             f"{line['rising_where_preferred']:.0%}, dip {line['dip_where_preferred']:+.2f}")
-    commands = gripper_commands(state, agent_config, trajectories)
+    commands = gripper_commands(state, agent_config, trajectories, actors=actors)
     for name in [name for name in commands if name != "demo"]:
       shift, best, at_zero = gripper_lead(commands[name], commands["demo"])
       print(f"{phase_dir} step {step}, the gripper of the {name} leads the demo's by {shift:+d} "
