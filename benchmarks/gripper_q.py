@@ -20,7 +20,12 @@ minimum Q(s, a):
   action of 7 steps earlier and later on the same frame: by how many steps each runs ahead of
   the demo's command (`gripper_lead`).
 
-  python -m benchmarks.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs]
+  python -m benchmarks.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs] [--demos=D]
+      [--step=N]
+
+--demos: whose demos, with their own task ids: "heldout" (the default, the held-out target
+demos), "target" (the target demos the run trains on) or "prior" (every 60th prior episode, at
+most 20). --step: that checkpoint of each phase dir instead of the selected one.
 """
 
 from __future__ import annotations
@@ -157,18 +162,32 @@ def line_summary(q: np.ndarray) -> dict:
           "dip_where_preferred": float(dip[prefers].mean()) if prefers.any() else np.nan}
 
 
-def main(phase_dirs, points: int = 9):
-  from ptr_jax import checkpoints, evaluation, selection
+DEMOS = {"heldout": None, "target": "target_path", "prior": "prior_path"}
+
+
+def demos(metadata, which: str = "heldout") -> list:
+  """The trajectories of `which` DEMOS a checkpoint's config names, one-hot in its vocabulary."""
+  from ptr_jax import checkpoints, selection
   from ptr_jax.data.vocab import TaskVocabulary
 
+  config = checkpoints.config_from_json(metadata["config"])
+  if DEMOS[which]:
+    with config.unlocked():
+      config.data.heldout_path = config.data[DEMOS[which]]
+  trajectories = selection.heldout_trajectories(config, TaskVocabulary.from_dict(metadata["vocab"]))
+  return trajectories[::60][:20] if which == "prior" else trajectories
+
+
+def main(phase_dirs, points: int = 9, which: str = "heldout", at_step: int | None = None):
+  from ptr_jax import checkpoints, evaluation
+
   grid, weights = np.linspace(-1.0, 1.0, points), np.linspace(0.0, 1.0, points)
-  print("g:", " ".join(f"{g:+.2f}" for g in grid), "| l:", " ".join(f"{w:.3f}" for w in weights))
+  print("g:", " ".join(f"{g:+.2f}" for g in grid), "| l:", " ".join(f"{w:.3f}" for w in weights),
+        f"| {which} demos")
   for phase_dir in phase_dirs:
-    step, _ = evaluation.selected_step(phase_dir)
+    step = evaluation.selected_step(phase_dir)[0] if at_step is None else at_step
     state, metadata, _ = checkpoints.restore(phase_dir, step=step)
-    trajectories = selection.heldout_trajectories(
-        checkpoints.config_from_json(metadata["config"]),
-        TaskVocabulary.from_dict(metadata["vocab"]))
+    trajectories = demos(metadata, which)
     agent_config = checkpoints.stored_agent_config(metadata)
     actors = actor_actions(state, agent_config, trajectories)  # once, for every sweep below
     for base in ("actor", "demo"):
@@ -194,6 +213,10 @@ def main(phase_dirs, points: int = 9):
 
 
 if __name__ == "__main__":
-  if len(sys.argv) < 2:
+  flags = dict(a[2:].split("=", 1) for a in sys.argv[1:] if a.startswith("--") and "=" in a)
+  dirs = [a for a in sys.argv[1:] if not a.startswith("--")]
+  if (not dirs or set(flags) - {"demos", "step"} or flags.get("demos", "heldout") not in DEMOS
+      or not flags.get("step", "0").isdigit()):
     sys.exit(__doc__)
-  main(sys.argv[1:])
+  main(dirs, which=flags.get("demos", "heldout"),
+       at_step=int(flags["step"]) if "step" in flags else None)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints, selection
+from ptr_jax import checkpoints, selection, train
 from ptr_jax.agents import bc, cql
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
 from ptr_jax.types import ActionBounds
@@ -321,3 +321,19 @@ def test_gripper_commands_are_the_critics_choice_at_each_arm(tmp_path):
     q = cql.q_values(state, t.images, t.states, t.tasks, cql.with_gripper(arm, [-1.0, 1.0]),
                      config=config).min(axis=0)
     np.testing.assert_array_equal(commands[name][1], np.asarray(q[1] > q[0]))
+
+
+def test_gripper_q_reads_the_held_out_target_or_prior_demos_a_checkpoint_names(tmp_path):
+  from benchmarks import gripper_q
+  from tests.test_train import sim_experiment_config
+
+  config, _ = sim_experiment_config(tmp_path)
+  data, _ = train.experiment_data(config)
+  metadata = {"config": checkpoints.config_to_json(config), "vocab": data.vocab.to_dict()}
+  lengths = {which: [len(t.actions) for t in gripper_q.demos(metadata, which)]
+             for which in gripper_q.DEMOS}
+  _, target, heldout = train.load_datasets(config.data)
+  assert lengths["heldout"] == [len(t.actions) for t in heldout.trajectories()] == [9, 9]
+  assert lengths["target"] == [len(t.actions) for t in target.trajectories()]
+  assert lengths["prior"] == [len(train.load_datasets(config.data)[0].trajectories()[0].actions)]
+  assert all(t.tasks.shape[1] == data.vocab.size for t in gripper_q.demos(metadata, "prior"))
