@@ -19,6 +19,9 @@
 START=$SECONDS
 source benchmarks/device/sim_data.sh
 LEFT=$(( ${BUDGET:-480} - (SECONDS - START) ))
+if [ $LEFT -lt 30 ]; then  # resume in the next call: the data is kept on the warm machine
+  echo "table.sh: the data generation used the budget (${BUDGET:-480} s); call again"; LEFT=1
+fi
 STEP_FLAGS=${STEPS:+--config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+}}
 METHOD_LIST=$(echo ${METHODS:-ptr} | tr ',' ' ')
 N=$(echo $METHOD_LIST | wc -w)

@@ -244,7 +244,8 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
   choice = cql.gripper_choice_weight > 0
   if choice:  # the gripper leaves dQ/da: the critic picks it over {-1, +1} at the actor's arm
     actions = actions.at[..., -1].set(jax.lax.stop_gradient(actions[..., -1]))
-    actions = jnp.concatenate([actions, with_gripper(jax.lax.stop_gradient(actions[0]), (-1.0, 1.0))])
+    arm = jax.lax.stop_gradient(actions[0])
+    actions = jnp.concatenate([actions, with_gripper(arm, (-1.0, 1.0))])
   q_actor = _decode(critic, jax.lax.stop_gradient(params["critic"]), stats["critic"],
                     jax.lax.stop_gradient(embeddings), batch.tasks, actions, critic_states,
                     config)
