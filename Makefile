@@ -16,15 +16,10 @@ system-deps:
 	  else echo "install libegl1 libopengl0 libegl-mesa0 libgl1-mesa-dri for headless rendering"; exit 1; fi; \
 	fi
 
-# pip byte-compiles every installed file (TensorFlow's thousands, most never imported) on one core:
-# half of the install. Instead it installs without, and imports of what the entrypoints, the tests
-# and their libraries load write the .pyc files of just those modules (4,700 of 14,000), TensorFlow
-# in one process and the rest in another, one per core (this also checks the install; one launch
-# module, as each defines its flags). It must be done: these machines set PYTHONDONTWRITEBYTECODE,
-# so without .pyc files every process compiles what it imports, 44 s instead of 15 s. `make test`
-# and `make quickstart` write the .pyc of whatever else they import. 2-core CPU machine,
-# 2026-12-20: pip's compile 97 s, compileall on both cores 72 s, these imports 38 s; a fresh
-# clone's `make venv` 168 s with compileall, 133 s so (NOTES.md, session 24).
+# Install without pip's one-core byte-compile of every file (half the install, mostly unused
+# TensorFlow), then import what the entrypoints and tests load, two processes at once, to write
+# only those .pyc files (and check the install; one launch module, as each defines its flags).
+# WRITE_PYC unsets PYTHONDONTWRITEBYTECODE: without .pyc files every process recompiles its imports.
 WARM_IMPORTS := launch.reproduce, launch.common, ptr_jax.train, ptr_jax.evaluation, ptr_jax.data, \
   envs.vector_env, envs.suites, mujoco.mjx, tensorflow_datasets, matplotlib.pyplot, scipy.stats, \
   pytest, xdist
