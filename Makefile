@@ -26,8 +26,8 @@ system-deps:
 # 2026-12-20: pip's compile 97 s, compileall on both cores 72 s, these imports 38 s; a fresh
 # clone's `make venv` 168 s with compileall, 133 s so (NOTES.md, session 24).
 WARM_IMPORTS := launch.reproduce, launch.common, ptr_jax.train, ptr_jax.evaluation, ptr_jax.data, \
-  envs.vector_env, envs.suites, mujoco.mjx, tensorflow_datasets, matplotlib.pyplot, scipy.stats, \
-  pytest, xdist
+  ptr_jax.device_data, envs.vector_env, envs.suites, mujoco.mjx, tensorflow_datasets, \
+  matplotlib.pyplot, scipy.stats, pytest, xdist
 WRITE_PYC := env -u PYTHONDONTWRITEBYTECODE MUJOCO_GL=egl JAX_PLATFORMS=cpu
 $(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 	@test -x "$(PYTHON)" || (echo "Python 3.12 not found at $(PYTHON); set PYTHON=/path/to/python3.12" && exit 1)

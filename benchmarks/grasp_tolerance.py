@@ -9,8 +9,8 @@ descent onto the object at its usual grasp point plus DemoConfig.grasp_error, on
 table gives how often the object is lifted (EvalResult.lifted) and the task solved, on the
 task's evaluation initial states (C back end, no rendering). The demonstrator retries a grasp
 that lifted nothing with the same error, so "lifted" counts any attempt. Set against the first
-close offset and height of a policy (the table report, benchmarks/state_bc.py), it says which
-of a policy's misses a grasp would survive.
+close offset and height of a policy (the table report, experiments/probes/state_bc.py), it says
+which of a policy's misses a grasp would survive.
 """
 
 from __future__ import annotations
@@ -23,8 +23,9 @@ FLAGS = flags.FLAGS
 
 
 def _define_flags():
-  """Defined when run as a program only: tests import `error_grid` beside benchmarks.state_bc,
-  whose --suite, --task, --episodes and --json_rows would otherwise clash with these."""
+  """Defined when run as a program only: tests import `error_grid` beside
+  experiments.probes.state_bc, whose --suite, --task, --episodes and --json_rows would otherwise
+  clash with these."""
   flags.DEFINE_string("suite", "bin_sort", "Simulation suite.")
   flags.DEFINE_string("task", "put the red cube in the left bin", "A task of the suite; a "
                       "pre-training task is evaluated in its first setup's domain.")

@@ -1,12 +1,22 @@
 """What every experiment launcher shares: the two flags and the start-up that precedes one call
 into the library (multi-host JAX first, then TensorFlow kept off the GPUs)."""
 
+import importlib.util
 import json
 
 from absl import app, flags
 from ml_collections import config_flags
 
 from ptr_jax import parallel, train
+
+
+def hide_gpus_from_tensorflow() -> None:
+  """Launchers call this first: if TensorFlow is installed, it must not take GPU memory (only
+  the tf.data input pipeline uses it, on the CPU)."""
+  if importlib.util.find_spec("tensorflow") is None:
+    return
+  import tensorflow as tf  # pylint: disable=import-outside-toplevel
+  tf.config.set_visible_devices([], "GPU")
 
 
 def experiment_flags(config_help: str, workdir_help: str):
@@ -24,7 +34,7 @@ def start(argv, config) -> None:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   if "mesh" in config:
     parallel.initialize_distributed(config.mesh)
-  train.hide_gpus_from_tensorflow()
+  hide_gpus_from_tensorflow()
 
 
 def run_phase(argv, config, workdir: str, phase: str) -> None:

@@ -11,7 +11,8 @@ GPU-scale results and their status are in the README.
 from absl import app, flags
 from ml_collections import config_flags
 
-from ptr_jax import reproduce, train
+from launch.common import hide_gpus_from_tensorflow
+from ptr_jax import reproduce
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", "experiments/configs/ptr_sim.py:table,quickstart", "Table config.",
@@ -22,7 +23,7 @@ _WORKDIR = flags.DEFINE_string("workdir", "runs/quickstart", "Where data, runs a
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  train.hide_gpus_from_tensorflow()
+  hide_gpus_from_tensorflow()
   report = reproduce.quickstart(_CONFIG.value, _WORKDIR.value)
   print(f"wrote {report} (a small-scale run; the GPU-scale results and their status are in "
         "the README)")

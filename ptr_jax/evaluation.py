@@ -17,7 +17,7 @@ import json
 import os
 import time
 
-from ptr_jax import checkpoints, selection
+from ptr_jax import checkpoints, selection, selection_measures, workdirs
 
 EVAL_FILE = "eval.json"
 
@@ -30,15 +30,15 @@ def selected_step(phase_dir: str) -> tuple[int, float | None]:
 # eval.json's names for the selected checkpoint's held-out measures (selection.SELECTED_MEASURES).
 _HELDOUT_MEASURES = {"heldout_action_mse": "action_mse",
                      "heldout_action_mse_per_dim": "action_mse_per_dim",
-                     **{name: name for name in selection.CRITIC_SHARES}}
+                     **{name: name for name in selection_measures.CRITIC_SHARES}}
 
 
 def _selected(phase_dir: str) -> tuple[int, float | None, dict]:
   """`selected_step` plus the selected checkpoint's held-out measures: its action MSE, overall
   and per action dimension, and (CQL) the fractions of held-out steps where its critic prefers
   the demonstrated action to the actor's and to itself with the gripper flipped (on all steps
-  and on the approach before the first close), and where
-  its gradient pulls the actor toward it (None when unscored; `selection.CheckpointScore`)."""
+  and on the approach before the first close), and where its gradient pulls the actor toward
+  it (None when unscored; `selection_measures.CheckpointScore`)."""
   record = _selection_record(phase_dir)
   if record is not None:
     return (int(record["selected_step"]), record["selected_score"],
@@ -105,7 +105,7 @@ def _selection_vs_success(config, phase_dir: str, selected: int, selected_rate: 
   # Undefined (None) when every checkpoint has the same success rate, e.g. all fail.
   defined = len(set(rates)) > 1 and len(set(scores)) > 1
   return {"steps": steps, "scores": scores, "success_rates": rates,
-          "spearman": selection.spearman(scores, rates) if defined else None}
+          "spearman": selection_measures.spearman(scores, rates) if defined else None}
 
 
 def _write(phase_dir: str, record: dict) -> None:
@@ -122,8 +122,7 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   how well the selection metric predicts simulated success (None when either is the same at
   every checkpoint, e.g. when every checkpoint fails).
   """
-  from ptr_jax import train  # pylint: disable=import-outside-toplevel
-  phase_dir = train.last_phase_workdir(workdir)
+  phase_dir = workdirs.last_phase_workdir(workdir)
   step, score, heldout = _selected(phase_dir)
   start = time.perf_counter()
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
@@ -141,8 +140,7 @@ def add_selection_vs_success(config, workdir: str, *, progress: bool = True) -> 
   """For a run already evaluated (its eval.json exists) without every_checkpoint: evaluates its
   other scored checkpoints, adds "selection_vs_success" to eval.json and returns it (as `run`
   computes it; the selected checkpoint is not evaluated again)."""
-  from ptr_jax import train  # pylint: disable=import-outside-toplevel
-  phase_dir = train.last_phase_workdir(workdir)
+  phase_dir = workdirs.last_phase_workdir(workdir)
   with open(os.path.join(phase_dir, EVAL_FILE), encoding="utf-8") as file:
     record = json.load(file)
   record["selection_vs_success"] = _selection_vs_success(config, phase_dir, record["step"],

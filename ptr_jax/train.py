@@ -1,15 +1,17 @@
 """The PTR training loop: pre-training, fine-tuning and every baseline, resumable from its workdir.
 
-    data = train.TrainData.from_datasets(prior_dataset, target_dataset, seed=config.seed)
+    data = training_data.TrainData.from_datasets(prior_dataset, target_dataset, seed=config.seed)
     writer = metrics_writer.make_writer(workdir)
     result = train.train(config, workdir, data=data, phase="pretrain", writer=writer)
     result = train.train(config, finetune_workdir, data=data, phase="finetune", writer=writer,
                          init_workdir=workdir)
+    result = train.run(config, workdir, "pretrain")  # the data and writer the config names
 
 `config` is an experiment config (`experiments/configs/`): `seed`, `agent` (an agent config,
-`ptr_jax.agents.configs`) and one sub-dict per phase, `pretrain` and `finetune`, each with
+`ptr_jax.agents.configs`), `data` (`training_data.experiment_data`) and one sub-dict per phase,
+`pretrain` and `finetune`, each with
   num_steps         updates in this phase
-  batch_size        transitions per update
+  batch_size        transitions per update (the global batch on several devices or hosts)
   tau               prior fraction of every batch: 1 = prior only (pre-training, zero-shot),
                     0 < tau < 1 = floor(B * tau) prior rows + the rest target rows (fine-tuning,
                     joint training), 0 = target only
@@ -26,44 +28,33 @@ target-only training are "pretrain" with tau < 1.
 Resuming. If `workdir` holds a checkpoint, the run continues from the latest one: state, data
 sampler positions and step; the same command therefore ends, on CPU with a fixed seed, with the
 parameters of an uninterrupted run. The resumed config's seed, agent and this phase's entry must
-match the checkpoint's, except for the loop lengths and logging (`RESUMABLE_KEYS`); the data are
-checked by their fingerprint, and the other entries (data paths, eval, mesh, log) may change.
+match the checkpoint's, except for the loop lengths and logging (`resume.RESUMABLE_KEYS`); the
+data are checked by their fingerprint, and the other entries (data paths, eval, mesh, log) may
+change.
 
 Non-finite values. Every step records, on device, the first step at which each metric became
 NaN or Inf; log and checkpoint steps check the record, so a broken run raises
-`NonFiniteMetricsError` naming the metric and the step, before it could save a broken state:
-the last good checkpoint stays the latest.
+`NonFiniteMetricsError` naming the metric and the step, before it could save a broken state.
 
-Devices. `config.mesh` (optional; `parallel.mesh_from_config`) selects data parallelism: with
-num_devices 1 (the default) on one host, or no `mesh` entry, the loop runs on one device exactly
-as it always has; num_devices > 1 (0 = all) replicates the state over a 1-D "data" mesh and
-splits every batch's rows over it (`ptr_jax.parallel`), so phase batch sizes must be multiples
-of the device count. The step computes what one device computes on the same global batch (to
-float rounding). Checkpoints hold the state whole, so a run resumes under any device count.
-On several hosts (mesh.multi_host; the launcher calls `parallel.initialize_distributed`), `data`
-holds this host's share (`experiment_data` splits it by whole episodes) and each host draws its
-part of every global batch (`parallel.host_mixer`: exactly floor(B * tau) prior rows over all
-hosts); every checkpoint holds every host's sampler positions, so a multi-host run resumed on
-as many hosts continues exactly, and one resumed on another number of hosts (or written by one
-host and resumed on several) restarts each host's data stream.
+Devices. `config.mesh` (`parallel.mesh_from_config`; absent or num_devices 1 on one host: one
+device) replicates the state over a 1-D "data" mesh and splits every batch's rows over it; the
+step computes what one device computes on the same global batch (to float rounding), and
+checkpoints hold the state whole, so a run resumes under any device count. On several hosts each
+host draws its part of every global batch from its share of the data (`host_shares`), and every
+checkpoint holds every host's sampler positions.
 
 Seeds. `train_seeds` (and `run_seeds`) train several runs that differ only in config.seed as
 one update vmapped over the seeds, each with its own workdir, samplers, checkpoints and writer;
 they match separate `train` runs to float rounding and resume exactly.
-
-This module imports no TensorFlow: data held in memory (`InMemoryDataset`) trains without it.
 """
+
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import importlib.util
-import logging
-import os
 import time
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -72,151 +63,19 @@ import numpy as np
 import tqdm
 from jax.sharding import Mesh
 
-from ptr_jax import checkpoints, metrics_writer, parallel
+from ptr_jax import checkpoints, host_shares, metrics_writer, parallel, resume
 from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState, stack_trees
-from ptr_jax.data.index import EpisodeFilter
-from ptr_jax.data.labels import TransitionConfig
-from ptr_jax.data.memory import InMemoryDataset, InMemorySampler
-from ptr_jax.data.mixing import BatchMixer, MixingSchedule, TransitionSampler
-from ptr_jax.data.vocab import TaskVocabulary
+from ptr_jax.data.mixing import BatchMixer, MixingSchedule
 from ptr_jax.metrics_writer import MetricsWriter
-from ptr_jax.types import ActionBounds
+from ptr_jax.training_data import TrainData, experiment_data, frozen_awbc_agent
+from ptr_jax.workdirs import phase_workdir
 
 PHASES = ("pretrain", "finetune")
-# Phase-config keys a resumed run may change (they do not change what any step computes).
-RESUMABLE_KEYS = ("num_steps", "log_every", "checkpoint_every", "max_to_keep")
-_SAMPLER_STREAMS = {"prior": 0, "target": 1}
-BRIDGE_STORED_IMAGE_SIZE = 256  # frames in bridge RLDS files are 256x256 JPEGs
 
 
 class NonFiniteMetricsError(FloatingPointError):
   """A metric became NaN or Inf; the message names it, its first step and the kept checkpoint."""
-
-
-def fingerprint_dataset(dataset: InMemoryDataset) -> str:
-  """sha256 (hex, 16 digits) of what the learner reads from a dataset.
-
-  Covers episode keys and lengths, the vocabulary, every labelled array except the frames, and
-  the first frame of each episode (hashing all frames of a large dataset would take seconds).
-  """
-  digest = hashlib.sha256()
-  digest.update("\n".join(dataset.episode_keys).encode())
-  digest.update("\n".join(dataset.vocab.names).encode())
-  for array in (dataset.episode_starts, dataset.states, dataset.actions, dataset.rewards,
-                dataset.masks, dataset.next_rows, dataset.task_ids,
-                dataset.images[dataset.episode_starts[:-1]]):
-    digest.update(np.ascontiguousarray(array).tobytes())
-  return digest.hexdigest()[:16]
-
-
-def with_vocabulary(dataset: InMemoryDataset, vocab: TaskVocabulary) -> InMemoryDataset:
-  """The dataset with its task ids mapped into `vocab` by task name (ValueError for a task that
-  `vocab` lacks)."""
-  if dataset.vocab == vocab:
-    return dataset
-  used = np.unique(dataset.task_ids)
-  mapping = np.full(dataset.vocab.size, -1, np.int32)
-  mapping[used] = vocab.ids(dataset.vocab.names[i] for i in used)
-  return dataclasses.replace(dataset, task_ids=mapping[dataset.task_ids].astype(np.int32),
-                             vocab=vocab)
-
-
-def dataset_tasks(dataset: InMemoryDataset | None) -> list[str]:
-  """The task names that occur in a dataset (none for None)."""
-  if dataset is None:
-    return []
-  return [dataset.vocab.names[task_id] for task_id in np.unique(dataset.task_ids)]
-
-
-def joint_vocabulary(prior_tasks: Iterable[str], target_tasks: Iterable[str], *,
-                     num_placeholders: int = 0,
-                     aliases: Mapping[str, str] | None = None) -> TaskVocabulary:
-  """The vocabulary of a PTR experiment: the prior tasks (sorted), `num_placeholders` reserved
-  slots, then each target task that is not a prior task: aliased onto an existing task if listed
-  in `aliases` (target task -> existing task), else bound to the next free reserved slot."""
-  vocab = TaskVocabulary.build(prior_tasks, num_placeholders=num_placeholders)
-  for task in sorted(set(target_tasks)):
-    if task in vocab:
-      continue
-    if aliases and task in aliases:
-      vocab = vocab.with_alias(task, aliases[task])
-    else:
-      vocab = vocab.bind_placeholder(task)
-  return vocab
-
-
-def fingerprint_source(source) -> str:
-  """The fingerprint of a sampler: its dataset's (InMemorySampler), or for a streaming
-  RldsTransitionSource the sha256 of its selected episode keys and transition config."""
-  if isinstance(source, InMemorySampler):
-    return fingerprint_dataset(source.dataset)
-  records = getattr(source, "records", None)
-  if records is None:
-    raise TypeError(f"cannot fingerprint a {type(source).__name__}: expected an InMemorySampler "
-                    "or an RldsTransitionSource")
-  return _fingerprint_records(records, source.config)
-
-
-def _fingerprint_records(records, transitions: TransitionConfig) -> str:
-  digest = hashlib.sha256("\n".join(record.key for record in records).encode())
-  digest.update(repr(transitions).encode())
-  return digest.hexdigest()[:16]
-
-
-def seeded_sampler(dataset: InMemoryDataset, vocab: TaskVocabulary, *, seed: int,
-                   role: str, host: int | None = None) -> InMemorySampler:
-  """A sampler over `dataset` (task ids mapped into `vocab`) on the `role` stream of `seed`, so
-  prior and target draws are independent; on several hosts also of `host` (the process index),
-  so that the hosts' row draws are independent too."""
-  entropy = [seed, _SAMPLER_STREAMS[role]] + ([] if host is None else [host])
-  stream = np.random.SeedSequence(entropy).generate_state(1)[0]
-  return with_vocabulary(dataset, vocab).sampler(int(stream))
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainData:
-  """What the loop draws from: prior and target samplers (either may be None when the schedule
-  never asks for it), their shared vocabulary and transition config, and a fingerprint per
-  source ({"prior": ..., "target": ...}) that a resumed run must reproduce."""
-
-  prior: TransitionSampler | None
-  target: TransitionSampler | None
-  vocab: TaskVocabulary
-  transitions: TransitionConfig
-  fingerprint: Mapping[str, str]
-
-  @classmethod
-  def from_datasets(cls, prior: InMemoryDataset | None, target: InMemoryDataset | None, *,
-                    seed: int, vocab: TaskVocabulary | None = None) -> "TrainData":
-    """Samplers over in-memory datasets (TF-free), each with its own seed stream of `seed`.
-
-    vocab: the experiment vocabulary (default: `joint_vocabulary` of the two datasets without
-      reserved slots); both datasets' task ids are mapped into it by name.
-    """
-    datasets = {"prior": prior, "target": target}
-    present = {role: dataset for role, dataset in datasets.items() if dataset is not None}
-    if not present:
-      raise ValueError("TrainData.from_datasets: neither prior nor target data was given")
-    configs = {dataset.config for dataset in present.values()}
-    if len(configs) > 1:
-      raise ValueError(f"TrainData.from_datasets: prior and target were labelled with different "
-                       f"TransitionConfigs: {configs}")
-    vocab = vocab or joint_vocabulary(dataset_tasks(prior), dataset_tasks(target))
-    samplers = {role: seeded_sampler(dataset, vocab, seed=seed, role=role)
-                for role, dataset in present.items()}
-    return cls.from_sources(samplers.get("prior"), samplers.get("target"), vocab=vocab,
-                            transitions=configs.pop())
-
-  @classmethod
-  def from_sources(cls, prior: TransitionSampler | None, target: TransitionSampler | None, *,
-                   vocab: TaskVocabulary, transitions: TransitionConfig) -> "TrainData":
-    """Any samplers (e.g. an RldsTransitionSource prior streaming bridge with tf.data, and an
-    in-memory target), fingerprinted with `fingerprint_source`."""
-    sources = {"prior": prior, "target": target}
-    return cls(prior=prior, target=target, vocab=vocab, transitions=transitions,
-               fingerprint={role: fingerprint_source(source)
-                            for role, source in sources.items() if source is not None})
 
 
 @dataclasses.dataclass
@@ -291,105 +150,6 @@ def _schedule(phase_config, init_step: int) -> MixingSchedule:
   if init_step:  # fine-tuning continues the step counter of pre-training
     return MixingSchedule.finetuning(tau=phase_config.tau, start_step=init_step)
   return MixingSchedule(tau=phase_config.tau)
-
-
-def _resume_ignore(config, phase: str) -> list[str]:
-  """Experiment-config keys a resumed run may change: every top-level entry except seed and this
-  phase, and this phase's loop lengths. (The agent is compared on its own, with the fields added
-  since the checkpoint at their defaults: `checkpoints.stored_agent_json`.)"""
-  ignore = []
-  for key in config.keys():
-    if key not in ("seed", phase):
-      ignore += [key, f"{key}."]
-  return ignore + [f"{phase}.{key}" for key in RESUMABLE_KEYS]
-
-
-def _metadata(config, phase: str, data: TrainData, init: dict | None) -> dict:
-  transitions = data.transitions
-  return {
-      "agent_config": checkpoints.config_to_json(config.agent),
-      "config": checkpoints.config_to_json(config),
-      "phase": phase,
-      "vocab": data.vocab.to_dict(),
-      "action_bounds": checkpoints.action_bounds_to_json(transitions.action_bounds),
-      "image_size": transitions.image_size,
-      "transitions": {"camera": transitions.camera, "reward_steps": transitions.reward_steps,
-                      "reward_scale": transitions.reward_scale,
-                      "reward_shift": transitions.reward_shift},
-      "dataset_fingerprint": dict(data.fingerprint),
-      "init": init,
-  }
-
-
-def _initial_state(config, workdir: str, phase: str, data: TrainData, mixer_factory,
-                   init_workdir: str | None, frozen_agent: AgentState | None,
-                   mesh: Mesh | None):
-  """(state, mixer, init, seconds) for a fresh or resumed run; init = {"workdir", "step"} of the
-  checkpoint fine-tuning started from (None when pre-training); seconds = the wall time that the
-  resumed checkpoint records for its phase (0 for a fresh one). The state is on the first local
-  device, or replicated over `mesh` when one is given."""
-  agent_config = config.agent
-
-  def template():
-    return checkpoints.abstract_state(agent_config, vocab_size=data.vocab.size,
-                                      image_size=data.transitions.image_size)
-
-  def restore(source_workdir: str, step: int):
-    # Onto the mesh whatever device count wrote the checkpoint (orbax stores whole arrays).
-    target = template()
-    shardings = None if mesh is None else parallel.state_shardings(target, mesh)
-    return checkpoints.restore(source_workdir, target, step=step, shardings=shardings)
-
-  # Compatibility is checked on the metadata first: a mismatched config would otherwise fail
-  # inside orbax with a shape error instead of naming the field.
-  if checkpoints.latest_step(workdir) is not None:
-    metadata = checkpoints.restore_metadata(workdir)
-    if metadata.get("phase") != phase:
-      raise ValueError(f"{workdir} holds a {metadata.get('phase')!r} run; this is a {phase!r} run "
-                       "(use a separate workdir per phase)")
-    checkpoints.check_compatible(
-        metadata, agent_config, data.vocab, action_bounds=data.transitions.action_bounds,
-        image_size=data.transitions.image_size, dataset_fingerprint=data.fingerprint,
-        exact_vocab=True, experiment_config=config,
-        experiment_ignore=_resume_ignore(config, phase))
-    state, metadata, data_state = restore(workdir, metadata["step"])
-    init = metadata["init"]
-    mixer = mixer_factory(init["step"] if init else 0)
-    host_state = parallel.host_data_state(data_state)
-    if host_state is None:  # written by another number of hosts: only the step carries over
-      mixer.step = int(metadata["step"])
-    else:
-      mixer.set_state(host_state)
-    logging.info("resuming %s from step %d in %s", phase, metadata["step"], workdir)
-    return state, mixer, init, float(metadata.get("train_seconds", 0.0))
-  if phase == "finetune":
-    if init_workdir is None:
-      raise ValueError("phase 'finetune' needs init_workdir: the pre-training run to continue")
-    metadata = checkpoints.restore_metadata(init_workdir)
-    checkpoints.check_compatible(metadata, agent_config, data.vocab,
-                                 action_bounds=data.transitions.action_bounds,
-                                 image_size=data.transitions.image_size)
-    state, metadata, _ = restore(init_workdir, metadata["step"])
-    prior_fingerprint = (metadata.get("dataset_fingerprint") or {}).get("prior")
-    if prior_fingerprint and prior_fingerprint != data.fingerprint.get("prior", prior_fingerprint):
-      logging.warning("fine-tuning on prior data (%s) other than pre-training's (%s)",
-                      data.fingerprint.get("prior"), prior_fingerprint)
-    init = {"workdir": os.path.abspath(init_workdir), "step": int(metadata["step"])}
-    mixer = mixer_factory(init["step"])
-    mixer.step = init["step"]  # the schedule counts global steps: tau applies from here on
-    logging.info("fine-tuning from step %d of %s", init["step"], init_workdir)
-    return state, mixer, init, 0.0
-  agent = get_agent(agent_config.kind)
-  batch = checkpoints.example_batch(agent_config, vocab_size=data.vocab.size,
-                                    image_size=data.transitions.image_size)
-  rng = jax.random.key(config.seed)
-  extra = (frozen_agent,) if agent_config.kind == "bc" and agent_config.awbc.enabled else ()
-  state = agent.create(agent_config, rng, batch, *extra)
-  if mesh is not None:
-    return parallel.put_state(state, mesh), mixer_factory(0), None, 0.0
-  # Committed to the device a restore places it on, so fresh and resumed runs share one
-  # compiled update (jit keys its cache on whether arguments are committed).
-  return jax.device_put(state, jax.local_devices()[0]), mixer_factory(0), None, 0.0
 
 
 @dataclasses.dataclass
@@ -473,14 +233,14 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
     def make(init_step: int) -> BatchMixer:
       schedule = _schedule(phase_config, init_step)
       if jax.process_count() > 1:  # this host's rows of each global batch
-        return parallel.host_mixer(data.prior, data.target, schedule, phase_config.batch_size,
+        return host_shares.host_mixer(data.prior, data.target, schedule, phase_config.batch_size,
                                    data.vocab)
       return BatchMixer(data.prior, data.target, schedule, phase_config.batch_size, data.vocab)
     return make
 
   clock_start = time.perf_counter()
   states, mixers, inits, seconds_before = zip(*[
-      _initial_state(run.config, run.workdir, phase, run.data, mixer_factory(run.data),
+      resume.initial_state(run.config, run.workdir, phase, run.data, mixer_factory(run.data),
                      run.init_workdir, run.frozen_agent, mesh) for run in runs])
 
   def train_seconds(index: int) -> float:  # the phase's wall time, earlier invocations included
@@ -492,7 +252,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                      "resume them one by one with train() first")
   start_step = start_steps.pop()
   end_step = (inits[0]["step"] if inits[0] else 0) + phase_config.num_steps
-  metadata = [_metadata(run.config, phase, run.data, init) for run, init in zip(runs, inits)]
+  metadata = [resume.checkpoint_metadata(run.config, phase, run.data, init)
+              for run, init in zip(runs, inits)]
   state = stack_trees(states) if vmapped else states[0]
   update = compiled_update(config.agent, mesh, state, num_seeds=len(runs) if vmapped else 0)
   max_to_keep = phase_config.max_to_keep or None
@@ -542,7 +303,7 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
         for index, run in enumerate(runs):
           checkpoints.save(run.workdir, _seed(state, index) if vmapped else state, step=step,
                            metadata={**metadata[index], "train_seconds": train_seconds(index)},
-                           data_state=parallel.checkpoint_data_state(mixers[index].get_state()),
+                           data_state=host_shares.checkpoint_data_state(mixers[index].get_state()),
                            max_to_keep=max_to_keep)
   finally:
     bar.close()
@@ -550,179 +311,6 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                       step=max(start_step, end_step), metrics=last_metrics[index],
                       workdir=run.workdir, train_seconds=train_seconds(index))
           for index, run in enumerate(runs)]
-
-
-def _transition_config(data_config) -> TransitionConfig:
-  """data.action_low / data.action_high (raw robot units; default the WidowX bounds) map the
-  actions to [-1, 1]; checkpoints store them, and the policy maps its actions back with them."""
-  default = ActionBounds()
-  bounds = ActionBounds(tuple(data_config.get("action_low") or default.low),
-                        tuple(data_config.get("action_high") or default.high))
-  return TransitionConfig(camera=data_config.camera, image_size=data_config.image_size,
-                          reward_steps=data_config.reward_steps,
-                          reward_scale=data_config.reward_scale,
-                          reward_shift=data_config.reward_shift, action_bounds=bounds)
-
-
-def _episode_filter(data_config, role: str) -> EpisodeFilter:
-  """data.<role>_filter (a dict of EpisodeFilter fields; lists become tuples)."""
-  fields = data_config.get(f"{role}_filter") or {}
-  return EpisodeFilter(**{key: tuple(value) if isinstance(value, (list, tuple)) else value
-                          for key, value in fields.items()})
-
-
-def load_datasets(data_config, *, include_prior: bool = True
-                  ) -> tuple[InMemoryDataset | None, InMemoryDataset | None,
-                             InMemoryDataset | None]:
-  """(prior, target, heldout) in-memory datasets as an experiment's `data` config describes.
-
-  data_config fields: format ("npz": files written by `launch.generate_data --format=npz`,
-  TF-free; "rlds": bridge-layout TFDS datasets, needs TensorFlow), prior_path / target_path
-  (npz: file; rlds: "<data_dir>/<name>"), optional heldout_path, heldout_fraction (held-out
-  target episodes for checkpoint selection when there is no heldout_path), split_seed,
-  image_size, camera, reward_steps, reward_scale, reward_shift, and for rlds optional
-  stored_image_size (default 256, bridge's) and prior_filter / target_filter dicts of
-  `EpisodeFilter` fields (e.g. exclude_scenes). Unset
-  paths (and the prior when not include_prior) give None.
-  """
-  transitions = _transition_config(data_config)
-
-  def load(path: str | None, role: str) -> InMemoryDataset | None:
-    if not path:
-      return None
-    if not os.path.exists(path):
-      hint = ("`python -m launch.generate_data` writes the simulated datasets (README, 'Training, "
-              "selection and evaluation'), and the sim configs read them from --config.data_dir"
-              if data_config.format == "npz" else
-              "data.prior_path / target_path name bridge-layout RLDS datasets "
-              "'<tfds data_dir>/<name>' (README, 'Data')")
-      raise FileNotFoundError(f"dataset {path!r} does not exist: {hint}")
-    if data_config.format == "npz":
-      from envs.generation import load_episodes  # pylint: disable=import-outside-toplevel
-      return InMemoryDataset.from_episodes(load_episodes(path), config=transitions)
-    if data_config.format == "rlds":
-      data_dir, name = os.path.split(os.path.normpath(path))
-      return InMemoryDataset.from_rlds(
-          data_dir, name, config=transitions, episode_filter=_episode_filter(data_config, role),
-          stored_image_size=data_config.get("stored_image_size", BRIDGE_STORED_IMAGE_SIZE))
-    raise ValueError(f"data.format must be 'npz' or 'rlds', got {data_config.format!r}")
-
-  prior = load(data_config.prior_path, "prior") if include_prior else None
-  target = load(data_config.target_path, "target")
-  heldout = load(data_config.get("heldout_path"), "target")
-  if target is not None and heldout is None and data_config.heldout_fraction > 0:
-    target, heldout = target.split(data_config.heldout_fraction, data_config.split_seed)
-  return prior, target, heldout
-
-
-def _prior_stream(config, transitions: TransitionConfig):
-  """(index, selected records) of the RLDS prior that data.stream_prior reads with tf.data."""
-  from ptr_jax.data import index as index_lib  # pylint: disable=import-outside-toplevel
-  data_config = config.data
-  if data_config.format != "rlds":
-    raise ValueError("data.stream_prior needs data.format='rlds'")
-  data_dir, name = os.path.split(os.path.normpath(data_config.prior_path))
-  index = index_lib.load_index(
-      data_dir, name, action_bounds=transitions.action_bounds, num_threads=data_config.num_threads,
-      image_size=data_config.get("stored_image_size", BRIDGE_STORED_IMAGE_SIZE))
-  return index, index_lib.select_episodes(index.records, _episode_filter(data_config, "prior"))
-
-
-def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = None
-                    ) -> tuple[TrainData, InMemoryDataset | None]:
-  """(TrainData, held-out target episodes) for an experiment config, vocabulary included.
-
-  With data.stream_prior (rlds only), the prior is streamed by tf.data (`RldsTransitionSource`,
-  batches of the phase's prior rows floor(B * tau)) instead of held in memory: bridge at 128x128
-  would take ~100 GiB of RAM. Its resumed stream is a fresh shuffle, not the exact
-  continuation (see RldsTransitionSource).
-
-  On several hosts (jax.process_count() > 1) the samplers draw from this host's whole episodes
-  only (`parallel.process_share`, `parallel.host_share`; the streamed prior reads only this
-  host's records), while the fingerprint stays the whole data's, the same on every host.
-
-  loaded: a dict that keeps the datasets read for each data config, so that the seeds of one
-  experiment (`run_seeds`) read them once; every call still builds samplers of its own seed.
-  """
-  data_config = config.data
-  stream = bool(data_config.get("stream_prior")) and bool(data_config.prior_path)
-  loaded = {} if loaded is None else loaded
-  key = (data_config.to_json_best_effort(sort_keys=True), stream)
-  if key not in loaded:
-    loaded[key] = load_datasets(data_config, include_prior=not stream)
-  prior, target, heldout = loaded[key]
-  transitions = _transition_config(data_config)
-  if stream:
-    index, records = _prior_stream(config, transitions)
-    prior_tasks = sorted({record.task for record in records})
-  else:
-    prior_tasks = dataset_tasks(prior)
-  vocab = joint_vocabulary(prior_tasks, dataset_tasks(target),
-                           num_placeholders=data_config.num_placeholders,
-                           aliases=dict(data_config.target_aliases))
-  heldout = with_vocabulary(heldout, vocab) if heldout is not None else None
-  multi_host = jax.process_count() > 1
-  if not stream:
-    data = TrainData.from_datasets(prior, target, seed=config.seed, vocab=vocab)
-    if multi_host:
-      data = dataclasses.replace(data, **{
-          role: seeded_sampler(parallel.process_share(dataset), vocab, seed=config.seed,
-                               role=role, host=jax.process_index())
-          for role, dataset in (("prior", prior), ("target", target)) if dataset is not None})
-    return data, heldout
-  from ptr_jax.data import pipeline  # pylint: disable=import-outside-toplevel
-  phase_config = config[phase]
-  prior_rows = MixingSchedule(tau=phase_config.tau).prior_count(0, phase_config.batch_size)
-  # Of the whole data (what from_sources computes on one host), before the host split.
-  fingerprint = {"prior": _fingerprint_records(records, transitions)}
-  if target is not None:
-    target = with_vocabulary(target, vocab)
-    fingerprint["target"] = fingerprint_dataset(target)
-  stream_seed = config.seed
-  if multi_host:
-    records = parallel.host_share(records, [record.length for record in records])
-    prior_rows = parallel.share_of(prior_rows, jax.process_index(), jax.process_count())
-    # Each host shuffles on a stream of its own, as its in-memory samplers draw (seeded_sampler).
-    stream_seed = int(
-        np.random.SeedSequence([config.seed, jax.process_index()]).generate_state(1)[0])
-  source = pipeline.RldsTransitionSource(
-      index, records, vocab, transitions, pipeline.PipelineConfig(
-          batch_size=max(1, prior_rows), shuffle_buffer=data_config.shuffle_buffer,
-          num_threads=data_config.num_threads, ram_budget_gb=data_config.ram_budget_gb,
-          seed=stream_seed))
-  target_sampler = None
-  if target is not None:
-    target_sampler = seeded_sampler(parallel.process_share(target) if multi_host else target,
-                                    vocab, seed=config.seed, role="target",
-                                    host=jax.process_index() if multi_host else None)
-  return TrainData(prior=source, target=target_sampler, vocab=vocab, transitions=transitions,
-                   fingerprint=fingerprint), heldout
-
-
-def _awbc_frozen_agent(config, data: TrainData) -> AgentState:
-  """The fine-tuned PTR state whose critic weights AW-BC, from config.awbc_workdir (a phase
-  workdir such as <ptr run>/finetune), checked against config.agent.awbc.agent."""
-  frozen_workdir = config.get("awbc_workdir")
-  if not frozen_workdir:
-    raise ValueError("AW-BC (agent.awbc.enabled) needs config.awbc_workdir: the fine-tuning "
-                     "workdir of a PTR run, e.g. <ptr workdir>/finetune")
-  frozen_agent, metadata, _ = checkpoints.restore(frozen_workdir)
-  checkpoints.check_compatible(metadata, config.agent.awbc.agent, data.vocab,
-                               action_bounds=data.transitions.action_bounds,
-                               image_size=data.transitions.image_size)
-  return frozen_agent
-
-
-def phase_workdir(workdir: str, phase: str) -> str:
-  """An experiment's workdir holds one subdirectory per phase: <workdir>/<phase>."""
-  return os.path.join(workdir, phase)
-
-
-def last_phase_workdir(workdir: str) -> str:
-  """The phase that selection and evaluation read: <workdir>/finetune when it holds
-  checkpoints, else <workdir>/pretrain (single-phase methods)."""
-  finetune = phase_workdir(workdir, "finetune")
-  return finetune if checkpoints.all_steps(finetune) else phase_workdir(workdir, "pretrain")
 
 
 def run(config, workdir: str, phase: str, *, writer: MetricsWriter | None = None,
@@ -758,7 +346,7 @@ def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
       init_workdir = config.finetune.get("init_workdir") or phase_workdir(workdir, "pretrain")
     frozen_agent = None
     if config.agent.kind == "bc" and config.agent.awbc.enabled:
-      frozen_agent = _awbc_frozen_agent(config, data)
+      frozen_agent = frozen_awbc_agent(config, data)
     if writer is None:
       writer = metrics_writer.make_writer(run_dir, wandb_project=config.log.wandb_project,
                                           wandb_name=config.log.get("wandb_name") or None,
@@ -771,11 +359,3 @@ def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
     for writer in own_writers:
       writer.close()
 
-
-def hide_gpus_from_tensorflow() -> None:
-  """Launchers call this first: if TensorFlow is installed, it must not take GPU memory (only
-  the tf.data input pipeline uses it, on the CPU)."""
-  if importlib.util.find_spec("tensorflow") is None:
-    return
-  import tensorflow as tf  # pylint: disable=import-outside-toplevel
-  tf.config.set_visible_devices([], "GPU")

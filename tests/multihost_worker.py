@@ -8,9 +8,9 @@ the exact prior count (host_mixer), its rows of the global batch (shard_batch), 
 of a sharded prior set (shard_transitions). A small least-squares step stands in for the agent
 update (the CQL update is checked against one device in parallel_worker.py). Then both train the
 smoke PTR config of `test_train.sim_experiment_config(WORKDIR)` (its data files written there by
-the test first) through `train.experiment_data` and `train.train`: 4 steps in WORKDIR/whole, and
-2 steps in WORKDIR/cut resumed to 4 with fresh samplers, as a restarted command would. Prints one
-JSON line.
+the test first) through `training_data.experiment_data` and `train.train`: 4 steps in
+WORKDIR/whole, and 2 steps in WORKDIR/cut resumed to 4 with fresh samplers, as a restarted command
+would. Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from ptr_jax import parallel, train  # noqa: E402
+from ptr_jax import device_data, host_shares, parallel, train, training_data  # noqa: E402
 from ptr_jax.data import (InMemoryDataset, MixingSchedule, TaskVocabulary,  # noqa: E402
                           TransitionConfig)
 from tests import test_train  # noqa: E402
@@ -65,7 +65,7 @@ def train_whole_and_resumed(workdir: str) -> dict:
 
   def run(name: str, num_steps: int):
     config.pretrain.num_steps = num_steps
-    data, _ = train.experiment_data(config)  # fresh samplers, this host's episodes
+    data, _ = training_data.experiment_data(config)  # fresh samplers, this host's episodes
     return train.train(config, os.path.join(workdir, name), data=data, progress=False)
 
   whole = run("whole", 4)
@@ -94,9 +94,9 @@ def main(argv):
   target = InMemoryDataset.from_episodes(
       [make_episode(20 + i, "sim", "k", "t", "target task", 5, image_size=8) for i in range(4)],
       vocab=vocab, config=transition)
-  my_prior = parallel.process_share(prior)
-  mixer = parallel.host_mixer(my_prior.sampler(process_id),
-                              parallel.process_share(target).sampler(process_id),
+  my_prior = host_shares.process_share(prior)
+  mixer = host_shares.host_mixer(my_prior.sampler(process_id),
+                              host_shares.process_share(target).sampler(process_id),
                               MixingSchedule.joint(TAU), GLOBAL_BATCH, vocab)
   local, data_metrics = mixer.next()
   global_batch = parallel.shard_batch(local, mesh)
@@ -106,8 +106,8 @@ def main(argv):
   step = parallel.jit_update(update, mesh, state)
   state, metrics = step(state, global_batch)
 
-  data = parallel.shard_transitions(my_prior, target, mesh)
-  sample = jax.jit(functools.partial(parallel.sample_sharded_batch, mesh=mesh, batch_size=8,
+  data = device_data.shard_transitions(my_prior, target, mesh)
+  sample = jax.jit(functools.partial(device_data.sample_sharded_batch, mesh=mesh, batch_size=8,
                                      prior_count=5, num_tasks=vocab.size))
   sampled = sample(data, jax.random.key(1))
   print(json.dumps(dict(

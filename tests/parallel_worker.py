@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.configs import ptr_sim  # noqa: E402
-from ptr_jax import checkpoints, parallel, train  # noqa: E402
+from ptr_jax import checkpoints, device_data, host_shares, parallel, train  # noqa: E402
 from ptr_jax.agents.augment import augment  # noqa: E402
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig  # noqa: E402
 from ptr_jax.types import ActionBounds  # noqa: E402
@@ -174,8 +174,8 @@ def check_sharded_dataset() -> dict:
       [make_episode(20 + i, "sim", "kitchen", "t", "sort bins", 6, image_size=8) for i in range(2)],
       vocab=vocab, config=transition)
   mesh = parallel.make_mesh(NUM_DEVICES)
-  data = parallel.shard_transitions(prior, target, mesh)
-  groups = parallel.split_balanced(np.diff(prior.episode_starts).tolist(), NUM_DEVICES)
+  data = device_data.shard_transitions(prior, target, mesh)
+  groups = host_shares.split_balanced(np.diff(prior.episode_starts).tolist(), NUM_DEVICES)
   device_episodes = [{int(prior.states[prior.episode_starts[p], 0]) for p in group}
                      for group in groups]
   both = {"prior": prior, "target": target}
@@ -185,7 +185,7 @@ def check_sharded_dataset() -> dict:
                  prior_bytes_per_device=int(data.prior.images.addressable_shards[0].data.nbytes),
                  prior_bytes_total=int(prior.images.nbytes))
   for batch_size, prior_count in ((16, 11), (16, 14), (8, 0), (8, 8), (12, 7)):
-    sample = jax.jit(functools.partial(parallel.sample_sharded_batch, mesh=mesh,
+    sample = jax.jit(functools.partial(device_data.sample_sharded_batch, mesh=mesh,
                                        batch_size=batch_size, prior_count=prior_count,
                                        num_tasks=vocab.size))
     for seed in range(3):
@@ -213,7 +213,7 @@ def check_sharded_dataset() -> dict:
     return dict(prior_rows=state["prior_rows"] + prior_rows), {"prior_rows": prior_rows}
 
   state = parallel.put_state(dict(prior_rows=jnp.zeros(())), mesh)
-  step = parallel.jit_sampled_update(count_prior_rows, mesh, state, batch_size=16,
+  step = device_data.jit_sampled_update(count_prior_rows, mesh, state, batch_size=16,
                                      num_tasks=vocab.size)
   per_step = []
   for i, prior_count in enumerate((16, 16, 11, 11)):  # pre-training, then tau = 0.7

@@ -8,7 +8,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints, train
+from ptr_jax import checkpoints, resume
 from ptr_jax.agents import cql
 from ptr_jax.data import TaskVocabulary, resize_frames
 from ptr_jax.types import ActionBounds
@@ -146,7 +146,7 @@ def test_a_checkpoint_from_before_a_config_field_existed_reads_it_at_its_default
   run = {**older, "config": checkpoints.config_to_json(experiment)}
   del run["config"]["agent"]["cql"]["actor_bc_weight"]
   checkpoints.check_compatible(run, config, VOCAB, experiment_config=experiment,
-                               experiment_ignore=train._resume_ignore(experiment, "pretrain"))
+                               experiment_ignore=resume.resume_ignore(experiment, "pretrain"))
 
 
 def test_config_json_round_trip_keeps_tuples(config):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from experiments.configs import ptr_sim
-from ptr_jax import checkpoints, parallel, train
+from ptr_jax import checkpoints, host_shares, parallel, train, training_data
 from ptr_jax.agents import cql
 from ptr_jax.data import InMemoryDataset, MixingSchedule, TaskVocabulary, TransitionConfig
 from tests import conftest, parallel_worker, test_train
@@ -237,7 +237,7 @@ def test_a_two_host_checkpoint_resumes_on_one_host(two_hosts, caplog):
   config.pretrain.num_steps = 6
   with caplog.at_level("WARNING"):
     result = train.train(config, os.path.join(workdir, "whole"),
-                         data=train.experiment_data(config)[0], progress=False)
+                         data=training_data.experiment_data(config)[0], progress=False)
   assert result.step == 6 and checkpoints.latest_step(os.path.join(workdir, "whole")) == 6
   assert "written by 2 host(s), this run has 1" in caplog.text
 
@@ -245,11 +245,11 @@ def test_a_two_host_checkpoint_resumes_on_one_host(two_hosts, caplog):
 def test_host_data_state_picks_this_hosts_stream():
   one = {"step": 4, "prior": {"p": 1}, "target": None}
   two = {"hosts": [one, {**one, "prior": {"p": 2}}]}
-  assert parallel.host_data_state(one, process_index=0, process_count=1) == one
-  assert parallel.host_data_state(two, process_index=1, process_count=2)["prior"] == {"p": 2}
-  assert parallel.host_data_state(two, process_index=0, process_count=1) is None
-  assert parallel.host_data_state(one, process_index=1, process_count=2) is None
-  assert parallel.checkpoint_data_state(one) is one  # one process: stored as it is
+  assert host_shares.host_data_state(one, process_index=0, process_count=1) == one
+  assert host_shares.host_data_state(two, process_index=1, process_count=2)["prior"] == {"p": 2}
+  assert host_shares.host_data_state(two, process_index=0, process_count=1) is None
+  assert host_shares.host_data_state(one, process_index=1, process_count=2) is None
+  assert host_shares.checkpoint_data_state(one) is one  # one process: stored as it is
 
 
 def test_single_device_stays_the_default():
@@ -266,13 +266,13 @@ def test_single_device_stays_the_default():
 
 def test_split_balanced_is_a_balanced_partition():
   lengths = [30, 35, 80, 31, 40, 33, 36, 39, 38, 32, 34]
-  groups = parallel.split_balanced(lengths, 4)
+  groups = host_shares.split_balanced(lengths, 4)
   assert sorted(p for group in groups for p in group) == list(range(len(lengths)))
   totals = [sum(lengths[p] for p in group) for group in groups]
   assert max(totals) - min(totals) <= max(lengths)
-  assert groups == parallel.split_balanced(lengths, 4)  # every host computes the same split
+  assert groups == host_shares.split_balanced(lengths, 4)  # every host computes the same split
   with pytest.raises(ValueError, match="at least one whole episode"):
-    parallel.split_balanced([5, 6], 3)
+    host_shares.split_balanced([5, 6], 3)
 
 
 def test_host_shares_cover_the_data_once():
@@ -280,7 +280,7 @@ def test_host_shares_cover_the_data_once():
   dataset = InMemoryDataset.from_episodes(
       [make_episode(i, "sim", "kitchen", "t", "pick cube", 3 + i % 4, image_size=8)
        for i in range(9)], vocab=vocab, config=TransitionConfig(image_size=8))
-  shares = [parallel.process_share(dataset, process_index=i, process_count=4) for i in range(4)]
+  shares = [host_shares.process_share(dataset, process_index=i, process_count=4) for i in range(4)]
   assert sorted(key for share in shares for key in share.episode_keys) == sorted(
       dataset.episode_keys)
   assert sum(share.num_transitions for share in shares) == dataset.num_transitions
@@ -291,7 +291,7 @@ def test_host_shares_cover_the_data_once():
     np.testing.assert_array_equal(share.states[share.next_rows[moved], 1], steps[moved] + 1)
   records = list("abcdefghi")
   lengths = np.diff(dataset.episode_starts).tolist()
-  assert sorted(sum((parallel.host_share(records, lengths, process_index=i, process_count=4)
+  assert sorted(sum((host_shares.host_share(records, lengths, process_index=i, process_count=4)
                      for i in range(4)), [])) == records
 
 
@@ -306,9 +306,9 @@ def test_host_mixers_add_up_to_exact_global_counts(tau, global_batch):
       [make_episode(10 + i, "sim", "kitchen", "t", "target task", 5, image_size=8)
        for i in range(4)], vocab=vocab, config=TransitionConfig(image_size=8))
   schedule = MixingSchedule.finetuning(tau=tau, start_step=1)
-  mixers = [parallel.host_mixer(
-      parallel.process_share(prior, process_index=i, process_count=4).sampler(i),
-      parallel.process_share(target, process_index=i, process_count=4).sampler(100 + i),
+  mixers = [host_shares.host_mixer(
+      host_shares.process_share(prior, process_index=i, process_count=4).sampler(i),
+      host_shares.process_share(target, process_index=i, process_count=4).sampler(100 + i),
       schedule, global_batch, vocab, process_index=i, process_count=4) for i in range(4)]
   for step in range(2):  # step 0 prior only, step 1 the tau mixture
     shares = [mixer.next()[0] for mixer in mixers]
@@ -316,4 +316,4 @@ def test_host_mixers_add_up_to_exact_global_counts(tau, global_batch):
     prior_rows = sum(int(np.sum(share.tasks.argmax(axis=1) == 0)) for share in shares)
     assert prior_rows == schedule.prior_count(step, global_batch)
   with pytest.raises(ValueError, match="not divisible"):
-    parallel.host_mixer(None, None, schedule, 10, vocab, process_index=0, process_count=4)
+    host_shares.host_mixer(None, None, schedule, 10, vocab, process_index=0, process_count=4)

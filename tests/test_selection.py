@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints, selection, train
+from ptr_jax import checkpoints, selection, selection_measures, training_data
 from ptr_jax.agents import bc, cql
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
 from ptr_jax.types import ActionBounds
@@ -16,7 +16,8 @@ from tests.data.toy_bridge import make_episode
 
 
 def test_ranks_average_ties():
-  np.testing.assert_array_equal(selection.ranks([10.0, 30.0, 20.0, 30.0]), [0, 2.5, 1, 2.5])
+  np.testing.assert_array_equal(selection_measures.ranks([10.0, 30.0, 20.0, 30.0]),
+                                [0, 2.5, 1, 2.5])
 
 
 @pytest.mark.parametrize("curve, expected", [
@@ -28,20 +29,20 @@ def test_ranks_average_ties():
     (np.array([5.0]), 0.0),                        # too short to rank
 ])
 def test_trajectory_score_on_hand_built_curves(curve, expected):
-  assert selection.trajectory_score(curve) == pytest.approx(expected)
+  assert selection_measures.trajectory_score(curve) == pytest.approx(expected)
   # Invariant to the scale and offset of Q.
-  assert selection.trajectory_score(1e3 * curve - 7.0) == pytest.approx(expected)
+  assert selection_measures.trajectory_score(1e3 * curve - 7.0) == pytest.approx(expected)
 
 
 def test_flip_gripper_negates_only_the_last_dimension():
   actions = jnp.array([[0.5, -0.25, 1.0], [0.125, 0.75, -1.0]])
-  np.testing.assert_array_equal(selection.flip_gripper(actions),
+  np.testing.assert_array_equal(selection_measures.flip_gripper(actions),
                                 [[0.5, -0.25, -1.0], [0.125, 0.75, 1.0]])
 
 
 def test_approach_steps_end_at_each_demos_first_close():
   gripper = lambda *commands: np.stack([np.zeros(len(commands)), commands], axis=-1)
-  masks = selection.approach_steps([gripper(1, 1, -1, 1), gripper(-1, 1), gripper(1, 1)])
+  masks = selection_measures.approach_steps([gripper(1, 1, -1, 1), gripper(-1, 1), gripper(1, 1)])
   assert [mask.tolist() for mask in masks] == [[True, True, False, False], [False, False],
                                                [True, True]]  # never closes: all its steps
 
@@ -51,21 +52,21 @@ def test_critic_pulls_to_demo_counts_gradients_pointing_at_the_demo():
   demos = [np.array([[1.0, 0.0], [0.5, 0.0]]), np.array([[0.0, -1.0]])]
   # Toward the demo (+x), away from it (+y against -y), and orthogonal (+y against -x).
   gradients = [np.array([[2.0, 0.0], [0.0, 1.0]]), np.array([[0.0, 1.0]])]
-  assert selection.critic_pulls_to_demo(gradients, actions, demos) == pytest.approx(1 / 3)
+  assert selection_measures.critic_pulls_to_demo(gradients, actions, demos) == pytest.approx(1 / 3)
 
 
 def test_selection_score_averages_trajectories_and_selects_the_best():
   rising, noisy_rise = np.linspace(-1, 9, 8), np.array([0.0, 2.0, 1.0, 3.0, 5.0, 4.0])
-  score, per_trajectory = selection.selection_score([rising, noisy_rise])
+  score, per_trajectory = selection_measures.selection_score([rising, noisy_rise])
   assert per_trajectory[0] == pytest.approx(1.0)
-  assert per_trajectory[1] == pytest.approx(selection.spearman(noisy_rise, np.arange(6)))
+  assert per_trajectory[1] == pytest.approx(selection_measures.spearman(noisy_rise, np.arange(6)))
   assert score == pytest.approx(np.mean(per_trajectory))
 
-  scores = [selection.CheckpointScore(step, value, [value], [rising])
+  scores = [selection_measures.CheckpointScore(step, value, [value], [rising])
             for step, value in ((10, 0.2), (20, 0.9), (30, 0.9), (40, -0.5))]
   assert selection.select_best(scores).step == 30  # ties go to the later checkpoint
   with pytest.raises(ValueError, match="NaN"):
-    selection.trajectory_score(np.array([0.0, np.nan]))
+    selection_measures.trajectory_score(np.array([0.0, np.nan]))
 
 
 def _heldout_and_checkpoints(tmp_path, agent, config, subtree: str, scales):
@@ -105,7 +106,7 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
   np.testing.assert_allclose(scores[0].q_curves[1], expected, rtol=1e-5, atol=1e-6)
   for score in scores:
     assert -1.0 <= score.score <= 1.0
-    assert score.score == pytest.approx(selection.selection_score(score.q_curves)[0])
+    assert score.score == pytest.approx(selection_measures.selection_score(score.q_curves)[0])
   # The actor's held-out action MSE is recorded beside the Q score (the critic scaling leaves
   # the policy as it was).
   expected_mse = heldout_action_mse(cql, state, trajectories, config)
@@ -197,7 +198,7 @@ def test_score_checkpoints_plots_and_writes_the_selection(tmp_path):
       assert file.read(8) == b"\x89PNG\r\n\x1a\n"
 
   with pytest.raises(ValueError, match="needs a critic"):
-    selection.q_curves(state, trajectories, agent_config=tiny_cql_config(**{"kind": "bc"}))
+    selection_measures.q_curves(state, trajectories, agent_config=tiny_cql_config(**{"kind": "bc"}))
 
 
 @pytest.mark.parametrize("policy_kind", ["deterministic", "autoregressive"])
@@ -227,13 +228,13 @@ def test_bc_checkpoints_are_selected_by_their_heldout_action_mse(tmp_path, polic
 
 
 def test_gripper_sweep_sets_only_the_gripper_on_the_approach_steps(tmp_path):
-  from benchmarks import gripper_q
+  from experiments.probes import gripper_q
 
   config = tiny_cql_config()
   trajectories, states = _heldout_and_checkpoints(tmp_path, cql, config, "critic", ((5, 1.0),))
   state = states[5]
   grid = np.array([-1.0, 0.0, 1.0])
-  masks = selection.approach_steps([t.actions for t in trajectories])
+  masks = selection_measures.approach_steps([t.actions for t in trajectories])
   swept = gripper_q.gripper_sweep(state, config, trajectories, grid, base="demo")
   assert swept.shape == (sum(int(mask.sum()) for mask in masks), 3)
   # The first approach step's row: Q at the demo's arm action with each gripper value.
@@ -249,7 +250,7 @@ def test_gripper_sweep_sets_only_the_gripper_on_the_approach_steps(tmp_path):
 
 
 def test_line_sweep_runs_from_the_actors_action_to_the_demos(tmp_path):
-  from benchmarks import gripper_q
+  from experiments.probes import gripper_q
 
   config = tiny_cql_config()
   trajectories, states = _heldout_and_checkpoints(tmp_path, cql, config, "critic", ((5, 1.0),))
@@ -265,7 +266,7 @@ def test_line_sweep_runs_from_the_actors_action_to_the_demos(tmp_path):
     expected = cql.q_values(state, t.images[2:3], t.states[2:3], t.tasks[2:3], action,
                             config=config).min(axis=0)
     assert swept[step, column] == pytest.approx(float(expected[0]), rel=1e-5, abs=1e-5)
-  masks = selection.approach_steps([t.actions for t in trajectories])
+  masks = selection_measures.approach_steps([t.actions for t in trajectories])
   approach = gripper_q.line_sweep(state, config, trajectories, weights, approach=True)
   assert approach.shape == (sum(int(mask.sum()) for mask in masks), 3)
   arm_only = gripper_q.line_sweep(state, config, trajectories, weights, approach=False,
@@ -278,7 +279,7 @@ def test_line_sweep_runs_from_the_actors_action_to_the_demos(tmp_path):
 
 
 def test_line_summary_counts_the_steps_that_prefer_the_demo_and_their_dips():
-  from benchmarks import gripper_q
+  from experiments.probes import gripper_q
 
   q = np.array([[0.0, -2.0, 1.0],    # prefers the demo, dips 2 below Q(0) on the way
                 [1.0, 2.0, 3.0],     # prefers the demo, rises all the way
@@ -291,7 +292,7 @@ def test_line_summary_counts_the_steps_that_prefer_the_demo_and_their_dips():
 
 
 def test_gripper_lead_finds_the_shift_of_a_command_that_switches_early():
-  from benchmarks import gripper_q
+  from experiments.probes import gripper_q
 
   demos = [np.repeat([True, False, True], [8, 14, 10]), np.repeat([True, False], [6, 20])]
   early = [np.concatenate([demo[3:], np.repeat(demo[-1:], 3)]) for demo in demos]  # 3 ahead
@@ -303,7 +304,7 @@ def test_gripper_lead_finds_the_shift_of_a_command_that_switches_early():
 
 
 def test_gripper_commands_are_the_critics_choice_at_each_arm(tmp_path):
-  from benchmarks import gripper_q
+  from experiments.probes import gripper_q
 
   config = tiny_cql_config()
   trajectories, states = _heldout_and_checkpoints(tmp_path, cql, config, "critic", ((5, 1.0),))
@@ -324,16 +325,17 @@ def test_gripper_commands_are_the_critics_choice_at_each_arm(tmp_path):
 
 
 def test_gripper_q_reads_the_held_out_target_or_prior_demos_a_checkpoint_names(tmp_path):
-  from benchmarks import gripper_q
+  from experiments.probes import gripper_q
   from tests.test_train import sim_experiment_config
 
   config, _ = sim_experiment_config(tmp_path)
-  data, _ = train.experiment_data(config)
+  data, _ = training_data.experiment_data(config)
   metadata = {"config": checkpoints.config_to_json(config), "vocab": data.vocab.to_dict()}
   lengths = {which: [len(t.actions) for t in gripper_q.demos(metadata, which)]
              for which in gripper_q.DEMOS}
-  _, target, heldout = train.load_datasets(config.data)
+  _, target, heldout = training_data.load_datasets(config.data)
   assert lengths["heldout"] == [len(t.actions) for t in heldout.trajectories()] == [9, 9]
   assert lengths["target"] == [len(t.actions) for t in target.trajectories()]
-  assert lengths["prior"] == [len(train.load_datasets(config.data)[0].trajectories()[0].actions)]
+  prior = training_data.load_datasets(config.data)[0]
+  assert lengths["prior"] == [len(prior.trajectories()[0].actions)]
   assert all(t.tasks.shape[1] == data.vocab.size for t in gripper_q.demos(metadata, "prior"))

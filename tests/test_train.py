@@ -14,7 +14,9 @@ import ml_collections
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints, metrics_writer, train
+from ptr_jax import (checkpoints, metrics_writer, report, report_plots, train, training_data,
+                     workdirs)
+from ptr_jax.training_data import TrainData, dataset_tasks, joint_vocabulary
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
 from tests.conftest import IMAGE_SIZE, heldout_action_mse, tiny_bc_config, tiny_cql_config
 from tests.data.toy_bridge import make_episode
@@ -37,12 +39,12 @@ def datasets():
   return prior, target
 
 
-def make_data(seed: int = 0) -> train.TrainData:
+def make_data(seed: int = 0) -> TrainData:
   """Fresh samplers (they hold the data positions) over the same tiny datasets."""
   prior, target = datasets()
-  vocab = train.joint_vocabulary(train.dataset_tasks(prior), train.dataset_tasks(target),
-                                 num_placeholders=1)
-  return train.TrainData.from_datasets(prior, target, seed=seed, vocab=vocab)
+  vocab = joint_vocabulary(dataset_tasks(prior), dataset_tasks(target),
+                           num_placeholders=1)
+  return TrainData.from_datasets(prior, target, seed=seed, vocab=vocab)
 
 
 def experiment_config(pretrain_steps: int = 6) -> ml_collections.ConfigDict:
@@ -152,9 +154,9 @@ def test_finetuning_refuses_an_incompatible_config_or_vocabulary(tmp_path, pretr
   # A prior without one of its tasks: the one-hot still has 3 slots, but the ids moved.
   prior, target = datasets()
   other_prior = dataclasses.replace(prior, task_ids=np.zeros_like(prior.task_ids))
-  vocab = train.joint_vocabulary(train.dataset_tasks(other_prior), train.dataset_tasks(target),
-                                 num_placeholders=2)
-  data = train.TrainData.from_datasets(other_prior, target, seed=0, vocab=vocab)
+  vocab = joint_vocabulary(dataset_tasks(other_prior), dataset_tasks(target),
+                           num_placeholders=2)
+  data = TrainData.from_datasets(other_prior, target, seed=0, vocab=vocab)
   with pytest.raises(ValueError, match="task vocabulary mismatch at id 1"):
     train.train(experiment_config(), str(tmp_path / "b"), data=data, phase="finetune",
                 init_workdir=pretrained.workdir, progress=False)
@@ -198,9 +200,9 @@ def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
 def test_resume_refuses_other_data(tmp_path, pretrained):
   prior, target = datasets()
   shorter = prior.episodes_subset([0, 1, 2])
-  vocab = train.joint_vocabulary(train.dataset_tasks(prior), train.dataset_tasks(target),
-                                 num_placeholders=1)
-  data = train.TrainData.from_datasets(shorter, target, seed=0, vocab=vocab)
+  vocab = joint_vocabulary(dataset_tasks(prior), dataset_tasks(target),
+                           num_placeholders=1)
+  data = TrainData.from_datasets(shorter, target, seed=0, vocab=vocab)
   config = experiment_config(pretrain_steps=8)  # a longer run may resume: num_steps may change
   with pytest.raises(ValueError, match="dataset_fingerprint mismatch .*prior data"):
     train.train(config, pretrained.workdir, data=data, phase="pretrain", progress=False)
@@ -213,11 +215,14 @@ def test_in_memory_path_imports_no_tensorflow():
   code = "\n".join([
       "import sys",
       "sys.modules['tensorflow'] = None  # any import of TensorFlow now fails",
-      "from ptr_jax import checkpoints, evaluation, metrics_writer, reproduce, selection, train",
+      "from ptr_jax import (checkpoints, device_data, evaluation, host_shares, metrics_writer,",
+      "                     report, report_plots, reproduce, resume, selection,",
+      "                     selection_measures, selection_plots, train, training_data, workdirs)",
+      "from ptr_jax.data.mixing import BatchMixer, MixingSchedule",
       "from tests.test_train import make_data",
       "data = make_data()",
-      "batch, metrics = train.BatchMixer(data.prior, data.target, train.MixingSchedule(0.5), 8,",
-      "                                  data.vocab).next()",
+      "batch, metrics = BatchMixer(data.prior, data.target, MixingSchedule(0.5), 8,",
+      "                            data.vocab).next()",
       "assert batch.images.shape == (8, 16, 16, 3) and metrics['data/prior_count'] == 4",
   ])
   env = {**os.environ, "PYTHONPATH": REPO_ROOT, "JAX_PLATFORMS": "cpu"}
@@ -285,12 +290,12 @@ def sim_experiment_config(tmp_path):
 
 def test_action_bounds_come_from_the_data_config_and_reach_the_checkpoint(tmp_path):
   config, _ = sim_experiment_config(tmp_path)
-  default_target = train.load_datasets(config.data)[1]
+  default_target = training_data.load_datasets(config.data)[1]
   wide = ((-0.1, -0.1, -0.1, -0.5, -0.5, -0.5, 0.0), (0.1, 0.1, 0.1, 0.5, 0.5, 0.5, 1.0))
   config.data.action_low, config.data.action_high = wide
-  data, _ = train.experiment_data(config)
+  data, _ = training_data.experiment_data(config)
   assert (data.transitions.action_bounds.low, data.transitions.action_bounds.high) == wide
-  wide_target = train.load_datasets(config.data)[1]
+  wide_target = training_data.load_datasets(config.data)[1]
   # Twice as wide, symmetric bounds halve the normalised deltas; the gripper's are unchanged.
   np.testing.assert_allclose(wide_target.actions[:, :6], default_target.actions[:, :6] / 2,
                              atol=1e-6)
@@ -298,7 +303,7 @@ def test_action_bounds_come_from_the_data_config_and_reach_the_checkpoint(tmp_pa
   config.pretrain.num_steps = 2
   workdir = str(tmp_path / "wide")
   train.run(config, workdir, "pretrain", progress=False)
-  policy = checkpoints.load_policy(train.phase_workdir(workdir, "pretrain"))
+  policy = checkpoints.load_policy(workdirs.phase_workdir(workdir, "pretrain"))
   assert (policy.action_bounds.low, policy.action_bounds.high) == wide
 
 
@@ -307,10 +312,10 @@ def test_missing_data_is_named_with_how_to_make_it(tmp_path):
   config.data.target_path = str(tmp_path / "nowhere.npz")
   with pytest.raises(FileNotFoundError, match=r"nowhere\.npz' does not exist: `python -m "
                      r"launch\.generate_data`.*--config\.data_dir"):
-    train.load_datasets(config.data)
+    training_data.load_datasets(config.data)
   config.data.format = "rlds"
   with pytest.raises(FileNotFoundError, match="nowhere.npz' does not exist: data.prior_path"):
-    train.load_datasets(config.data, include_prior=False)
+    training_data.load_datasets(config.data, include_prior=False)
 
 
 def test_an_experiment_runs_from_its_config(tmp_path):
@@ -364,10 +369,10 @@ def test_bc_runs_are_selected_by_heldout_action_mse_or_last(tmp_path):
   assert record["metric"] == selection.METRICS["bc"]
   assert [entry["step"] for entry in record["checkpoints"]] == [6, 8]
   # Each checkpoint's score is minus its policy's action MSE on the held-out demos.
-  heldout = train.load_datasets(config.data, include_prior=False)[2]
-  phase_dir = train.phase_workdir(workdir, "finetune")
+  heldout = training_data.load_datasets(config.data, include_prior=False)[2]
+  phase_dir = workdirs.phase_workdir(workdir, "finetune")
   vocab = TaskVocabulary.from_dict(checkpoints.restore_metadata(phase_dir, 8)["vocab"])
-  trajectories = train.with_vocabulary(heldout, vocab).trajectories()
+  trajectories = training_data.with_vocabulary(heldout, vocab).trajectories()
   template = checkpoints.abstract_state(config.agent, vocab_size=vocab.size,
                                         image_size=IMAGE_SIZE)
   for entry in record["checkpoints"]:
@@ -406,7 +411,6 @@ def test_tensorboard_events_read_back_with_tensorflow(tmp_path):
 
 
 def test_table_report_aggregates_seeds_with_intervals(tmp_path):
-  from ptr_jax import reproduce
 
   def record(method, seed, successes, score, task="sort both", mse=None, prefers=None,
              per_dim=None, close=None, height=None, lift=None, placed=None, gripper=None,
@@ -429,7 +433,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
                     height=-0.02, lift=0.6, placed=[0.4, 0.1], gripper=0.85, pulls=0.3,
                     close_step=41, approach=0.4),
              record("ptr", 2, 4, 0.6), record("bc_finetune", 0, 1, None)]
-  rows = reproduce.aggregate(records)
+  rows = report.aggregate(records)
   assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
   ptr, bc = rows
   assert ptr["success_rate"] == pytest.approx(0.4) and ptr["episodes"] == 30
@@ -455,7 +459,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert ptr["lift_rate"] == pytest.approx(0.4) and bc["lift_rate"] is None
   assert ptr["placed_rates"] == pytest.approx([0.3, 0.05]) and bc["placed_rates"] is None
   assert ptr["selected_steps"] == [None] * 3  # these records name no step
-  path = reproduce.write_report(rows, str(tmp_path), title="test table", scale="unit test",
+  path = report.write_report(rows, str(tmp_path), title="test table", scale="unit test",
                                 paper={"ptr": (17.41, 1.77)})
   text = open(path).read()
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
@@ -466,26 +470,26 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
   assert "Runs (UTC dates): not in their run.json." in text  # these records carry no date
-  assert os.path.exists(tmp_path / reproduce.CHART_FILE)
+  assert os.path.exists(tmp_path / report_plots.CHART_FILE)
   # A method evaluated on other tasks than the suite's target is marked, and the paper's numbers
   # are left out when no row is comparable with them.
-  text = open(reproduce.write_report(rows, str(tmp_path), title="t", scale="s", paper={
+  text = open(report.write_report(rows, str(tmp_path), title="t", scale="s", paper={
       "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
   assert "| ptr | 3 |" in text and "ptr 17.41 +- 1.77" in text and "* " not in text
-  other = reproduce.aggregate([record("bc_zero_shot", 0, 2, None, task="red cube left")])
+  other = report.aggregate([record("bc_zero_shot", 0, 2, None, task="red cube left")])
   assert other[0]["tasks"] == ["red cube left"]
-  text = open(reproduce.write_report(rows + other, str(tmp_path), title="t", scale="s", paper={
+  text = open(report.write_report(rows + other, str(tmp_path), title="t", scale="s", paper={
       "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
   assert "| bc_zero_shot * | 1 |" in text and "ptr 17.41 +- 1.77" in text
   assert "bc_zero_shot was evaluated on other tasks (`eval.tasks`): red cube left." in text
-  text = open(reproduce.write_report(other, str(tmp_path), title="t", scale="s", paper={
+  text = open(report.write_report(other, str(tmp_path), title="t", scale="s", paper={
       "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
   assert "Paper" not in text and "The suite's target tasks: sort both." in text
-  assert reproduce.plot_selection_vs_success(str(tmp_path), records) is None
+  assert report_plots.plot_selection_vs_success(str(tmp_path), records) is None
   # Rows from different machines name theirs.
-  mixed = reproduce.aggregate([dict(record("ptr", 0, 3, 0.5), device="H100", date="2026-12-21"),
+  mixed = report.aggregate([dict(record("ptr", 0, 3, 0.5), device="H100", date="2026-12-21"),
                                dict(record("awbc", 0, 1, None), device="H200", date="2026-12-19")])
-  text = open(reproduce.write_report(mixed, str(tmp_path), title="t", scale="s")).read()
+  text = open(report.write_report(mixed, str(tmp_path), title="t", scale="s")).read()
   assert "Device: H100, H200." in text and "Devices: ptr H100; awbc H200." in text
   # The report dates the runs by their records, not by when it is written.
   assert "Runs (UTC dates): 2026-12-19 to 2026-12-21." in text
@@ -493,18 +497,18 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   for run, rho in zip(records[:3], (0.5, None, 0.1)):
     run.update(step=20, selection_vs_success={
         "steps": [10, 20], "scores": [0.2, 0.4], "success_rates": [0.1, 0.3], "spearman": rho})
-  assert reproduce.aggregate(records)[0]["selection_vs_success"] == pytest.approx(0.3)
-  assert reproduce.aggregate(records)[0]["selected_steps"] == [20, 20, 20]
-  plot = reproduce.plot_selection_vs_success(str(tmp_path), records)
-  assert plot == str(tmp_path / reproduce.SELECTION_PLOT_FILE) and os.path.getsize(plot) > 0
+  assert report.aggregate(records)[0]["selection_vs_success"] == pytest.approx(0.3)
+  assert report.aggregate(records)[0]["selected_steps"] == [20, 20, 20]
+  plot = report_plots.plot_selection_vs_success(str(tmp_path), records)
+  assert plot == str(tmp_path / report_plots.SELECTION_PLOT_FILE) and os.path.getsize(plot) > 0
   # A panel per method (their scores' scales differ), holding the seeds that were measured.
   records[3].update(step=20, selection_vs_success={
       "steps": [10, 20], "scores": [-0.3, -0.2], "success_rates": [0.0, 0.1], "spearman": 1.0})
-  panels = reproduce.selection_panels(records)
+  panels = report_plots.selection_panels(records)
   assert list(panels) == ["ptr", "bc_finetune"]
   assert [run["seed"] for run in panels["ptr"]] == [0, 1, 2]
   assert panels["bc_finetune"] == [records[3]]
-  assert reproduce.plot_selection_vs_success(str(tmp_path), records) == plot
+  assert report_plots.plot_selection_vs_success(str(tmp_path), records) == plot
 
 
 def test_table_methods_and_step_counts_come_from_the_command_line():
@@ -568,22 +572,22 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   rows, missing = reproduce.report_table(table, str(tmp_path))
   assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
   assert missing == ["ptr/seed_1", "bc_finetune/seed_0"]
-  text = (tmp_path / reproduce.REPORT_FILE).read_text()
+  text = (tmp_path / report.REPORT_FILE).read_text()
   assert "Device: NVIDIA H200." in text and "ptr/seed_1, bc_finetune/seed_0" in text
   assert "Devices:" not in text   # one machine for every row
   assert "Selected checkpoints (step, per seed): ptr n/a; bc_finetune n/a." in text
   assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
   assert f"The suite's target tasks: {bin_sort}." in text and "ptr 17.41" in text
-  assert reproduce.CURVES_FILE not in text  # the runs logged no training metrics
-  assert reproduce.SELECTION_PLOT_FILE not in text  # nor were evaluated at every checkpoint
+  assert report_plots.CURVES_FILE not in text  # the runs logged no training metrics
+  assert report_plots.SELECTION_PLOT_FILE not in text  # nor were evaluated at every checkpoint
   ptr_run = tmp_path / "ptr" / "seed_0" / reproduce.RUN_FILE
   record = json.loads(ptr_run.read_text())
   record.update(step=3000, selection_vs_success={
       "steps": [1500, 3000], "scores": [0.1, 0.3], "success_rates": [0.0, 0.06], "spearman": 1.0})
   ptr_run.write_text(json.dumps(record))
   reproduce.report_table(table, str(tmp_path))
-  text = (tmp_path / reproduce.REPORT_FILE).read_text()
-  assert f"![selection vs success]({reproduce.SELECTION_PLOT_FILE})" in text
+  text = (tmp_path / report.REPORT_FILE).read_text()
+  assert f"![selection vs success]({report_plots.SELECTION_PLOT_FILE})" in text
   # rho(score, success) of the one measured seed; no held-out action MSE or critic measures.
   assert "| 1.000 | n/a | n/a | n/a | n/a / n/a | n/a | n/a | 6000 + 3000 |" in text
   assert "Selected checkpoints (step, per seed): ptr 3000; bc_finetune n/a." in text
@@ -603,7 +607,6 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
 
 
 def test_report_plots_training_curves_across_both_phases(tmp_path):
-  from ptr_jax import metrics_writer, reproduce
   records = []
   for method, seed, metric, phases in (("ptr", 0, "train/q_data", ("pretrain", "finetune")),
                                        ("ptr", 1, "train/q_data", ("pretrain", "finetune")),
@@ -616,22 +619,21 @@ def test_report_plots_training_curves_across_both_phases(tmp_path):
       writer.close()
     records.append({"method": method, "seed": seed, "train_steps": {
         "pretrain": 20, "finetune": 20 if len(phases) == 2 else 0}})
-  curves = reproduce.training_curves(str(tmp_path), records)
+  curves = report_plots.training_curves(str(tmp_path), records)
   assert set(curves) == {"train/q_data", "train/bc_loss"}
   assert set(curves["train/q_data"]) == {"ptr"} and set(curves["train/bc_loss"]) == {"bc_joint"}
   steps, values = curves["train/q_data"]["ptr"][1]  # seed 1: pre-training then fine-tuning
   np.testing.assert_array_equal(steps, [10, 20, 30, 40])
   np.testing.assert_allclose(values, [-2, -3, -4, -5])
-  assert reproduce.plot_training_curves(str(tmp_path), records) == str(
-      tmp_path / reproduce.CURVES_FILE)
-  assert os.path.getsize(tmp_path / reproduce.CURVES_FILE) > 0
+  assert report_plots.plot_training_curves(str(tmp_path), records) == str(
+      tmp_path / report_plots.CURVES_FILE)
+  assert os.path.getsize(tmp_path / report_plots.CURVES_FILE) > 0
   # Runs that logged none of the curve metrics give no figure.
-  assert reproduce.plot_training_curves(str(tmp_path / "empty"), records[:1]) is None
+  assert report_plots.plot_training_curves(str(tmp_path / "empty"), records[:1]) is None
 
 
 def test_report_rollouts_show_each_methods_first_seed_from_the_collected_gifs(tmp_path):
   import imageio
-  from ptr_jax import reproduce
   # GIFs whose frame t is filled with the value 10 t + seed: which frames and seeds were read
   # shows in the pixels.
   def record(method, seed, phase):
@@ -644,16 +646,16 @@ def test_report_rollouts_show_each_methods_first_seed_from_the_collected_gifs(tm
     return {"method": method, "seed": seed, "tasks": [{"task": "t", "video_paths": [device_path]}]}
   records = [record("ptr", 1, "finetune"), record("ptr", 0, "finetune"),
              record("bc_joint", 2, "pretrain"), {"method": "awbc", "seed": 0, "tasks": []}]
-  rollouts = reproduce.rollout_frames(str(tmp_path), records, num_frames=5)
+  rollouts = report_plots.rollout_frames(str(tmp_path), records, num_frames=5)
   assert list(rollouts) == ["ptr", "bc_joint"]  # awbc wrote no GIF
   steps, frames = rollouts["ptr"]
   np.testing.assert_array_equal(steps, [0, 5, 10, 15, 20])
   assert frames.shape == (5, 8, 8, 3)
   np.testing.assert_array_equal(frames[:, 0, 0, 0], 10 * steps)  # seed 0, the lowest
   np.testing.assert_array_equal(rollouts["bc_joint"][1][:, 0, 0, 0], 10 * steps + 2)
-  path = reproduce.plot_rollouts(str(tmp_path), records)
-  assert path == str(tmp_path / reproduce.ROLLOUTS_FILE) and os.path.getsize(path) > 0
-  assert reproduce.plot_rollouts(str(tmp_path), records[3:]) is None
+  path = report_plots.plot_rollouts(str(tmp_path), records)
+  assert path == str(tmp_path / report_plots.ROLLOUTS_FILE) and os.path.getsize(path) > 0
+  assert report_plots.plot_rollouts(str(tmp_path), records[3:]) is None
 
 
 def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path):

@@ -132,7 +132,7 @@ def test_empty_selection_is_an_error(bridge_index, vocab):
 def test_streamed_prior_trains_and_resumes_from_the_bridge_config(bridge_data_dir, tmp_path):
   """The full-scale bridge path: data.stream_prior through experiment_data, train and resume."""
   from experiments.configs import ptr_bridge
-  from ptr_jax import checkpoints, train
+  from ptr_jax import checkpoints, train, training_data, workdirs
   from tests import conftest
   config = ptr_bridge.get_config("ptr,smoke")  # pnp_heldout_toykitchen6: no toykitchen6 prior
   config.agent = conftest.tiny_cql_config()
@@ -146,17 +146,17 @@ def test_streamed_prior_trains_and_resumes_from_the_bridge_config(bridge_data_di
   workdir = str(tmp_path / "run")
 
   def run(phase: str) -> train.TrainResult:
-    data, _ = train.experiment_data(config, phase)  # a restarted command's fresh sources
+    data, _ = training_data.experiment_data(config, phase)  # a restarted command's fresh sources
     assert isinstance(data.prior, RldsTransitionSource)
-    return train.train(config, train.phase_workdir(workdir, phase), data=data, phase=phase,
-                       init_workdir=train.phase_workdir(workdir, "pretrain"), progress=False)
+    return train.train(config, workdirs.phase_workdir(workdir, phase), data=data, phase=phase,
+                       init_workdir=workdirs.phase_workdir(workdir, "pretrain"), progress=False)
 
   assert run("pretrain").step == 2
   config.pretrain.num_steps = 3
   assert run("pretrain").step == 3  # resumed: a fresh shuffle of the prior, the state exact
-  _, _, data_state = checkpoints.restore(train.phase_workdir(workdir, "pretrain"))
+  _, _, data_state = checkpoints.restore(workdirs.phase_workdir(workdir, "pretrain"))
   assert data_state["prior"]["restarts"] == 1 and data_state["prior"]["rows_drawn"] == 3 * 8
   assert run("finetune").step == 5
-  _, _, data_state = checkpoints.restore(train.phase_workdir(workdir, "finetune"))
+  _, _, data_state = checkpoints.restore(workdirs.phase_workdir(workdir, "finetune"))
   # floor(8 * 0.9) = 7 prior rows per fine-tuning step, the rest from the in-memory target.
   assert data_state["prior"]["rows_drawn"] == 2 * 7 and data_state["target"] is not None

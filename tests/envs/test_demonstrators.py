@@ -106,7 +106,8 @@ def test_a_grasp_error_moves_where_the_gripper_closes_and_a_high_one_lifts_nothi
 
 def test_the_grasp_tolerance_probe_varies_one_axis_at_a_time():
   # Importable beside the state probe (a test worker may import both): their flags do not clash.
-  from benchmarks import grasp_tolerance, state_bc  # pylint: disable=unused-import
+  from benchmarks import grasp_tolerance
+  from experiments.probes import state_bc  # noqa: F401  pylint: disable=unused-import
   grid = grasp_tolerance.error_grid(["0.01"], ["0.02", "0.03"], ["0.04"])
   assert grid == [(0, 0, 0), (0.01, 0, 0), (0, 0.02, 0), (0, 0.03, 0), (0, 0, 0.04)]
 

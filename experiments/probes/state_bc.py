@@ -414,7 +414,7 @@ class CQLAgent:
     min_i Q_i(s_t, a_t) over those demos' steps (heldout_q_demo); under "curves", per demo,
     Q at the demonstrated and at the actor's actions and the demo's discounted return, for
     comparing selection rules offline (`benchmarks/selection_rules.py`)."""
-    from ptr_jax import selection
+    from ptr_jax import selection_measures as selection
 
     del action_mse
     batches = [self._batch(t) for t in heldout]
@@ -493,7 +493,7 @@ def selection_summary(rows) -> list[dict]:
   selection score picks, that checkpoint's success and the best one's, and Spearman's rho over
   the checkpoints between the score and the success rate and between the score and the first
   object's placement rate (issue 5's question: does the score predict success?)."""
-  from ptr_jax import selection
+  from ptr_jax import selection_measures as selection
 
   summaries = []
   for key, group in itertools.groupby(rows, lambda r: (r["demos"], r["training"], r["seed"])):

@@ -1,5 +1,6 @@
 """How well checkpoint-selection rules pick the checkpoints that succeed, from the state probe's
-rows (`benchmarks/state_bc.py --learner=cql --checkpoints=N --json_rows=...`, several files).
+rows (`experiments/probes/state_bc.py --learner=cql --checkpoints=N --json_rows=...`, several
+files).
 
 Issue 5 asks how well the selection metric predicts simulated success. The probe measures, at
 each of a run's checkpoints, the table's selection score and the success rate; this reads those
@@ -18,7 +19,7 @@ the rule's value and success. The rules (higher is picked):
 and two references: a random checkpoint (the mean over them) and the best one (an upper bound
 that binomial noise inflates).
 
-  python -m benchmarks.selection_rules benchmarks/results/state_probe/*_8ckpt.json
+  python -m experiments.probes.selection_rules benchmarks/results/state_probe/*_8ckpt.json
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ import os
 import numpy as np
 from absl import app, flags
 
-from ptr_jax import selection
-from ptr_jax.selection import pearson
+from ptr_jax import selection_measures
+from ptr_jax.selection_measures import pearson
 
 flags.DEFINE_float("early_margin", 0.01,
                    "spearman_early: how far below the run's best score still counts.")
@@ -52,7 +53,7 @@ VALUES = {
     "spearman": lambda row: row.get("selection_score"),
     "return_pearson": lambda row: _curves_mean(row, lambda q, g, a: pearson(q, g)),
     "actor_spearman": lambda row: _curves_mean(
-        row, lambda q, g, a: selection.spearman(a, np.arange(len(a)))),
+        row, lambda q, g, a: selection_measures.spearman(a, np.arange(len(a)))),
     "heldout_mse": lambda row: -row["heldout_mse"],
     "last": lambda row: row["step"],
 }
@@ -102,7 +103,7 @@ def summarise(found, margin: float) -> list[dict]:
       picked.append(successes[_chosen(rule, values, margin)])
       randomly.append(np.mean(successes))
       best.append(max(successes))
-      rhos.append(selection.spearman(values, successes))
+      rhos.append(selection_measures.spearman(values, successes))
     mean = lambda values: float(np.mean(values)) if picked else None
     summary.append({"rule": rule, "runs": len(picked), "picked_success": mean(picked),
                     "random_success": mean(randomly), "best_success": mean(best),

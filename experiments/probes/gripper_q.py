@@ -5,10 +5,10 @@ does the critic's gripper preference switch?
 For each run's selected checkpoint (selection.json, else the latest), with the critic's ensemble
 minimum Q(s, a):
 - at each step of the held-out demos' approach (before their first close,
-  `selection.approach_steps`), Q with a's gripper command (the last, normalised dimension) set to
-  each of 9 evenly spaced values from -1 (closed) to +1 (open), a being the actor's deterministic
-  action or the demo's; prints the mean over those steps of Q(g) - Q(-1), and the share of steps
-  at which Q rises monotonically from -1 to +1;
+  `selection_measures.approach_steps`), Q with a's gripper command (the last, normalised
+  dimension) set to each of 9 evenly spaced values from -1 (closed) to +1 (open), a being the
+  actor's deterministic action or the demo's; prints the mean over those steps of Q(g) - Q(-1),
+  and the share of steps at which Q rises monotonically from -1 to +1;
 - at each held-out step (and on the approach alone), Q at a = (1 - l) a_actor + l a_demo for 9
   evenly spaced l from 0 (the actor's action) to 1 (the demo's); prints the mean of Q(l) - Q(0),
   the share of steps where the critic prefers the demo's action (Q(1) > Q(0)) and, of those, the
@@ -20,8 +20,8 @@ minimum Q(s, a):
   action of 7 steps earlier and later on the same frame: by how many steps each runs ahead of
   the demo's command (`gripper_lead`).
 
-  python -m benchmarks.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs] [--demos=D]
-      [--step=N]
+  python -m experiments.probes.gripper_q runs/table/ptr/seed_0/finetune [more phase dirs]
+      [--demos=D] [--step=N]
 
 --demos: whose demos, with their own task ids: "heldout" (the default, the held-out target
 demos), "target" (the target demos the run trains on) or "prior" (every 60th prior episode, at
@@ -48,11 +48,11 @@ def _steps(state, agent_config, trajectories, *, approach: bool, actors=None):
   """Per held-out trajectory (approach: only its steps before the demo's first close; skipped if
   none): (images, states, tasks, the actor's deterministic actions, the demo's actions);
   `actors`: actor_actions' result if already computed."""
-  from ptr_jax import selection
+  from ptr_jax import selection_measures
 
   actors = actor_actions(state, agent_config, trajectories) if actors is None else actors
   demo_actions = [t.actions for t in trajectories]
-  masks = (selection.approach_steps(demo_actions) if approach
+  masks = (selection_measures.approach_steps(demo_actions) if approach
            else [np.ones(len(a), bool) for a in demo_actions])
   for trajectory, actor, mask in zip(trajectories, actors, masks):
     index = np.nonzero(mask)[0]
