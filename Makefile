@@ -21,8 +21,8 @@ system-deps:
 # only those .pyc files (and check the install; one launch module, as each defines its flags).
 # WRITE_PYC unsets PYTHONDONTWRITEBYTECODE: without .pyc files every process recompiles its imports.
 WARM_IMPORTS := launch.reproduce, launch.common, ptr_jax.train, ptr_jax.evaluation, ptr_jax.data, \
-  envs.vector_env, envs.suites, mujoco.mjx, tensorflow_datasets, matplotlib.pyplot, scipy.stats, \
-  pytest, xdist
+  ptr_jax.device_data, envs.vector_env, envs.suites, mujoco.mjx, tensorflow_datasets, \
+  matplotlib.pyplot, scipy.stats, pytest, xdist
 WRITE_PYC := env -u PYTHONDONTWRITEBYTECODE MUJOCO_GL=egl JAX_PLATFORMS=cpu
 $(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 	@test -x "$(PYTHON)" || (echo "Python 3.12 not found at $(PYTHON); set PYTHON=/path/to/python3.12" && exit 1)
