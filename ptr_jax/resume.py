@@ -23,7 +23,8 @@ from ptr_jax.agents.common import AgentState
 from ptr_jax.training_data import TrainData
 
 # Phase-config keys a resumed run may change (they do not change what any step computes).
-RESUMABLE_KEYS = ("num_steps", "log_every", "checkpoint_every", "max_to_keep")
+RESUMABLE_KEYS = ("num_steps", "log_every", "checkpoint_every", "max_to_keep",
+                  "updates_per_dispatch")
 
 
 def resume_ignore(config, phase: str) -> list[str]:

@@ -51,21 +51,23 @@ they match separate `train` runs to float rounding and resume exactly.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
+import logging
 import time
 from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 import tqdm
 from jax.sharding import Mesh
 
-from ptr_jax import checkpoints, host_shares, metrics_writer, parallel, resume
+from ptr_jax import checkpoints, dispatch, host_shares, metrics_writer, parallel, resume
 from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState, stack_trees
+from ptr_jax.data.memory import InMemorySampler
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule
 from ptr_jax.metrics_writer import MetricsWriter
 from ptr_jax.training_data import TrainData, experiment_data, frozen_awbc_agent
@@ -120,20 +122,11 @@ def compiled_update(agent_config, mesh: Mesh | None = None,
   return _COMPILED_UPDATES[key]
 
 
-@functools.partial(jax.jit, donate_argnums=0)
-def _track_nonfinite(first_bad_step: dict, metrics: dict, step: jax.Array) -> dict:
-  """metric name -> the first step at which it was non-finite (-1: never), on device. step and
-  the metrics may carry a leading seed axis (seed-vmapped runs share one step counter)."""
-  step = jnp.max(step)
-  return {name: jnp.where((first_bad < 0) & ~jnp.all(jnp.isfinite(metrics[name])), step,
-                          first_bad)
-          for name, first_bad in first_bad_step.items()}
-
-
-def _raise_if_nonfinite(first_bad_step: dict, workdir: str) -> None:
+def _raise_if_nonfinite(first_bad_step: dict, workdir: str, saver: "_Saver") -> None:
   bad = {name: int(step) for name, step in jax.device_get(first_bad_step).items() if step >= 0}
   if not bad:
     return
+  saver.wait()  # the checkpoint being written (of an earlier, finite step) is the last good one
   ordered = sorted(bad, key=lambda name: (bad[name], "loss" not in name, name))
   kept = checkpoints.latest_step(workdir)
   message = (f"training stopped: train/{ordered[0]} became non-finite (NaN or Inf) at step "
@@ -223,6 +216,12 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   for key in ("log_every", "checkpoint_every", "batch_size"):
     if phase_config[key] < 1:
       raise ValueError(f"config.{phase}.{key} must be >= 1, got {phase_config[key]}")
+  per_dispatch = phase_config.get("updates_per_dispatch", 1)
+  for key in ("log_every", "checkpoint_every"):
+    if per_dispatch < 1 or phase_config[key] % per_dispatch:
+      raise ValueError(f"config.{phase}.updates_per_dispatch={per_dispatch} must be >= 1 and "
+                       f"divide config.{phase}.{key}={phase_config[key]} (log and checkpoint "
+                       "steps end a dispatch)")
   mesh = parallel.mesh_from_config(config.get("mesh"))
   if mesh is not None and phase_config.batch_size % mesh.size:
     raise ValueError(f"config.{phase}.batch_size={phase_config.batch_size} is not divisible by "
@@ -241,7 +240,7 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   clock_start = time.perf_counter()
   states, mixers, inits, seconds_before = zip(*[
       resume.initial_state(run.config, run.workdir, phase, run.data, mixer_factory(run.data),
-                     run.init_workdir, run.frozen_agent, mesh) for run in runs])
+                           run.init_workdir, run.frozen_agent, mesh) for run in runs])
 
   def train_seconds(index: int) -> float:  # the phase's wall time, earlier invocations included
     return seconds_before[index] + time.perf_counter() - clock_start
@@ -252,35 +251,50 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                      "resume them one by one with train() first")
   start_step = start_steps.pop()
   end_step = (inits[0]["step"] if inits[0] else 0) + phase_config.num_steps
+  placement = _placement(config, runs, mixers, mesh)
   metadata = [resume.checkpoint_metadata(run.config, phase, run.data, init)
               for run, init in zip(runs, inits)]
+  vocab_size = runs[0].data.vocab.size
+  names = dispatch.metric_names(config.agent, states[0], checkpoints.example_batch(
+      config.agent, vocab_size=vocab_size, image_size=runs[0].data.transitions.image_size))
   state = stack_trees(states) if vmapped else states[0]
-  update = compiled_update(config.agent, mesh, state, num_seeds=len(runs) if vmapped else 0)
+  del states  # donated to the first dispatch
+  step_fn = dispatch.compiled_dispatch(config.agent, placement=placement, num_tasks=vocab_size,
+                                       num_seeds=len(runs) if vmapped else 0, mesh=mesh,
+                                       state=state)
+  device_rows, offsets = None, None
+  if placement == "device" and start_step < end_step:
+    mixer = mixers[0]
+    device_rows, offsets = dispatch.build_device_rows(
+        mixer.prior.dataset if mixer.prior is not None else None,
+        mixer.target.dataset if mixer.target is not None else None, mesh)
+  first_bad_step = dispatch.first_bad_record(names, mesh)
   max_to_keep = phase_config.max_to_keep or None
-  first_bad_step = None
+  saver = _Saver(asynchronous=jax.process_count() == 1)
   last_metrics: list[dict[str, float]] = [{} for _ in runs]
   interval_start, interval_steps, data_seconds = time.perf_counter(), 0, 0.0
   bar = tqdm.tqdm(total=end_step, initial=start_step, desc=phase, disable=not progress,
                   dynamic_ncols=True)
+  step = start_step  # = state.step
   try:
-    for step in range(start_step + 1, end_step + 1):  # `step` = state.step after this update
+    while step < end_step:
+      # Up to the next multiple of updates_per_dispatch, which divides the log and checkpoint
+      # intervals, so every log and checkpoint step ends a dispatch.
+      stop = min(end_step, (step // per_dispatch + 1) * per_dispatch)
       data_start = time.perf_counter()
-      batches, data_metrics = zip(*(mixer.next() for mixer in mixers))
-      batch = stack_trees(batches, np) if vmapped else batches[0]
-      batch = jax.device_put(batch) if mesh is None else parallel.shard_batch(batch, mesh)
+      draws = dispatch.draw(mixers, stop - step, placement=placement, offsets=offsets,
+                            vmapped=vmapped, mesh=mesh)
       data_seconds += time.perf_counter() - data_start
       with jax.transfer_guard("disallow"):  # no hidden host<->device copies in the hot loop
-        state, metrics = update(state, batch)
-        if first_bad_step is None:
-          first_bad_step = jax.device_put({name: np.int32(-1) for name in metrics},
-                                          None if mesh is None else parallel.replicated(mesh))
-        first_bad_step = _track_nonfinite(first_bad_step, metrics, state.step)
-      interval_steps += 1
-      bar.update(1)
+        state, first_bad_step, metrics = step_fn(state, first_bad_step, device_rows,
+                                                 draws.rows_or_batches)
+      interval_steps += stop - step
+      bar.update(stop - step)
+      step = stop
       log_now = step % phase_config.log_every == 0 or step == end_step
       save_now = step % phase_config.checkpoint_every == 0 or step == end_step
       if log_now or save_now:
-        _raise_if_nonfinite(first_bad_step, runs[0].workdir)
+        _raise_if_nonfinite(first_bad_step, runs[0].workdir, saver)
       if log_now:
         host_metrics = jax.device_get(metrics)
         elapsed = time.perf_counter() - interval_start  # after the sync: device time included
@@ -290,7 +304,7 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
         for index, run in enumerate(runs):
           values = {f"train/{name}": float(value[index] if vmapped else value)
                     for name, value in host_metrics.items()}
-          values.update(data_metrics[index])
+          values.update(draws.data_metrics[index])
           values.update(timers)
           last_metrics[index] = values
           if run.writer is not None:
@@ -300,17 +314,71 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                          if name in ("train/critic_loss", "train/bc_loss", "train/q_data")})
         interval_start, interval_steps, data_seconds = time.perf_counter(), 0, 0.0
       if save_now:
-        for index, run in enumerate(runs):
-          checkpoints.save(run.workdir, _seed(state, index) if vmapped else state, step=step,
-                           metadata={**metadata[index], "train_seconds": train_seconds(index)},
-                           data_state=host_shares.checkpoint_data_state(mixers[index].get_state()),
-                           max_to_keep=max_to_keep)
+        # Everything the write needs is taken now (a copy of the state: the next dispatch donates
+        # it); the write itself overlaps the next updates.
+        saves = [dict(workdir=run.workdir, step=step, max_to_keep=max_to_keep,
+                      state=_seed(state, index) if vmapped else jax.tree.map(jnp.copy, state),
+                      metadata={**metadata[index], "train_seconds": train_seconds(index)},
+                      data_state=host_shares.checkpoint_data_state(mixers[index].get_state()))
+                 for index, run in enumerate(runs)]
+        saver.submit(lambda saves=saves: [checkpoints.save(**kwargs) for kwargs in saves])
+  except BaseException:
+    saver.wait(reraise=False)  # keep what was being written; the error that stopped us wins
+    raise
+  else:
+    saver.wait()
   finally:
     bar.close()
   return [TrainResult(state=_seed(state, index) if vmapped else state,
                       step=max(start_step, end_step), metrics=last_metrics[index],
                       workdir=run.workdir, train_seconds=train_seconds(index))
           for index, run in enumerate(runs)]
+
+
+def _placement(config, runs: Sequence[SeedRun], mixers, mesh: Mesh | None) -> str:
+  """Where the batches' rows are gathered (`ptr_jax.dispatch`): config.data.placement, by default
+  "device" for in-memory data and "host" for a streamed prior (which has no other place). An
+  explicit "device" that cannot work is refused, never replaced by "host"."""
+  data_config = config.get("data") or {}
+  placement = data_config.get("placement") or None
+  if placement is None:
+    in_memory = all(isinstance(source, InMemorySampler) for mixer in mixers
+                    for source in (mixer.prior, mixer.target) if source is not None)
+    placement = "device" if in_memory and jax.process_count() == 1 else "host"
+  dispatch.check_placement(placement, mixers, mesh)
+  if placement == "device" and len({tuple(sorted(run.data.fingerprint.items()))
+                                    for run in runs}) > 1:
+    raise ValueError("train_seeds: data.placement='device' shares one copy of the data between "
+                     "the seeds, but their datasets differ (fingerprints "
+                     f"{[dict(run.data.fingerprint) for run in runs]})")
+  return placement
+
+
+class _Saver:
+  """Checkpoint writes in one background thread, one at a time (single host; several hosts write
+  in the loop, as orbax coordinates them). A failed write raises at the next submit or wait."""
+
+  def __init__(self, asynchronous: bool):
+    self._executor = concurrent.futures.ThreadPoolExecutor(1) if asynchronous else None
+    self._pending: concurrent.futures.Future | None = None
+
+  def submit(self, write: Callable[[], object]) -> None:
+    self.wait()
+    if self._executor is None:
+      write()
+    else:
+      self._pending = self._executor.submit(write)
+
+  def wait(self, reraise: bool = True) -> None:
+    pending, self._pending = self._pending, None
+    if pending is None:
+      return
+    try:
+      pending.result()
+    except Exception:  # pylint: disable=broad-except
+      if reraise:
+        raise
+      logging.exception("a checkpoint write failed while the run was stopping")
 
 
 def run(config, workdir: str, phase: str, *, writer: MetricsWriter | None = None,

@@ -14,10 +14,11 @@ import ml_collections
 import numpy as np
 import pytest
 
-from ptr_jax import (checkpoints, metrics_writer, report, report_plots, train, training_data,
-                     workdirs)
+from ptr_jax import (checkpoints, dispatch, metrics_writer, report, report_plots, train,
+                     training_data, workdirs)
 from ptr_jax.training_data import TrainData, dataset_tasks, joint_vocabulary
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
+from ptr_jax.data.mixing import BatchMixer, MixingSchedule
 from tests.conftest import IMAGE_SIZE, heldout_action_mse, tiny_bc_config, tiny_cql_config
 from tests.data.toy_bridge import make_episode
 
@@ -88,7 +89,8 @@ def params_of(state):
 
 def test_killed_run_resumes_to_the_same_parameters(tmp_path, pretrained):
   workdir = str(tmp_path)
-  compiled = train.compiled_update(experiment_config().agent)
+  compiled = dispatch.compiled_dispatch(experiment_config().agent, placement="device",
+                                        num_tasks=make_data().vocab.size)
   variants = compiled._cache_size()  # other modules may have compiled other shapes (vocabularies)
   with pytest.raises(KeyboardInterrupt):
     train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
@@ -111,8 +113,86 @@ def test_killed_run_resumes_to_the_same_parameters(tmp_path, pretrained):
   _, _, resumed_data = checkpoints.restore(workdir)
   _, _, reference_data = checkpoints.restore(pretrained.workdir)
   assert resumed_data == reference_data
-  # The killed and the resumed run reused the uninterrupted run's compiled update.
+  # The killed and the resumed run reused the uninterrupted run's compiled dispatch.
   assert compiled._cache_size() == variants
+
+
+def test_device_rows_gather_the_host_mixers_batches_with_exact_prior_rows():
+  # The device path draws its rows from the same generators as the host path's BatchMixer, so
+  # the batch gathered on the device is the host's batch, with exactly floor(B * tau) prior rows.
+  schedule = MixingSchedule(tau=0.7)  # floor(8 * 0.7) = 5
+  host, device = make_data(), make_data()
+  rows, offsets = dispatch.build_device_rows(device.prior.dataset, device.target.dataset, None)
+  assert rows.images.shape[0] == 64  # 28 + 14 rows, padded to a power of two
+  host_mixer = BatchMixer(host.prior, host.target, schedule, BATCH_SIZE, host.vocab)
+  device_mixer = BatchMixer(device.prior, device.target, schedule, BATCH_SIZE, device.vocab)
+  for _ in range(3):
+    batch, host_metrics = host_mixer.next()
+    drawn, device_metrics = device_mixer.next_rows()
+    assert [len(drawn["prior"]), len(drawn["target"])] == [5, 3]
+    indices = np.concatenate([drawn[name] + offsets[name] for name in ("prior", "target")])
+    gathered = jax.device_get(dispatch.gather(rows, indices.astype(np.int32), host.vocab.size))
+    for field, value in batch._asdict().items():
+      np.testing.assert_array_equal(getattr(gathered, field), value, err_msg=field)
+    assert device_metrics == host_metrics
+  assert device_mixer.get_state() == host_mixer.get_state()
+
+
+def test_updates_per_dispatch_and_placement_leave_the_parameters_unchanged(tmp_path, pretrained):
+  # The pretrained fixture ran one update per dispatch on device-resident data.
+  config = experiment_config()
+  config.pretrain.updates_per_dispatch = 2
+  scanned = train.train(config, str(tmp_path / "k2"), data=make_data(), phase="pretrain",
+                        progress=False)
+  config = experiment_config()
+  config.data = ml_collections.ConfigDict(dict(placement="host"))
+  on_host = train.train(config, str(tmp_path / "host"), data=make_data(), phase="pretrain",
+                        progress=False)
+  for result in (scanned, on_host):
+    for mine, theirs in zip(params_of(result.state), params_of(pretrained.state)):
+      np.testing.assert_allclose(mine, theirs, rtol=1e-5, atol=1e-6)
+  assert checkpoints.all_steps(scanned.workdir) == [2, 4, 6]
+  _, _, scanned_data = checkpoints.restore(scanned.workdir)
+  _, _, reference_data = checkpoints.restore(pretrained.workdir)
+  assert scanned_data == reference_data  # the same sampler positions: resumes the same way
+
+
+def test_bad_dispatch_and_placement_settings_are_refused_before_training(tmp_path, monkeypatch):
+  config = experiment_config()
+  config.pretrain.updates_per_dispatch = 4  # does not divide log_every = 2
+  with pytest.raises(ValueError, match=r"updates_per_dispatch=4 must be >= 1 and divide "
+                                       r"config\.pretrain\.log_every=2"):
+    train.train(config, str(tmp_path / "a"), data=make_data(), phase="pretrain", progress=False)
+  config = experiment_config()
+  config.data = ml_collections.ConfigDict(dict(placement="gpu"))
+  with pytest.raises(ValueError, match=r"data\.placement must be one of \('device', 'host'\)"):
+    train.train(config, str(tmp_path / "b"), data=make_data(), phase="pretrain", progress=False)
+  data = make_data()
+  data = dataclasses.replace(data, prior=PoisonedSampler(data.prior, from_draw=100))
+  config.data.placement = "device"
+  with pytest.raises(ValueError, match="needs in-memory data.*PoisonedSampler.*placement=host"):
+    train.train(config, str(tmp_path / "c"), data=data, phase="pretrain", progress=False)
+  monkeypatch.setattr(dispatch, "device_memory_limit", lambda: 40_000)  # bytes
+  with pytest.raises(ValueError, match=r"data take 0\.0 GiB per device, more than 60% .*"
+                                       r"placement=host"):
+    train.train(config, str(tmp_path / "d"), data=make_data(), phase="pretrain", progress=False)
+  assert not os.path.exists(tmp_path / "d" / "checkpoints")
+
+
+def test_a_failed_checkpoint_write_stops_the_run(tmp_path, monkeypatch, pretrained):
+  # Writes run in the background; the one that fails raises in the loop, not silently.
+  saved = checkpoints.save
+
+  def fail_at_step_4(workdir, state, *, step, **kwargs):
+    if step == 4:
+      raise OSError(28, "No space left on device")
+    return saved(workdir, state, step=step, **kwargs)
+
+  monkeypatch.setattr(checkpoints, "save", fail_at_step_4)
+  with pytest.raises(OSError, match="No space left"):
+    train.train(experiment_config(), str(tmp_path), data=make_data(), phase="pretrain",
+                progress=False)
+  assert checkpoints.all_steps(tmp_path) == [2]
 
 
 def test_metrics_are_prefixed_and_written_as_jsonl_and_tensorboard(pretrained):

@@ -148,7 +148,11 @@ class InMemoryDataset:
 
   def sample(self, count: int, rng: np.random.Generator) -> Batch:
     """`count` transitions drawn uniformly with replacement."""
-    return self.rows(rng.integers(0, self.num_transitions, size=count))
+    return self.rows(self.sample_rows(count, rng))
+
+  def sample_rows(self, count: int, rng: np.random.Generator) -> np.ndarray:
+    """The (count,) row indices that `sample` draws with the same generator state."""
+    return rng.integers(0, self.num_transitions, size=count)
 
   def sampler(self, seed: int) -> "InMemorySampler":
     return InMemorySampler(self, seed)
@@ -192,6 +196,11 @@ class InMemorySampler:
 
   def sample(self, count: int) -> Batch:
     return self.dataset.sample(count, self._rng)
+
+  def sample_rows(self, count: int) -> np.ndarray:
+    """The rows `sample(count)` would gather, drawn from the same generator: a caller holding the
+    dataset elsewhere (on the accelerator, `ptr_jax.dispatch`) gathers exactly those rows."""
+    return self.dataset.sample_rows(count, self._rng)
 
   def get_state(self) -> dict:
     """JSON-ready generator state (plain ints and strings)."""

@@ -88,33 +88,58 @@ class BatchMixer:
     data/tau (scheduled), data/prior_fraction (realised), data/prior_count, data/target_count,
     and data/task_count/<task> for every task present in the batch.
     """
-    prior_count = self.schedule.prior_count(self.step, self.batch_size)
-    target_count = self.batch_size - prior_count
-    parts = []
-    for name, source, count in (("prior", self.prior, prior_count),
-                                ("target", self.target, target_count)):
-      if count == 0:
-        continue
-      if source is None:
-        raise ValueError(f"BatchMixer: step {self.step} needs {count} {name} rows "
-                         f"(tau={self.schedule.tau_at(self.step)}) but no {name} source was given")
-      part = source.sample(count)
+    parts = [(name, source.sample(count)) for name, source, count in self._draws()]
+    for name, part in parts:
+      count = self._counts()[name]
       if part.rewards.shape[0] != count:
         raise ValueError(f"BatchMixer: the {name} source returned {part.rewards.shape[0]} rows "
                          f"for {count}")
-      parts.append(part)
-    batch = concat_batches(parts)
-    task_counts = np.bincount(batch.tasks.argmax(axis=1), minlength=self.vocab.size)
+    batch = concat_batches([part for _, part in parts])
+    return batch, self._advance(batch.tasks.argmax(axis=1))
+
+  def next_rows(self) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """The row indices of the next batch in each source's dataset ({"prior": (P,), "target":
+    (B - P,)}, an empty role left out) and its metrics, drawn from the same generators as `next`
+    would draw that very batch; for sources that hold their dataset (`InMemorySampler`), so that
+    the rows can be gathered where a copy of the data lives (on the accelerator)."""
+    rows = {name: np.asarray(source.sample_rows(count)) for name, source, count in self._draws()}
+    task_ids = [self._source(name).dataset.task_ids[part] for name, part in rows.items()]
+    return rows, self._advance(np.concatenate(task_ids) if task_ids else np.zeros(0, np.int64))
+
+  def _counts(self) -> dict[str, int]:
+    prior_count = self.schedule.prior_count(self.step, self.batch_size)
+    return {"prior": prior_count, "target": self.batch_size - prior_count}
+
+  def _source(self, name: str) -> TransitionSampler | None:
+    return self.prior if name == "prior" else self.target
+
+  def _draws(self) -> list[tuple[str, TransitionSampler, int]]:
+    """(role, source, rows) of the next batch, prior first; roles with no rows left out."""
+    draws = []
+    for name, count in self._counts().items():
+      if count == 0:
+        continue
+      source = self._source(name)
+      if source is None:
+        raise ValueError(f"BatchMixer: step {self.step} needs {count} {name} rows "
+                         f"(tau={self.schedule.tau_at(self.step)}) but no {name} source was given")
+      draws.append((name, source, count))
+    return draws
+
+  def _advance(self, task_ids: np.ndarray) -> dict[str, float]:
+    """The metrics of the batch just drawn (task ids of its rows); moves to the next step."""
+    counts = self._counts()
+    task_counts = np.bincount(task_ids, minlength=self.vocab.size)
     metrics = {
         "data/tau": float(self.schedule.tau_at(self.step)),
-        "data/prior_fraction": prior_count / self.batch_size,
-        "data/prior_count": prior_count,
-        "data/target_count": target_count,
+        "data/prior_fraction": counts["prior"] / self.batch_size,
+        "data/prior_count": counts["prior"],
+        "data/target_count": counts["target"],
     }
     metrics.update({f"data/task_count/{self.vocab.names[task_id]}": int(count)
                     for task_id, count in enumerate(task_counts) if count})
     self.step += 1
-    return batch, metrics
+    return metrics
 
   def get_state(self) -> dict:
     """JSON-ready: {"step", "prior", "target"} (source states, None for absent sources)."""

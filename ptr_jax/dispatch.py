@@ -1,0 +1,261 @@
+"""Several updates per dispatch, and where their batches are gathered.
+
+The training loop asks for the updates that take the state from step `start` to step `stop` at
+once (`<phase>.updates_per_dispatch` of them between log and checkpoint steps): one jitted
+`lax.scan` over the update, so the host returns to Python once per K updates instead of once per
+update. Every batch is still drawn by the run's `BatchMixer`, with the same generators, schedule
+and exact floor(B * tau) prior rows, and resumes from the same sampler state; what differs is
+where its rows are gathered (`data.placement`):
+
+  "device"  in-memory data (the simulated experiments) live on the accelerator, copied there
+            once (`DeviceRows`); the host draws only row indices, (K, B) int32 per dispatch, and
+            the frames are gathered inside the scan. This is the default for in-memory data.
+  "host"    the host gathers each batch (the streamed bridge prior, whose rows tf.data yields,
+            or data that does not fit the accelerator) and copies K stacked batches per
+            dispatch.
+
+Both give the same batches, hence (on CPU, fixed seed) the same parameters, whatever K is
+(tested). Metrics come back as device arrays of the dispatch's last update; the loop copies them
+to the host on log steps only.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ptr_jax import parallel
+from ptr_jax.agents import get_agent
+from ptr_jax.agents.common import stack_trees
+from ptr_jax.data.memory import InMemoryDataset, InMemorySampler
+from ptr_jax.data.mixing import BatchMixer
+from ptr_jax.types import Batch
+
+PLACEMENTS = ("device", "host")
+# Device-resident data may take at most this share of the accelerator's memory: the update's
+# activations, the state and XLA's workspace need the rest.
+MAX_DEVICE_DATA_FRACTION = 0.6
+
+
+class DeviceRows(NamedTuple):
+  """The prior and target datasets as one row-indexed set of device arrays (N_pad rows).
+
+  Rows [0, prior_rows) are the prior's, [prior_offset, prior_offset + target rows) the target's;
+  next_rows already point into this joint numbering. N_pad is a power of two (padding rows are
+  zeros and never indexed), so the runs of one process whose data differ a little in size (a
+  pre-training and a fine-tuning phase, a held-out split) share one compiled dispatch.
+  """
+
+  images: jax.Array     # (N_pad, H, W, 3) uint8
+  states: jax.Array     # (N_pad, 7) float32
+  actions: jax.Array    # (N_pad, A) float32
+  rewards: jax.Array    # (N_pad,) float32
+  masks: jax.Array      # (N_pad,) float32
+  next_rows: jax.Array  # (N_pad,) int32
+  task_ids: jax.Array   # (N_pad,) int32
+
+
+def _bucket(rows: int) -> int:
+  return 1 << max(0, int(rows - 1).bit_length())
+
+
+def device_bytes(datasets: Sequence[InMemoryDataset | None]) -> int:
+  """Bytes that `DeviceRows.build` puts on each device for these datasets, padding included."""
+  present = [dataset for dataset in datasets if dataset is not None]
+  rows = _bucket(sum(dataset.num_transitions for dataset in present))
+  per_row = sum(array.itemsize * int(np.prod(array.shape[1:]))
+                for array in (present[0].images, present[0].states, present[0].actions))
+  return rows * (per_row + 4 * 4)  # + rewards, masks, next_rows, task_ids
+
+
+def build_device_rows(prior: InMemoryDataset | None, target: InMemoryDataset | None,
+                      mesh: Mesh | None) -> tuple[DeviceRows, dict[str, int]]:
+  """(DeviceRows, offsets) with offsets {"prior": 0, "target": prior rows}: the data copied once
+  to the first local device, or replicated on every device of `mesh` (each device gathers its
+  own rows of the global batch; nothing crosses devices)."""
+  parts, offsets, start = [], {}, 0
+  for name, dataset in (("prior", prior), ("target", target)):
+    if dataset is None:
+      continue
+    offsets[name] = start
+    parts.append((dataset, start))
+    start += dataset.num_transitions
+  padded = _bucket(start)
+
+  def joint(field: str, dtype=None) -> np.ndarray:
+    arrays = [getattr(dataset, field) for dataset, _ in parts]
+    if field == "next_rows":
+      arrays = [dataset.next_rows + offset for dataset, offset in parts]
+    array = np.concatenate(arrays).astype(dtype or arrays[0].dtype, copy=False)
+    return np.concatenate([array, np.zeros((padded - start,) + array.shape[1:], array.dtype)])
+
+  rows = DeviceRows(images=joint("images"), states=joint("states"), actions=joint("actions"),
+                    rewards=joint("rewards"), masks=joint("masks"),
+                    next_rows=joint("next_rows", np.int32), task_ids=joint("task_ids", np.int32))
+  where = jax.local_devices()[0] if mesh is None else parallel.replicated(mesh)
+  return jax.device_put(rows, where), offsets
+
+
+def gather(data: DeviceRows, rows: jax.Array, num_tasks: int) -> Batch:
+  """The transitions at `rows` ((B,) int32 into DeviceRows), each with its s' row."""
+  next_rows = data.next_rows[rows]
+  return Batch(images=data.images[rows], states=data.states[rows], actions=data.actions[rows],
+               rewards=data.rewards[rows], masks=data.masks[rows],
+               next_images=data.images[next_rows], next_states=data.states[next_rows],
+               tasks=jax.nn.one_hot(data.task_ids[rows], num_tasks, dtype=jnp.float32))
+
+
+def check_placement(placement: str, mixers: Sequence[BatchMixer], mesh: Mesh | None) -> None:
+  """Refuses a device placement that cannot work, before any training: unknown names, samplers
+  that do not hold their data in memory (the streamed prior), several hosts, and data larger
+  than MAX_DEVICE_DATA_FRACTION of the accelerator's memory (where the backend reports it)."""
+  if placement not in PLACEMENTS:
+    raise ValueError(f"data.placement must be one of {PLACEMENTS}, got {placement!r}")
+  if placement == "host":
+    return
+  sources = [source for mixer in mixers for source in (mixer.prior, mixer.target)
+             if source is not None]
+  streamed = sorted({type(source).__name__ for source in sources
+                     if not isinstance(source, InMemorySampler)})
+  if streamed:
+    raise ValueError(f"data.placement='device' needs in-memory data, but the run samples from "
+                     f"{', '.join(streamed)} (a streamed prior: data.stream_prior); set "
+                     "--config.data.placement=host")
+  if jax.process_count() > 1:
+    raise ValueError("data.placement='device' runs on one host (each host holds a different "
+                     "share of the data); set --config.data.placement=host for multi-host runs")
+  mixer = mixers[0]
+  datasets = [None if source is None else source.dataset for source in (mixer.prior, mixer.target)]
+  needed = device_bytes(datasets)
+  limit = device_memory_limit()
+  if limit and needed > MAX_DEVICE_DATA_FRACTION * limit:
+    raise ValueError(f"data.placement='device': the prior and target data take "
+                     f"{needed / 2**30:.1f} GiB per device, more than "
+                     f"{MAX_DEVICE_DATA_FRACTION:.0%} of the {limit / 2**30:.1f} GiB of "
+                     f"{jax.local_devices()[0].device_kind}; set --config.data.placement=host "
+                     "(batches gathered on the host) or use smaller images")
+
+
+def device_memory_limit() -> int | None:
+  """Bytes the first local device may allocate, where the backend says (GPUs); None on CPU."""
+  return (jax.local_devices()[0].memory_stats() or {}).get("bytes_limit")
+
+
+def _track_nonfinite(first_bad_step: dict, metrics: dict, step: jax.Array) -> dict:
+  """metric name -> the first step at which it was non-finite (-1: never). step and the metrics
+  may carry a leading seed axis (seed-vmapped runs share one step counter)."""
+  step = jnp.max(step)
+  return {name: jnp.where((first_bad < 0) & ~jnp.all(jnp.isfinite(metrics[name])), step,
+                          first_bad)
+          for name, first_bad in first_bad_step.items()}
+
+
+_DISPATCHES: dict[tuple, Callable] = {}
+
+
+def compiled_dispatch(agent_config, *, placement: str, num_tasks: int, num_seeds: int = 0,
+                      mesh: Mesh | None = None, state=None) -> Callable:
+  """jit(scan of the update) for one agent config, built once per process and setting:
+
+    dispatch(state, first_bad_step, data, rows_or_batches) -> (state, first_bad_step, metrics)
+
+  placement "device": data is DeviceRows and rows_or_batches a (K, [S,] B) int32 array of rows;
+  "host": data is None and rows_or_batches a Batch of (K, [S,] B, ...) arrays. K is the leading
+  axis (compiled once per K). num_seeds > 0: the state, rows and batches carry a seed axis and
+  the update is vmapped over it (one device). mesh: the state replicated (`state` gives its
+  structure) and the rows split over "data". The state and the non-finite record are donated;
+  metrics are those of the last update.
+  """
+  key = (agent_config.to_json_best_effort(sort_keys=True), placement, num_tasks, num_seeds, mesh)
+  if key in _DISPATCHES:
+    return _DISPATCHES[key]
+  update = functools.partial(get_agent(agent_config.kind).update, config=agent_config)
+  if num_seeds:
+    if mesh is not None:
+      raise ValueError("compiled_dispatch: seed-vmapped updates run on one device (mesh=None)")
+    update = jax.vmap(update)
+  row_sharding = None if mesh is None else NamedSharding(mesh, PartitionSpec(parallel.DATA_AXIS))
+
+  def batch_of(data, rows_or_batch):
+    if placement == "host":
+      return rows_or_batch
+    if num_seeds:
+      return jax.vmap(gather, in_axes=(None, 0, None))(data, rows_or_batch, num_tasks)
+    batch = gather(data, rows_or_batch, num_tasks)
+    if row_sharding is not None:
+      batch = jax.lax.with_sharding_constraint(batch, row_sharding)
+    return batch
+
+  def dispatch(state, first_bad_step, data, rows_or_batches):
+    def body(carry, rows_or_batch):
+      state, first_bad_step = carry
+      state, metrics = update(state, batch_of(data, rows_or_batch))
+      return (state, _track_nonfinite(first_bad_step, metrics, state.step)), metrics
+
+    (state, first_bad_step), metrics = jax.lax.scan(body, (state, first_bad_step),
+                                                    rows_or_batches)
+    return state, first_bad_step, jax.tree.map(lambda leaf: leaf[-1], metrics)
+
+  if mesh is None:
+    jitted = jax.jit(dispatch, donate_argnums=(0, 1))
+  else:
+    replicated = parallel.replicated(mesh)
+    jitted = jax.jit(dispatch, donate_argnums=(0, 1),
+                     out_shardings=(parallel.state_shardings(state, mesh), replicated,
+                                    replicated))
+  _DISPATCHES[key] = jitted
+  return jitted
+
+
+def first_bad_record(metric_names: Sequence[str], mesh: Mesh | None) -> dict:
+  """The initial non-finite record: -1 (never) for every metric, on the device(s)."""
+  return jax.device_put({name: np.int32(-1) for name in metric_names},
+                        None if mesh is None else parallel.replicated(mesh))
+
+
+def metric_names(agent_config, state, example: Batch) -> list[str]:
+  """The names of the metrics the update returns, from its abstract evaluation (no compile)."""
+  update = functools.partial(get_agent(agent_config.kind).update, config=agent_config)
+  _, metrics = jax.eval_shape(update, state, example)
+  return list(metrics)
+
+
+class Draws(NamedTuple):
+  """K batches drawn on the host: what the dispatch consumes, and each run's data metrics of the
+  last batch (host floats)."""
+
+  rows_or_batches: object
+  data_metrics: list[dict[str, float]]
+
+
+def draw(mixers: Sequence[BatchMixer], count: int, *, placement: str,
+         offsets: dict[str, int] | None, vmapped: bool, mesh: Mesh | None) -> Draws:
+  """`count` batches from every run's mixer, stacked (K, [S,] B, ...) and copied to the device(s)
+  in one transfer: row indices into DeviceRows ("device") or whole batches ("host")."""
+  steps, data_metrics = [], None
+  for _ in range(count):
+    if placement == "device":
+      drawn = [mixer.next_rows() for mixer in mixers]
+      per_run = [np.concatenate([rows + offsets[name] for name, rows in part.items()])
+                 .astype(np.int32) for part, _ in drawn]
+    else:
+      drawn = [mixer.next() for mixer in mixers]
+      per_run = [batch for batch, _ in drawn]
+    steps.append(stack_trees(per_run, np) if vmapped else per_run[0])
+    data_metrics = [metrics for _, metrics in drawn]
+  stacked = stack_trees(steps, np)
+  if mesh is None:
+    return Draws(jax.device_put(stacked), data_metrics)
+  # (K, B, ...): rows split over "data", the K axis whole.
+  sharding = NamedSharding(mesh, PartitionSpec(None, parallel.DATA_AXIS))
+  if jax.process_count() == 1:
+    return Draws(jax.device_put(stacked, sharding), data_metrics)
+  return Draws(jax.tree.map(
+      lambda leaf: jax.make_array_from_process_local_data(
+          sharding, leaf, (leaf.shape[0], leaf.shape[1] * jax.process_count()) + leaf.shape[2:]),
+      stacked), data_metrics)
