@@ -12,7 +12,6 @@ the update step alone.
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import statistics
@@ -24,9 +23,8 @@ from absl import app, flags
 import jax
 import numpy as np
 
-from benchmarks.common import (apply_overrides, markdown_table, random_batch, time_steps,
-                               write_json)
-from ptr_jax.agents import common, configs, cql
+from benchmarks.common import markdown_table, time_steps, write_json
+from benchmarks.settings import GROUPS, SETTINGS, build
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("settings", "paper", "paper | tiny | comma-separated names from SETTINGS")
@@ -40,25 +38,6 @@ flags.DEFINE_integer("seeds", 1, "agents trained together by one seed-vmapped up
                      "timed step then advances every seed by one update)")
 flags.DEFINE_multi_string("set", [], "agent config override KEY=VALUE applied to every setting, "
                           "e.g. --set=encoder.norm=none --set=augment.enabled=False")
-
-# name: (architecture, image size, batch, share_encoder, compute dtype)
-SETTINGS = {
-    "paper_shared_fp32": ("resnet34", 128, 64, True, "float32"),
-    "paper_independent_fp32": ("resnet34", 128, 64, False, "float32"),
-    "paper_shared_bf16": ("resnet34", 128, 64, True, "bfloat16"),
-    "paper_independent_bf16": ("resnet34", 128, 64, False, "bfloat16"),
-    "b256_shared_bf16": ("resnet34", 128, 256, True, "bfloat16"),
-    "b256_independent_bf16": ("resnet34", 128, 256, False, "bfloat16"),
-    "b512_independent_bf16": ("resnet34", 128, 512, False, "bfloat16"),
-    # experiments/configs/ptr_sim.py: independent encoders (vmapped: grouped convolutions) vs one
-    "sim_resnet18_fp32": ("resnet18", 64, 64, False, "float32"),
-    "sim_resnet18_shared_fp32": ("resnet18", 64, 64, True, "float32"),
-    "sim_resnet18_shared_bf16": ("resnet18", 64, 64, True, "bfloat16"),
-    "tiny": ("small_conv", 32, 8, False, "float32"),
-}
-GROUPS = {"paper": [k for k in SETTINGS if k.startswith(("paper", "b256", "b512"))],
-          "tiny": ["tiny"]}
-
 
 def lowered_flops(lowered) -> float:
   """FLOPs of one step from the lowered, pre-optimisation HLO; NaN where the backend's cost
@@ -90,24 +69,6 @@ def finish_cpu_count(child: subprocess.Popen, path: str) -> float:
       return 1e12 * json.load(f)[0]["tflop_per_step"]
   finally:
     os.remove(path)
-
-
-def build(name: str, overrides=(), seeds: int = 1):
-  """(jitted donating step, state, batch, config) for one setting; seeds > 1 stacks that many
-  independent agents and batches and vmaps the update over them, as `train.train_seeds` does."""
-  architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
-  config = configs.cql_config(architecture)
-  config.critic.share_encoder = share_encoder
-  config.compute_dtype = dtype
-  apply_overrides(config, overrides)
-  update = functools.partial(cql.update, config=config)
-  batches = [random_batch(np.random.default_rng(seed), batch_size, image_size)
-             for seed in range(seeds)]
-  states = [cql.create(config, jax.random.key(seed), batches[0]) for seed in range(seeds)]
-  if seeds == 1:
-    return jax.jit(update, donate_argnums=0), states[0], jax.device_put(batches[0]), config
-  return (jax.jit(jax.vmap(update), donate_argnums=0), common.stack_trees(states),
-          jax.device_put(common.stack_trees(batches, np)), config)
 
 
 def measure(name: str) -> dict:
