@@ -27,7 +27,7 @@ system-deps:
 # clone's `make venv` 168 s with compileall, 133 s so (NOTES.md, session 24).
 WARM_IMPORTS := launch.reproduce, launch.common, ptr_jax.train, ptr_jax.evaluation, ptr_jax.data, \
   ptr_jax.device_data, envs.vector_env, envs.suites, mujoco.mjx, tensorflow_datasets, \
-  matplotlib.pyplot, scipy.stats, pytest, xdist
+  matplotlib.pyplot, scipy.stats, tensorboardX, pytest, xdist
 WRITE_PYC := env -u PYTHONDONTWRITEBYTECODE MUJOCO_GL=egl JAX_PLATFORMS=cpu
 $(STAMP): setup.cfg constraints.txt pyproject.toml | system-deps
 	@test -x "$(PYTHON)" || (echo "Python 3.12 not found at $(PYTHON); set PYTHON=/path/to/python3.12" && exit 1)

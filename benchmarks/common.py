@@ -3,12 +3,13 @@ output (a markdown table to print, the rows as JSON). No flags."""
 
 from __future__ import annotations
 
-import ast
 import json
 import time
 
 import jax
 import numpy as np
+from absl import flags
+from ml_collections import config_flags
 
 from ptr_jax.types import Batch
 
@@ -60,17 +61,11 @@ def time_steps(step, state, batch, *, steps: int, repeats: int, warmup: int = 3)
 
 
 def apply_overrides(config, overrides) -> None:
-  """KEY=VALUE strings (dotted keys, Python literals or bare strings) onto a ConfigDict."""
-  for override in overrides:
-    key, sep, text = override.partition("=")
-    if not sep:
-      raise ValueError(f"config override {override!r}: expected KEY=VALUE")
-    try:
-      value = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-      value = text
-    *parents, leaf = key.split(".")
-    node = config
-    for parent in parents:
-      node = node[parent]
-    node[leaf] = value
+  """KEY=VALUE strings (dotted keys) onto a ConfigDict in place, parsed as the launchers parse
+  `--config.KEY=VALUE` (ml_collections' config_flags: each value by its field's type; an unknown
+  field is a KeyError, a value of the wrong type or a missing value an absl flags.Error)."""
+  argv = ["overrides"] + [f"--config.{override}" for override in overrides]
+  flag_values = flags.FlagValues()
+  config_flags.DEFINE_config_dict("config", config, flag_values=flag_values, lock_config=False,
+                                  sys_argv=argv)
+  flag_values(argv)

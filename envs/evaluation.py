@@ -16,6 +16,7 @@ import imageio
 import numpy as np
 import tqdm
 from PIL import Image, ImageDraw
+from scipy import stats
 
 from envs import demonstrator as demonstrator_lib
 from envs import scene as scene_lib
@@ -44,17 +45,16 @@ def close_height(states: np.ndarray, object_poses: np.ndarray) -> np.ndarray:
   return states[..., 2] - object_poses[..., 0, 2]
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-  """Wilson score interval for a binomial proportion (95% for the default z)."""
+def wilson_interval(successes: int, trials: int,
+                    confidence: float = 0.95) -> tuple[float, float]:
+  """Wilson score interval for a binomial proportion (scipy's, without continuity correction)."""
   if trials <= 0:
     raise ValueError(f"wilson_interval needs trials > 0, got {trials}")
   if not 0 <= successes <= trials:
     raise ValueError(f"successes must be in [0, {trials}], got {successes}")
-  p = successes / trials
-  denominator = 1 + z * z / trials
-  center = (p + z * z / (2 * trials)) / denominator
-  half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
-  return max(0.0, center - half), min(1.0, center + half)
+  interval = stats.binomtest(successes, trials).proportion_ci(confidence_level=confidence,
+                                                             method="wilson")
+  return float(interval.low), float(interval.high)
 
 
 @dataclasses.dataclass

@@ -7,18 +7,19 @@ picks a tracker by itself. `make_writer(workdir)` gives the usual JSONL + Tensor
     writer.write(100, {"train/critic_loss": 1.5, "timer/steps_per_second": 40.0})
     writer.close()
 
-The TensorBoard writer is a small pure-python implementation of the event-file format (TFRecord
-framing with masked CRC-32C, `Event`/`Summary` protobufs with scalar `simple_value`s), because
-the GPU machines have no TensorFlow and tensorboardX is not a dependency. It writes scalars only.
+TensorBoard event files are written with tensorboardX (no TensorFlow needed), scalars only. It is
+optional at run time: where it is not installed (the GPU machines) `make_writer` writes JSONL alone
+and says so once in the log, so training never needs an extra wheel.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import json
+import logging
 import math
 import os
-import socket
-import struct
 import time
 from typing import Mapping, Protocol, Sequence
 
@@ -65,83 +66,39 @@ def read_jsonl(path: str) -> list[dict]:
     return [json.loads(line) for line in file if line.strip()]
 
 
-def _crc32c_table() -> list[int]:
-  table = []
-  for byte in range(256):
-    crc = byte
-    for _ in range(8):
-      crc = (crc >> 1) ^ 0x82F63B78 if crc & 1 else crc >> 1
-    table.append(crc)
-  return table
-
-
-_CRC32C_TABLE = _crc32c_table()
-
-
-def crc32c(data: bytes) -> int:
-  """CRC-32C (Castagnoli), as TFRecord framing uses."""
-  crc = 0xFFFFFFFF
-  for byte in data:
-    crc = _CRC32C_TABLE[(crc ^ byte) & 0xFF] ^ (crc >> 8)
-  return crc ^ 0xFFFFFFFF
-
-
-def _masked_crc(data: bytes) -> int:
-  crc = crc32c(data)
-  return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
-
-
-def _varint(value: int) -> bytes:
-  out = bytearray()
-  while True:
-    byte, value = value & 0x7F, value >> 7
-    out.append(byte | (0x80 if value else 0))
-    if not value:
-      return bytes(out)
-
-
-def _length_delimited(field: int, payload: bytes) -> bytes:
-  return _varint(field << 3 | 2) + _varint(len(payload)) + payload
-
-
-def _event(wall_time: float, step: int, *, file_version: str | None = None,
-           scalars: Sequence[tuple[str, float]] = ()) -> bytes:
-  """An `Event` protobuf: wall_time (1, double), step (2, int64), file_version (3, string) or
-  summary (5): repeated Summary.Value (1) {tag (1, string), simple_value (2, float)}."""
-  event = _varint(1 << 3 | 1) + struct.pack("<d", wall_time)
-  event += _varint(2 << 3 | 0) + _varint(step & 0xFFFFFFFFFFFFFFFF)
-  if file_version is not None:
-    event += _length_delimited(3, file_version.encode())
-  if scalars:
-    values = b"".join(_length_delimited(1, _length_delimited(1, tag.encode()) +
-                                        _varint(2 << 3 | 5) + struct.pack("<f", value))
-                      for tag, value in scalars)
-    event += _length_delimited(5, values)
-  return event
-
-
 class TensorBoardWriter:
-  """Scalars to `<logdir>/events.out.tfevents.<time>.<host>.<pid>`, one Event per write."""
+  """Scalars to `<logdir>/events.out.tfevents.<time>.<host>.<pid>`, one Event per write, written
+  and flushed at once (tensorboardX's synchronous EventsWriter, not its queued FileWriter, so
+  that a killed run loses no logged step). Needs tensorboardX (`tensorboard_available`)."""
 
   def __init__(self, logdir: str):
+    # pylint: disable=import-outside-toplevel
+    from tensorboardX.event_file_writer import EventsWriter
+    from tensorboardX.proto import event_pb2, summary_pb2
     os.makedirs(logdir, exist_ok=True)
-    self.path = os.path.join(logdir, f"events.out.tfevents.{int(time.time())}."
-                                     f"{socket.gethostname()}.{os.getpid()}")
-    self._file = open(self.path, "ab")
-    self._record(_event(time.time(), 0, file_version="brain.Event:2"))
-
-  def _record(self, data: bytes) -> None:
-    header = struct.pack("<Q", len(data))
-    self._file.write(header + struct.pack("<I", _masked_crc(header)) + data +
-                     struct.pack("<I", _masked_crc(data)))
-    self._file.flush()
+    self._event, self._summary = event_pb2.Event, summary_pb2.Summary
+    self._events = EventsWriter(os.path.join(logdir, "events"), f".{os.getpid()}")
 
   def write(self, step: int, metrics: Metrics) -> None:
-    scalars = [(name, float(value)) for name, value in sorted(metrics.items())]
-    self._record(_event(time.time(), int(step), scalars=scalars))
+    values = [self._summary.Value(tag=name, simple_value=float(value))
+              for name, value in sorted(metrics.items())]
+    self._events.write_event(self._event(wall_time=time.time(), step=int(step),
+                                         summary=self._summary(value=values)))
+    self._events.flush()
 
   def close(self) -> None:
-    self._file.close()
+    self._events.close()
+
+
+@functools.cache
+def tensorboard_available() -> bool:
+  """Whether tensorboardX can be imported; logs once per process when it cannot (the GPU
+  machines have neither it nor TensorFlow: their runs log to JSONL only)."""
+  if importlib.util.find_spec("tensorboardX") is not None:
+    return True
+  logging.info("TensorBoard events skipped: tensorboardX is not installed (pip install "
+               "tensorboardX); metrics go to %s only", JSONL_FILE)
+  return False
 
 
 class WandbWriter:
@@ -181,10 +138,10 @@ class MultiWriter:
 
 def make_writer(workdir: str, *, tensorboard: bool = True, wandb_project: str | None = None,
                 wandb_name: str | None = None, wandb_config: dict | None = None) -> MultiWriter:
-  """JSONL at `<workdir>/metrics.jsonl`, TensorBoard events under `<workdir>/tensorboard/`, and
-  wandb when `wandb_project` is given."""
+  """JSONL at `<workdir>/metrics.jsonl`, TensorBoard events under `<workdir>/tensorboard/` (when
+  tensorboardX is installed), and wandb when `wandb_project` is given."""
   writers: list[MetricsWriter] = [JsonlWriter(os.path.join(workdir, JSONL_FILE))]
-  if tensorboard:
+  if tensorboard and tensorboard_available():
     writers.append(TensorBoardWriter(os.path.join(workdir, "tensorboard")))
   if wandb_project:
     writers.append(WandbWriter(wandb_project, name=wandb_name, config=wandb_config,

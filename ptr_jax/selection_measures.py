@@ -19,6 +19,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import stats
 
 from ptr_jax import agents, checkpoints
 from ptr_jax.agents import cql
@@ -32,43 +33,35 @@ CRITIC_SHARES = ("critic_prefers_demo", "critic_prefers_demo_gripper",
 Q_MEASURES = ("q", "q_actor", "q_flipped", "q_grad")
 
 
-def ranks(values: np.ndarray) -> np.ndarray:
-  """(T,) values -> (T,) float ranks 0..T-1; tied values share their mean rank."""
-  values = np.asarray(values, np.float64)
-  order = np.argsort(values, kind="stable")
-  sorted_values = values[order]
-  result = np.empty(values.shape[0], np.float64)
-  # Runs of equal values: each run [start, stop) gets the mean of its positions.
-  boundaries = np.flatnonzero(np.diff(sorted_values) != 0) + 1
-  for start, stop in zip(np.r_[0, boundaries], np.r_[boundaries, values.shape[0]]):
-    result[order[start:stop]] = 0.5 * (start + stop - 1)
-  return result
+def _sequences(name: str, x, y) -> tuple[np.ndarray, np.ndarray]:
+  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+  if x.shape != y.shape or x.ndim != 1:
+    raise ValueError(f"{name}: expected two (T,) sequences, got {x.shape} and {y.shape}")
+  return x, y
+
+
+def _varies(x: np.ndarray, y: np.ndarray) -> bool:
+  """Whether a correlation is defined: T >= 2 and neither sequence constant (scipy returns NaN
+  with a warning there; a flat Q curve is no evidence of progress, so it scores 0)."""
+  return x.shape[0] >= 2 and np.ptp(x) > 0 and np.ptp(y) > 0
 
 
 def pearson(x, y) -> float:
   """Pearson's r of two (T,) sequences; 0 when either is constant or T < 2."""
-  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-  if x.shape != y.shape or x.ndim != 1:
-    raise ValueError(f"pearson: expected two (T,) sequences, got {x.shape} and {y.shape}")
-  x, y = x - x.mean(), y - y.mean()
-  denominator = np.sqrt((x * x).sum() * (y * y).sum())
-  return float((x * y).sum() / denominator) if denominator > 0 else 0.0
+  x, y = _sequences("pearson", x, y)
+  return float(stats.pearsonr(x, y).statistic) if _varies(x, y) else 0.0
 
 
-def spearman(x: np.ndarray, y: np.ndarray) -> float:
-  """Spearman's rank correlation of two (T,) sequences (Pearson's r of their ranks); 0 when
-  either is constant or T < 2.
+def spearman(x, y) -> float:
+  """Spearman's rank correlation of two (T,) sequences (Pearson's r of their ranks, ties at
+  their mean rank); 0 when either is constant or T < 2.
 
   Raises ValueError for sequences of different lengths or with NaN/Inf values.
   """
-  x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-  if x.shape != y.shape or x.ndim != 1:
-    raise ValueError(f"spearman: expected two (T,) sequences, got {x.shape} and {y.shape}")
+  x, y = _sequences("spearman", x, y)
   if not (np.isfinite(x).all() and np.isfinite(y).all()):
     raise ValueError("spearman: the sequences contain NaN or Inf")
-  if x.shape[0] < 2:
-    return 0.0
-  return pearson(ranks(x), ranks(y))
+  return float(stats.spearmanr(x, y).statistic) if _varies(x, y) else 0.0
 
 
 def trajectory_score(q_values: np.ndarray) -> float:

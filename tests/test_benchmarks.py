@@ -2,6 +2,7 @@
 
 import ml_collections
 import pytest
+from absl import flags
 
 from benchmarks import common, profile, update_step
 
@@ -55,13 +56,18 @@ def test_profile_falls_back_to_host_thunks_without_an_accelerator():
 
 def test_config_overrides_parse_literals_and_refuse_bad_input():
   config = ml_collections.ConfigDict(dict(encoder=dict(norm="group", num_groups=4),
-                                          augment=dict(enabled=True)))
+                                          augment=dict(enabled=True), lr=3e-4,
+                                          cql=dict(target_q_range=())))
   common.apply_overrides(config, ["encoder.norm=none", "encoder.num_groups=8",
-                                  "augment.enabled=False"])
+                                  "augment.enabled=False", "lr=1e-3",
+                                  "cql.target_q_range=(-10.0, 100.0)"])
   assert (config.encoder.norm, config.encoder.num_groups, config.augment.enabled) == (
       "none", 8, False)
-  with pytest.raises(ValueError, match="KEY=VALUE"):
+  assert config.lr == 1e-3 and config.cql.target_q_range == (-10.0, 100.0)
+  with pytest.raises(flags.Error, match="Missing value"):
     common.apply_overrides(config, ["encoder.norm"])
+  with pytest.raises(flags.Error, match="num_groups"):
+    common.apply_overrides(config, ["encoder.num_groups=eight"])
   with pytest.raises(KeyError):
     common.apply_overrides(config, ["encoder.missing.leaf=1"])
 

@@ -15,9 +15,19 @@ from tests.conftest import IMAGE_SIZE, heldout_action_mse, tiny_bc_config, tiny_
 from tests.data.toy_bridge import make_episode
 
 
-def test_ranks_average_ties():
-  np.testing.assert_array_equal(selection_measures.ranks([10.0, 30.0, 20.0, 30.0]),
-                                [0, 2.5, 1, 2.5])
+def test_rank_correlations_on_hand_computed_values():
+  # Ties share their mean rank: ranks (0, 2.5, 1, 2.5) against (0, 1, 2, 3), r = 3 / sqrt(22.5).
+  assert selection_measures.spearman([10.0, 30.0, 20.0, 30.0], [0, 1, 2, 3]) == pytest.approx(
+      3 / np.sqrt(22.5))
+  assert selection_measures.pearson([1.0, 2.0, 4.0], [1.0, 3.0, 2.0]) == pytest.approx(
+      1 / np.sqrt(28 / 3))
+  for correlation in (selection_measures.spearman, selection_measures.pearson):
+    assert correlation([2.0, 2.0, 2.0], [1.0, 2.0, 3.0]) == 0.0  # constant: undefined, 0
+    assert correlation([1.0], [2.0]) == 0.0  # too short
+    with pytest.raises(ValueError, match="two \\(T,\\) sequences"):
+      correlation([1.0, 2.0], [1.0, 2.0, 3.0])
+  with pytest.raises(ValueError, match="NaN or Inf"):
+    selection_measures.spearman([1.0, np.nan], [1.0, 2.0])
 
 
 @pytest.mark.parametrize("curve, expected", [

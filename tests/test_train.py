@@ -4,6 +4,7 @@ stops, metric logging, and the TF-free path. One tiny CQL agent, compiled once f
 import dataclasses
 import datetime
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -122,9 +123,32 @@ def test_metrics_are_prefixed_and_written_as_jsonl_and_tensorboard(pretrained):
               "data/prior_count", "timer/steps_per_second", "timer/data_fraction"):
     assert key in records[-1], key
   assert records[-1]["data/prior_count"] == BATCH_SIZE
-  events = os.listdir(os.path.join(pretrained.workdir, "tensorboard"))
-  assert len(events) == 1 and events[0].startswith("events.out.tfevents.")
+  if metrics_writer.tensorboard_available():
+    events = os.listdir(os.path.join(pretrained.workdir, "tensorboard"))
+    assert len(events) == 1 and events[0].startswith("events.out.tfevents.")
   assert checkpoints.all_steps(pretrained.workdir) == [2, 4, 6]
+
+
+def test_without_tensorboardx_the_writer_logs_jsonl_and_says_so_once(tmp_path, monkeypatch,
+                                                                     caplog):
+  """The GPU machines have no tensorboardX: training must log without it."""
+  find_spec = metrics_writer.importlib.util.find_spec
+  monkeypatch.setattr(metrics_writer.importlib.util, "find_spec",
+                      lambda name: None if name == "tensorboardX" else find_spec(name))
+  metrics_writer.tensorboard_available.cache_clear()
+  try:
+    with caplog.at_level(logging.INFO):
+      for run in ("a", "b"):
+        writer = metrics_writer.make_writer(str(tmp_path / run))
+        writer.write(1, {"train/critic_loss": 1.0})
+        writer.close()
+  finally:
+    metrics_writer.tensorboard_available.cache_clear()
+  assert sorted(os.listdir(tmp_path / "a")) == [metrics_writer.JSONL_FILE]
+  assert metrics_writer.read_jsonl(str(tmp_path / "b" / metrics_writer.JSONL_FILE))[0]["step"] == 1
+  assert [r.getMessage() for r in caplog.records].count(
+      "TensorBoard events skipped: tensorboardX is not installed (pip install tensorboardX); "
+      f"metrics go to {metrics_writer.JSONL_FILE} only") == 1
 
 
 def test_finetuning_continues_the_pretrained_state(tmp_path, pretrained):
@@ -395,13 +419,16 @@ def test_bc_runs_are_selected_by_heldout_action_mse_or_last(tmp_path):
 
 
 def test_tensorboard_events_read_back_with_tensorflow(tmp_path):
+  pytest.importorskip("tensorboardX")
   tf = pytest.importorskip("tensorflow")
-  assert metrics_writer.crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
   writer = metrics_writer.TensorBoardWriter(str(tmp_path))
   writer.write(5, {"train/critic_loss": 1.5, "timer/steps_per_second": float("nan")})
   writer.write(2**40, {"data/tau": 0.9})
+  (path,) = tmp_path.iterdir()  # events.out.tfevents.<time>.<host>.<pid>
+  assert path.name.startswith("events.out.tfevents.") and path.name.endswith(f".{os.getpid()}")
+  assert len(list(tf.compat.v1.train.summary_iterator(str(path)))) == 3  # flushed, not closed
   writer.close()
-  events = list(tf.compat.v1.train.summary_iterator(writer.path))
+  events = list(tf.compat.v1.train.summary_iterator(str(path)))
   assert events[0].file_version == "brain.Event:2"
   scalars = [(event.step, {value.tag: value.simple_value for value in event.summary.value})
              for event in events[1:]]

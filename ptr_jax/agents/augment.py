@@ -1,6 +1,17 @@
-"""Image augmentation inside the jitted step (DESIGN section 2): pad-4 random crop and colour jitter.
+"""Image augmentation inside the jitted step, as the PTR authors' code augments: pad-4 random crop
+and colour jitter (brightness 0.2, contrast 0.1, saturation 0.1, hue 0.03, each with probability
+0.8), independently for s and s'.
 
 Images are float32 in [0, 1], shape (B, H, W, 3); every image draws its own crop offset and jitter.
+
+Why not dm_pix: its colour ops follow tf.image, not these (torchvision's) conventions. Its
+brightness adds a delta where this one multiplies by a factor in [1 - x, 1 + x]; its contrast
+keeps each channel's own mean where this one scales around one mean over all channels; its
+RGB -> HSV picks the hue formula by `value == red`, the comparison `rgb_to_hsv` below avoids
+(XLA may compute the max and the channel in different fusions, a 1-ulp difference that sends a
+red pixel down the blue formula). What is left, the crop after edge padding (its random_crop,
+vmapped over per-image keys), would save three lines for a dependency the GPU machines would
+have to carry. tests/test_augment.py pins the conventions here.
 """
 
 from __future__ import annotations

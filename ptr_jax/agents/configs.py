@@ -1,7 +1,7 @@
 """Default agent configs. Experiment configs under `experiments/configs/` start from these.
 
-Every algorithmic choice of DESIGN section 2 is a field here; the paper's value is the default, and
-the authors' code facts are noted where they differ.
+Every algorithmic choice of the paper (Sections 4.1-4.2, Appendices D-F) is a field here; the
+paper's value is the default, and the authors' code facts are noted where they differ.
 """
 
 from __future__ import annotations
