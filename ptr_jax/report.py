@@ -75,7 +75,9 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
         "devices": sorted({run.get("device", "unknown") for run in runs}),
         "dates": sorted({run["date"] for run in runs if run.get("date")}),  # UTC, when each ran
-        "train_steps": sorted({_steps_text(run.get("train_steps")) for run in runs})})
+        "train_steps": sorted({_steps_text(run.get("train_steps")) for run in runs}),
+        "total_steps": sorted({run["train_steps"]["pretrain"] + run["train_steps"]["finetune"]
+                               for run in runs if run.get("train_steps")})})
   return rows
 
 
@@ -91,12 +93,31 @@ def _steps_text(steps: dict | None) -> str:
           else str(steps["pretrain"]))
 
 
+def scale_text(rows: Sequence[dict], full_steps: int | None = None) -> str:
+  """The scale of the runs behind `aggregate`'s rows, from the training steps each method-seed
+  recorded (run.json), not from the config's name: a table whose step counts were overridden
+  (benchmarks/device/table.sh's STEPS) is not at full scale. full_steps: the steps of a
+  method-seed at full scale, against which the share is given."""
+  totals = sorted({total for row in rows for total in row.get("total_steps", ())})
+  if not totals:
+    return "training steps not recorded"
+  steps = (f"{totals[0]}" if len(totals) == 1 else f"{totals[0]} to {totals[-1]}")
+  text = f"{steps} training steps per method-seed"
+  if not full_steps:
+    return text
+  if totals == [full_steps]:
+    return f"full, {text}"
+  shares = [f"{100 * total / full_steps:.0f}%" for total in (totals[0], totals[-1])]
+  share = shares[0] if len(totals) == 1 else f"{shares[0]} to {shares[1]}"
+  return f"{text} ({share} of the full {full_steps})"
+
+
 def _percent(value: float) -> str:
   return "n/a" if np.isnan(value) else f"{100 * value:.2f}"
 
 
-def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
-                 paper: dict | None = None, target_tasks: Sequence[str] = (),
+def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str = "",
+                 full_steps: int | None = None, paper: dict | None = None, target_tasks: Sequence[str] = (),
                  missing: Sequence[str] = (), curves_file: str | None = None,
                  selection_file: str | None = None, rollouts_file: str | None = None) -> str:
   """<workdir>/report.md (the table, the target tasks, the device, the dates the runs finished
@@ -104,7 +125,8 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   (bar chart), with the training-curves figure `curves_file`, the selection-vs-success figure
   `selection_file` and the rollout frames `rollouts_file` (all in workdir) linked when given.
   The device is the one each method-seed ran on (its run.json), so a report aggregated
-  elsewhere names the machine that did the work.
+  elsewhere names the machine that did the work, and the scale is the runs' (`scale_text`, with
+  `full_steps`), followed by the `setting` (networks, data, machine) when given.
   target_tasks: the suite's target tasks; a row evaluated on other tasks (`eval.tasks`) is marked
   as not comparable with the paper's numbers, which are shown only if some row is."""
   device = ", ".join(sorted({d for row in rows for d in row.get("devices", ())})) or "unknown"
@@ -112,7 +134,8 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, scale: str,
   run_dates = ("not in their run.json" if not dates else dates[0] if len(dates) == 1
                else f"{dates[0]} to {dates[-1]}")
   lines = [f"# {title}", "",
-           f"Scale: {scale}. Device: {device}. Runs (UTC dates): {run_dates}. "
+           f"Scale: {scale_text(rows, full_steps)}{f'; {setting}' if setting else ''}. "
+           f"Device: {device}. Runs (UTC dates): {run_dates}. "
            f"Report written: {utc_today()} (UTC).", "",
            "| method | seeds | success % (mean +- 95% CI over seeds) | pooled Wilson 95% "
            "| episodes | selection score | rho(score, success) "

@@ -113,7 +113,8 @@ def _report(table_config, workdir: str, records: Sequence[dict],
   rollouts = report_plots.plot_rollouts(workdir, records)
   from envs import suites  # pylint: disable=import-outside-toplevel
   report.write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
-               scale=table_config.scale, paper=dict(table_config.paper),
+               setting=table_config.get("setting", ""),
+               full_steps=table_config.get("full_steps"), paper=dict(table_config.paper),
                target_tasks=suites.get_suite(table_config.suite).target_tasks, missing=missing,
                curves_file=curves and os.path.basename(curves),
                selection_file=selection_plot and os.path.basename(selection_plot),

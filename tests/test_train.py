@@ -486,7 +486,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert ptr["lift_rate"] == pytest.approx(0.4) and bc["lift_rate"] is None
   assert ptr["placed_rates"] == pytest.approx([0.3, 0.05]) and bc["placed_rates"] is None
   assert ptr["selected_steps"] == [None] * 3  # these records name no step
-  path = report.write_report(rows, str(tmp_path), title="test table", scale="unit test",
+  path = report.write_report(rows, str(tmp_path), title="test table", setting="unit test",
                                 paper={"ptr": (17.41, 1.77)})
   text = open(path).read()
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
@@ -497,26 +497,27 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
   assert "Runs (UTC dates): not in their run.json." in text  # these records carry no date
+  assert "Scale: training steps not recorded; unit test. Device: unknown." in text
   assert os.path.exists(tmp_path / report_plots.CHART_FILE)
   # A method evaluated on other tasks than the suite's target is marked, and the paper's numbers
   # are left out when no row is comparable with them.
-  text = open(report.write_report(rows, str(tmp_path), title="t", scale="s", paper={
+  text = open(report.write_report(rows, str(tmp_path), title="t", setting="s", paper={
       "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
   assert "| ptr | 3 |" in text and "ptr 17.41 +- 1.77" in text and "* " not in text
   other = report.aggregate([record("bc_zero_shot", 0, 2, None, task="red cube left")])
   assert other[0]["tasks"] == ["red cube left"]
-  text = open(report.write_report(rows + other, str(tmp_path), title="t", scale="s", paper={
+  text = open(report.write_report(rows + other, str(tmp_path), title="t", setting="s", paper={
       "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
   assert "| bc_zero_shot * | 1 |" in text and "ptr 17.41 +- 1.77" in text
   assert "bc_zero_shot was evaluated on other tasks (`eval.tasks`): red cube left." in text
-  text = open(report.write_report(other, str(tmp_path), title="t", scale="s", paper={
+  text = open(report.write_report(other, str(tmp_path), title="t", setting="s", paper={
       "ptr": (17.41, 1.77)}, target_tasks=["sort both"])).read()
   assert "Paper" not in text and "The suite's target tasks: sort both." in text
   assert report_plots.plot_selection_vs_success(str(tmp_path), records) is None
   # Rows from different machines name theirs.
   mixed = report.aggregate([dict(record("ptr", 0, 3, 0.5), device="H100", date="2026-12-21"),
                                dict(record("awbc", 0, 1, None), device="H200", date="2026-12-19")])
-  text = open(report.write_report(mixed, str(tmp_path), title="t", scale="s")).read()
+  text = open(report.write_report(mixed, str(tmp_path), title="t", setting="s")).read()
   assert "Device: H100, H200." in text and "Devices: ptr H100; awbc H200." in text
   # The report dates the runs by their records, not by when it is written.
   assert "Runs (UTC dates): 2026-12-19 to 2026-12-21." in text
@@ -579,6 +580,24 @@ def test_table_awbc_weights_with_the_tables_ptr_run_and_agent():
   assert reproduce.seed_config(table, "runs/t", "ptr", 1).seed == 1
 
 
+def test_report_scale_comes_from_the_steps_the_runs_recorded():
+  task = {"task": "t", "success_rate": 0.0, "num_episodes": 10}
+  rows = report.aggregate([{"method": "ptr", "seed": seed, "success_rate": 0.0, "tasks": [task],
+                            "wall_seconds": 1.0, "train_steps": steps}
+                           for seed, steps in enumerate(({"pretrain": 4000, "finetune": 2000},
+                                                         {"pretrain": 6000, "finetune": 0},
+                                                         None))])
+  assert rows[0]["total_steps"] == [6000]
+  assert report.scale_text(rows, 18000) == (
+      "6000 training steps per method-seed (33% of the full 18000)")
+  assert report.scale_text(rows) == "6000 training steps per method-seed"
+  assert report.scale_text([{"total_steps": [18000]}], 18000) == (
+      "full, 18000 training steps per method-seed")
+  assert report.scale_text([{"total_steps": [6000, 18000]}], 18000) == (
+      "6000 to 18000 training steps per method-seed (33% to 100% of the full 18000)")
+  assert report.scale_text([{"total_steps": []}], 18000) == "training steps not recorded"
+
+
 def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   from envs import suites
   from experiments.configs import ptr_sim
@@ -604,6 +623,8 @@ def test_report_only_aggregates_finished_runs_and_names_the_missing(tmp_path):
   assert "Devices:" not in text   # one machine for every row
   assert "Selected checkpoints (step, per seed): ptr n/a; bc_finetune n/a." in text
   assert "| ptr | 1 | 6.00 +- n/a |" in text and "| 6000 + 3000 | 1.7 min |" in text
+  # The scale is the runs' step counts, whatever the config is named (its full: 12000 + 6000).
+  assert "Scale: 9000 training steps per method-seed (50% of the full 18000)." in text
   assert f"The suite's target tasks: {bin_sort}." in text and "ptr 17.41" in text
   assert report_plots.CURVES_FILE not in text  # the runs logged no training metrics
   assert report_plots.SELECTION_PLOT_FILE not in text  # nor were evaluated at every checkpoint

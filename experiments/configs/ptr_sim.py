@@ -184,9 +184,11 @@ def table_config(suite: str, smoke: bool, quickstart: bool = False) -> ml_collec
                             finetune_steps=table.get_ref("finetune_steps"))
       for method in methods.METHODS})
   table.paper = PAPER_BIN_SORT if suite == "bin_sort" else {}
-  table.scale = ("small-scale quickstart (2 CPU cores, smoke-sized data, small networks, "
-                 "hundreds of steps; the GPU-scale results and their status are in the README)"
-                 if quickstart else "smoke (CPU, tiny networks)" if smoke else "full")
+  # The report's scale: the steps its runs recorded against a full-scale method-seed's, then this.
+  table.full_steps = FULL_PRETRAIN_STEPS + FULL_FINETUNE_STEPS
+  table.setting = ("quickstart: 2 CPU cores, smoke-sized data, small networks; the GPU-scale "
+                   "results and their status are in the README" if quickstart
+                   else "smoke: CPU, tiny networks" if smoke else "")
   return table
 
 
