@@ -18,6 +18,7 @@ import jax
 from jax.sharding import Mesh
 
 from ptr_jax import checkpoints, host_shares, parallel
+from ptr_jax.agents import configs as agent_configs
 from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState
 from ptr_jax.training_data import TrainData
@@ -35,6 +36,14 @@ def resume_ignore(config, phase: str) -> list[str]:
     if key not in ("seed", phase):
       ignore += [key, f"{key}."]
   return ignore + [f"{phase}.{key}" for key in RESUMABLE_KEYS]
+
+
+def stored_metadata(workdir: str) -> dict:
+  """The latest checkpoint's metadata in `workdir`, its agent config without the options the
+  learner no longer has (`agents.configs.without_removed_options`)."""
+  metadata = checkpoints.restore_metadata(workdir)
+  return {**metadata,
+          "agent_config": agent_configs.without_removed_options(metadata["agent_config"])}
 
 
 def checkpoint_metadata(config, phase: str, data: TrainData, init: dict | None) -> dict:
@@ -79,7 +88,7 @@ def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_facto
   # Compatibility is checked on the metadata first: a mismatched config would otherwise fail
   # inside orbax with a shape error instead of naming the field.
   if checkpoints.latest_step(workdir) is not None:
-    metadata = checkpoints.restore_metadata(workdir)
+    metadata = stored_metadata(workdir)
     if metadata.get("phase") != phase:
       raise ValueError(f"{workdir} holds a {metadata.get('phase')!r} run; this is a {phase!r} run "
                        "(use a separate workdir per phase)")
@@ -101,7 +110,7 @@ def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_facto
   if phase == "finetune":
     if init_workdir is None:
       raise ValueError("phase 'finetune' needs init_workdir: the pre-training run to continue")
-    metadata = checkpoints.restore_metadata(init_workdir)
+    metadata = stored_metadata(init_workdir)
     checkpoints.check_compatible(metadata, agent_config, data.vocab,
                                  action_bounds=data.transitions.action_bounds,
                                  image_size=data.transitions.image_size)

@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 from ptr_jax import checkpoints, host_shares
+from ptr_jax.agents import configs as agent_configs
 from ptr_jax.agents.common import AgentState
 from ptr_jax.data.index import EpisodeFilter
 from ptr_jax.data.labels import TransitionConfig
@@ -315,6 +316,8 @@ def frozen_awbc_agent(config, data: TrainData) -> AgentState:
     raise ValueError("AW-BC (agent.awbc.enabled) needs config.awbc_workdir: the fine-tuning "
                      "workdir of a PTR run, e.g. <ptr workdir>/finetune")
   frozen_agent, metadata, _ = checkpoints.restore(frozen_workdir)
+  metadata = {**metadata,
+              "agent_config": agent_configs.without_removed_options(metadata["agent_config"])}
   checkpoints.check_compatible(metadata, config.agent.awbc.agent, data.vocab,
                                action_bounds=data.transitions.action_bounds,
                                image_size=data.transitions.image_size)

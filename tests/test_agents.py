@@ -7,7 +7,6 @@ import pytest
 
 from ptr_jax.agents import bc, common, cql, losses
 from ptr_jax.data.labels import TransitionConfig, label_episode
-from ptr_jax.networks import TanhGaussian
 from ptr_jax.types import Batch
 from tests.conftest import jitted_update, random_batch, tiny_bc_config, tiny_cql_config
 
@@ -63,118 +62,6 @@ def test_actor_bc_weight_adds_the_actors_squared_error_to_the_actor_loss_alone(c
                              rtol=1e-4)
   for term in ("critic", "temperature"):
     np.testing.assert_allclose(float(weighted[term]), float(plain[term]), rtol=1e-6)
-
-
-def test_uniform_gripper_samples_draw_the_penalty_samples_gripper_from_u_minus1_1():
-  """cql.uniform_gripper_samples: the CQL penalty's policy samples keep the policy's arm and its
-  log-density but draw the gripper uniformly from [-1, 1] (density 1/2), whatever the policy's
-  gripper; without the option the gripper is the policy's."""
-  batch_size, num_samples = 16, 256
-  mean = jnp.concatenate([jnp.linspace(-1.0, 1.0, 6 * batch_size).reshape(batch_size, 6),
-                          jnp.full((batch_size, 1), 4.0)], -1)  # the policy's gripper: open
-  log_std = jnp.full((batch_size, 7), -1.0)
-  key = jax.random.key(3)
-  plain = cql._penalty_samples(mean, log_std, key, num_samples, tiny_cql_config())
-  actions, log_probs = cql._penalty_samples(
-      mean, log_std, key, num_samples, tiny_cql_config(**{"cql.uniform_gripper_samples": True}))
-  assert actions.shape == plain[0].shape and log_probs.shape == plain[1].shape
-  assert float(plain[0][..., -1].min()) > 0.9
-  gripper = np.asarray(actions[..., -1])
-  assert gripper.min() >= -1.0 and gripper.max() <= 1.0
-  assert 0.4 < np.mean(gripper < 0) < 0.6 and 0.4 < np.mean(np.abs(gripper) < 0.5) < 0.6
-  arm_log_probs = TanhGaussian.log_prob(mean[:, :-1], log_std[:, :-1], actions[..., :-1])
-  np.testing.assert_allclose(np.asarray(log_probs), np.asarray(arm_log_probs) - np.log(2.0),
-                             rtol=1e-4, atol=1e-3)
-
-
-def test_gripper_choice_takes_the_gripper_out_of_dq_da_and_pulls_it_to_the_critics_pick(
-    cql_setup, batch):
-  """cql.gripper_choice_weight w: the actor's loss gains w * mean_b (tanh(mean_b)_g - g*_b)^2,
-  g* the gripper command in {-1, +1} that the critic ensemble's min values higher at the actor's
-  sampled arm action, and dQ/da no longer reaches the gripper's mean: scaling Q keeps every pick
-  and leaves that gradient as it is, and moves it without the option."""
-  config, state = cql_setup
-  choice_config = tiny_cql_config(**{"cql.gripper_choice_weight": 2.0})
-  _, prepared = cql._prepare(state, batch, config)
-  def terms_of(c, critic_params=state.params["critic"]):
-    params = dict(state.params, critic=critic_params)
-    return cql.loss_terms(params, state, batch, prepared, config=c)
-  (plain, _), (choice, (metrics, _)) = terms_of(config), terms_of(choice_config)
-
-  critic, policy = common.make_critic(config, train=True), common.make_policy(config, 7, train=True)
-  (mean, log_std), _ = common.apply(policy, state.params["policy"], state.batch_stats["policy"],
-                                    prepared.images, batch.states, batch.tasks)
-  actions, _ = TanhGaussian.sample(mean, log_std, prepared.actor_key, 1)
-  def picks(critic_params):
-    embeddings, _ = common.apply(critic, critic_params, state.batch_stats["critic"],
-                                 prepared.images, method=type(critic).encode)
-    q_closed, q_open = np.asarray(cql._decode(
-        critic, critic_params, state.batch_stats["critic"], embeddings, batch.tasks,
-        cql.with_gripper(actions[0], (-1.0, 1.0)), None, config)).min(axis=0)
-    return np.where(q_open > q_closed, 1.0, -1.0)
-  chosen = picks(state.params["critic"])
-  expected = 2.0 * np.mean((np.tanh(np.asarray(mean[:, -1], np.float64)) - chosen) ** 2)
-  assert expected > 0.1
-  np.testing.assert_allclose(float(choice["actor"] - plain["actor"]), expected, rtol=1e-4)
-  np.testing.assert_allclose(float(metrics["gripper_choice_open"]), np.mean(chosen > 0))
-  np.testing.assert_allclose(float(metrics["data_gripper_open"]),
-                             np.mean(batch.actions[:, -1] > 0))
-  for term in ("critic", "temperature"):
-    np.testing.assert_allclose(float(choice[term]), float(plain[term]), rtol=1e-6)
-
-  # Scaling every critic's output layer by 1.5 scales Q and dQ/da and keeps every pick.
-  scaled = jax.tree_util.tree_map_with_path(
-      lambda path, x: 1.5 * x if "'q'" in jax.tree_util.keystr(path) else x,
-      state.params["critic"])
-  np.testing.assert_array_equal(picks(scaled), chosen)
-  def gripper_mean_grad(c, critic_params):
-    grads = jax.grad(lambda p: cql.loss_terms(dict(state.params, policy=p, critic=critic_params),
-                                              state, batch, prepared, config=c)[0]["actor"])(
-        state.params["policy"])
-    return float(grads["mean_layer"]["bias"][-1])
-  before, after = (gripper_mean_grad(choice_config, c) for c in (state.params["critic"], scaled))
-  np.testing.assert_allclose(after, before, rtol=1e-5, atol=1e-7)
-  before, after = (gripper_mean_grad(config, c) for c in (state.params["critic"], scaled))
-  assert abs(after - before) > 0.1 * abs(before) > 0
-
-
-@pytest.mark.parametrize("share_encoder", [True, False])
-def test_actor_on_critic_embedding_reads_the_critics_encoder_and_trains_only_its_head(
-    batch, share_encoder):
-  """cql.actor_on_critic_embedding: the policy has no encoder of its own, its actions follow the
-  first critic's encoder, and the actor's loss reaches neither the critic nor its encoder."""
-  overrides = {"critic.share_encoder": share_encoder}
-  plain_config = tiny_cql_config(**overrides)
-  config = tiny_cql_config(**overrides, **{"cql.actor_on_critic_embedding": True})
-  plain, state = (cql.create(c, jax.random.key(0), batch) for c in (plain_config, config))
-  assert "image_encoder" in plain.params["policy"]
-  assert set(state.params["policy"]) == set(plain.params["policy"]) - {"image_encoder"}
-  _, prepared = cql._prepare(state, batch, config)
-  grads = jax.grad(lambda p: cql.loss_terms(p, state, batch, prepared, config=config)[0]
-                   ["actor"])(state.params)
-  assert {name for name, g in grads.items() if _max_abs(g) > 0} == {"policy"}
-  # Perturbing the critic's encoder (of critic 0 alone when the critics have their own) moves
-  # the actions; the critic's head and, with independent encoders, critic 1 do not.
-  act = lambda s, c: np.asarray(cql.sample_actions(s, batch.images, batch.states, batch.tasks,
-                                                   config=c))
-  def perturbed(s, part, index=None):
-    def bump(x):
-      return x + 0.5 if index is None else x.at[index].add(0.5)
-    critic = dict(s.params["critic"], **{part: jax.tree.map(bump, s.params["critic"][part])})
-    return s.replace(params=dict(s.params, critic=critic))
-  first = None if share_encoder else 0
-  assert np.abs(act(perturbed(state, "image_encoder", first), config)
-                - act(state, config)).max() > 1e-3
-  np.testing.assert_array_equal(act(perturbed(state, "critic_head"), config), act(state, config))
-  if not share_encoder:
-    np.testing.assert_array_equal(act(perturbed(state, "image_encoder", 1), config),
-                                  act(state, config))
-  # Without the option the actions ignore the critic entirely.
-  np.testing.assert_array_equal(act(perturbed(plain, "image_encoder", first), plain_config),
-                                act(plain, plain_config))
-  new_state, metrics = jitted_update(cql, config)(state, batch)
-  assert np.isfinite(float(metrics["actor_loss"]))
-  assert not _tree_equal(new_state.params["policy"], state.params["policy"])
 
 
 def test_lagrange_loss_reaches_only_alpha(batch):
@@ -316,19 +203,15 @@ def test_same_seed_same_result_and_no_nans(batch):
 
 
 def test_config_variants_train_together(batch):
-  """bf16 compute, the shared critic encoder, BatchNorm, policy samples at s' (with the
-  penalty's gripper drawn uniformly), the entropy backup, the Lagrange-tuned alpha and the
-  critic's gripper choice in one update (one compile for all of them)."""
+  """bf16 compute, the shared critic encoder, BatchNorm, policy samples at s', the entropy
+  backup and the Lagrange-tuned alpha in one update (one compile for all of them)."""
   config = tiny_cql_config(**{"compute_dtype": "bfloat16", "critic.share_encoder": True,
                               "encoder.norm": "batch", "cql.sample_next_actions": True,
-                              "cql.uniform_gripper_samples": True,
-                              "cql.gripper_choice_weight": 1.0,
                               "cql.backup": "entropy", "cql.lagrange": True})
   state = cql.create(config, jax.random.key(0), batch)
   new_state, metrics = jitted_update(cql, config)(state, batch)
   assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new_state.params))  # bf16 compute
   assert np.isfinite(float(metrics["critic_loss"])) and np.isfinite(float(metrics["alpha"]))
-  assert 0.0 <= float(metrics["gripper_choice_open"]) <= 1.0
   np.testing.assert_allclose(float(metrics["alpha"]), np.exp(float(state.params["lagrange"])))
   assert float(new_state.params["lagrange"]) != float(state.params["lagrange"])  # alpha is tuned
   assert not _tree_equal(new_state.batch_stats["critic"], state.batch_stats["critic"])
@@ -438,10 +321,8 @@ def test_bc_overfits_a_tiny_dataset(kind):
   assert np.abs(predicted - batch.actions).max() < tolerance
 
 
-@pytest.mark.parametrize("actor_on_critic_embedding", [False, True])
-def test_awbc_weights_come_from_the_frozen_critic_and_it_stays_frozen(
-    batch, actor_on_critic_embedding):
-  cql_config = tiny_cql_config(**{"cql.actor_on_critic_embedding": actor_on_critic_embedding})
+def test_awbc_weights_come_from_the_frozen_critic_and_it_stays_frozen(batch):
+  cql_config = tiny_cql_config()
   frozen = cql.create(cql_config, jax.random.key(5), batch)
   config = tiny_bc_config("deterministic")
   config.awbc.enabled = True

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ptr_jax import checkpoints, resume
+from ptr_jax.agents import configs as agent_configs
 from ptr_jax.agents import cql
 from ptr_jax.data import TaskVocabulary, resize_frames
 from ptr_jax.types import ActionBounds
@@ -147,6 +148,24 @@ def test_a_checkpoint_from_before_a_config_field_existed_reads_it_at_its_default
   del run["config"]["agent"]["cql"]["actor_bc_weight"]
   checkpoints.check_compatible(run, config, VOCAB, experiment_config=experiment,
                                experiment_ignore=resume.resume_ignore(experiment, "pretrain"))
+
+
+def test_a_checkpoint_from_before_an_option_was_removed_resumes_if_it_was_off(config, metadata):
+  """Checkpoints store the removed learner options at their off values: dropped, they fit the
+  current config; one trained with such an option on is refused by name."""
+  stored = checkpoints.config_to_json(config)
+  stored["cql"].update(uniform_gripper_samples=False, gripper_choice_weight=0.0,
+                       actor_on_critic_embedding=False)
+  with pytest.raises(ValueError, match="gripper_choice_weight"):
+    checkpoints.check_compatible({**metadata, "agent_config": stored}, config, VOCAB)
+  current = agent_configs.without_removed_options(stored)
+  checkpoints.check_compatible({**metadata, "agent_config": current}, config, VOCAB)
+  assert "gripper_choice_weight" in stored["cql"]  # the stored record is left as it was
+  bc = {"kind": "bc", "awbc": {"agent": stored}}
+  assert agent_configs.without_removed_options(bc)["awbc"]["agent"] == current
+  stored["cql"]["gripper_choice_weight"] = 1.0
+  with pytest.raises(ValueError, match=r"cql\.gripper_choice_weight=1\.0"):
+    agent_configs.without_removed_options(stored)
 
 
 def test_config_json_round_trip_keeps_tuples(config):

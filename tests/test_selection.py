@@ -329,8 +329,8 @@ def test_gripper_commands_are_the_critics_choice_at_each_arm(tmp_path):
   for name, arm in (("critic at the actor's arm", actor), ("critic at the demo's arm", t.actions),
                     ("critic at the demo's arm of t + 7", later),
                     ("critic at a still arm", np.zeros_like(actor))):
-    q = cql.q_values(state, t.images, t.states, t.tasks, cql.with_gripper(arm, [-1.0, 1.0]),
-                     config=config).min(axis=0)
+    both = gripper_q.with_gripper(arm, [-1.0, 1.0])
+    q = cql.q_values(state, t.images, t.states, t.tasks, both, config=config).min(axis=0)
     np.testing.assert_array_equal(commands[name][1], np.asarray(q[1] > q[0]))
 
 

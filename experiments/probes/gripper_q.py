@@ -36,6 +36,15 @@ import sys
 import numpy as np
 
 
+def with_gripper(actions, commands) -> np.ndarray:
+  """(B, A) actions -> (len(commands), B, A): the actions with their gripper command (the last
+  dimension: -1 closed, +1 open, the data's only values) set to each of `commands`."""
+  actions = np.asarray(actions)
+  swept = np.repeat(actions[None], len(commands), axis=0)
+  swept[..., -1] = np.asarray(commands, actions.dtype)[:, None]
+  return swept
+
+
 def actor_actions(state, agent_config, trajectories) -> list[np.ndarray]:
   """The actor's deterministic (T, A) actions along each trajectory."""
   from ptr_jax.agents import cql
@@ -88,8 +97,6 @@ def gripper_commands(state, agent_config, trajectories, arm_shift: int = 7,
   arm dimensions 0), at the demo's, and at the demo's arm action of `arm_shift` steps earlier
   and later (clipped to the trajectory), always with the frame of step t: does the critic read
   the gripper's phase off the image or off the arm action?"""
-  from ptr_jax.agents import cql
-
   arms = {"the actor's arm": "actor", "a still arm": "still", "the demo's arm": 0,
           f"the demo's arm of t - {arm_shift}": -arm_shift,
           f"the demo's arm of t + {arm_shift}": arm_shift}
@@ -100,7 +107,7 @@ def gripper_commands(state, agent_config, trajectories, arm_shift: int = 7,
     bases = [actor if shift == "actor" else np.zeros_like(demo) if shift == "still"
              else demo[np.clip(steps + shift, 0, len(demo) - 1)] for shift in arms.values()]
     q = _min_q(state, agent_config, images, states, tasks,
-               np.concatenate([cql.with_gripper(base, [-1.0, 1.0]) for base in bases]))
+               np.concatenate([with_gripper(base, [-1.0, 1.0]) for base in bases]))
     commands["demo"].append(demo[:, -1] > 0)
     commands["actor"].append(actor[:, -1] > 0)
     for i, name in enumerate(arms):
@@ -130,10 +137,8 @@ def gripper_sweep(state, agent_config, trajectories, grid, *, base: str,
                   actors=None) -> np.ndarray:
   """(steps, len(grid)) min-ensemble Q on the approach steps of `trajectories`, the action's
   gripper set to each grid value; base "actor" (the deterministic action) or "demo"."""
-  from ptr_jax.agents import cql
-
   return _sweep(state, agent_config, trajectories,
-                lambda actor, demo: cql.with_gripper(actor if base == "actor" else demo, grid),
+                lambda actor, demo: with_gripper(actor if base == "actor" else demo, grid),
                 approach=True, actors=actors)
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ptr_jax.agents import common, cql, losses
+from ptr_jax.agents import common, losses
 from ptr_jax.agents.augment import augment
 from ptr_jax.agents.common import AgentState
 from ptr_jax.networks import TanhGaussian
@@ -64,10 +64,8 @@ def _advantage_weights(state: AgentState, batch: Batch, images, key, config):
   frozen = state.frozen
   embeddings, _ = common.apply(critic, frozen["critic"], frozen["critic_stats"], images,
                                method=type(critic).encode)
-  (mean, log_std), _ = cql.policy_distribution(
-      policy, critic, dict(policy=frozen["policy"], critic=frozen["critic"]),
-      dict(policy=frozen["policy_stats"], critic=frozen["critic_stats"]), images, batch.states,
-      batch.tasks, config=frozen_config, embeddings=embeddings)
+  (mean, log_std), _ = common.apply(policy, frozen["policy"], frozen["policy_stats"], images,
+                                    batch.states, batch.tasks)
   num_samples = config.awbc.num_sampled_actions
   sampled, _ = TanhGaussian.sample(mean, log_std, key, num_samples)
   actions = jnp.concatenate([batch.actions[None], sampled], axis=0)  # (1 + S, B, A)

@@ -6,7 +6,16 @@ paper's value is the default, and the authors' code facts are noted where they d
 
 from __future__ import annotations
 
+import copy
+from typing import Mapping
+
 import ml_collections
+
+# Learner options since removed (not in PTR, no config used them, and they did not help the
+# simulated table), at their off values: checkpoints written before the removal store them so,
+# and the code that remains computes what the code that wrote them computed.
+REMOVED_OPTIONS = {"cql.uniform_gripper_samples": False, "cql.gripper_choice_weight": 0.0,
+                   "cql.actor_on_critic_embedding": False}
 
 
 def encoder_config(architecture: str = "resnet34") -> ml_collections.ConfigDict:
@@ -80,15 +89,6 @@ def cql_config(architecture: str = "resnet34") -> ml_collections.ConfigDict:
                                      # rewards allow (not in PTR: () = off, the default)
       actor_bc_weight=0.0,           # > 0 adds weight * ||tanh(mean) - a_data||^2 to the actor
                                      # loss (TD3+BC-style; not in PTR: off by default)
-      uniform_gripper_samples=False,  # the penalty's policy samples draw the gripper uniformly
-                                     # from [-1, 1], not from the policy (not in PTR: off)
-      gripper_choice_weight=0.0,     # > 0: the actor's gripper (the last dimension) leaves
-                                     # dQ/da and weight * (tanh(mean) - g*)^2 pulls it to
-                                     # g* = argmax over {-1, +1} of min_i Q at the actor's arm
-                                     # (the data's gripper is binary; not in PTR: off)
-      actor_on_critic_embedding=False,  # the actor reads the first critic's image embedding
-                                     # through stop_gradient instead of its own encoder (the
-                                     # DrQ/SAC-AE layout; not in PTR: off by default)
   )
   return config
 
@@ -109,6 +109,21 @@ def bc_config(architecture: str = "resnet34") -> ml_collections.ConfigDict:
       agent=cql_config(architecture),  # the frozen PTR agent's config (its networks)
   )
   return config
+
+
+def without_removed_options(stored: Mapping) -> dict:
+  """A stored agent config (JSON) without the REMOVED_OPTIONS, also in an AW-BC config's frozen
+  PTR agent, so that a checkpoint from before their removal resumes and fine-tunes. ValueError
+  for one that was on: the code that trained that checkpoint is gone."""
+  stored = copy.deepcopy(dict(stored))
+  for agent in (stored, stored.get("awbc", {}).get("agent", {})):
+    for name, off in REMOVED_OPTIONS.items():
+      group, field = name.split(".")
+      value = agent.get(group, {}).pop(field, off)
+      if value != off:
+        raise ValueError(f"the checkpoint was trained with {name}={value!r}, an option this "
+                         "version of the learner no longer has")
+  return stored
 
 
 def get_config(kind: str = "cql", architecture: str = "resnet34") -> ml_collections.ConfigDict:

@@ -9,8 +9,7 @@ encodes s, the target ensemble encodes s'. All critic evaluations (data action, 
 samples) share the embedding of s and run as one decoder batch; the actor reuses that embedding
 with the critic held fixed. One `value_and_grad` over all subtrees is exact because every loss only
 reaches its own subtree (the others enter through stop_gradient); each subtree then takes a step of
-its own optimiser. With `cql.actor_on_critic_embedding` the policy has no encoder: it reads the first
-critic's embedding of s (and the online critic encodes s' for it) through stop_gradient.
+its own optimiser.
 """
 
 from __future__ import annotations
@@ -38,25 +37,6 @@ def _target_entropy(config, action_dim: int) -> float:
   return config.target_entropy or -float(action_dim)
 
 
-def with_gripper(actions, commands):
-  """(B, A) actions -> (len(commands), B, A): the actions with their gripper command (the last
-  dimension: -1 closed, +1 open, the data's only values) set to each of `commands`."""
-  return jnp.stack([jnp.asarray(actions).at[:, -1].set(g) for g in commands])
-
-
-def _penalty_samples(mean, log_std, key, num_samples: int, config):
-  """The CQL penalty's policy samples (S, B, A) and their proposal log-densities (S, B). With
-  `cql.uniform_gripper_samples` the gripper command (the last dimension) is drawn uniformly from
-  [-1, 1] instead of from the policy, its density 1/2, so that the penalty does not concentrate
-  at the actor's own gripper command."""
-  if not config.cql.uniform_gripper_samples:
-    return TanhGaussian.sample(mean, log_std, key, num_samples)
-  arm_key, gripper_key = jax.random.split(key)
-  arm, arm_log_probs = TanhGaussian.sample(mean[:, :-1], log_std[:, :-1], arm_key, num_samples)
-  gripper = jax.random.uniform(gripper_key, arm.shape[:-1] + (1,), minval=-1.0, maxval=1.0)
-  return jnp.concatenate([arm, gripper], -1), arm_log_probs - jnp.log(2.0)
-
-
 def _cql_active(config) -> bool:
   # No dead losses: with alpha = 0 and no Lagrange tuning the CQL samples are never drawn.
   return config.cql.lagrange or config.cql.alpha > 0
@@ -70,30 +50,6 @@ def _optimizers(config):
   if config.cql.lagrange:
     txs["lagrange"] = common.adam(o.lagrange_lr, 0.0)
   return txs
-
-
-def _actor_embedding(embeddings, config):
-  """The critic's embedding that the actor reads: (B, D), the first critic's without a shared
-  encoder ((num_qs, B, D) -> (B, D))."""
-  return embeddings if config.critic.share_encoder else embeddings[0]
-
-
-def policy_distribution(policy, critic, params, stats, images, states, tasks, *, config,
-                        embeddings=None, update_stats: bool = False):
-  """((mean, log_std) of pi(.|s), the policy's batch_stats) for `params` and `stats` holding
-  "policy" and "critic". The policy encodes `images` itself, or with
-  `cql.actor_on_critic_embedding` reads the first critic's embedding of them (`embeddings`, the
-  output of `critic.encode`, when the caller has it) through stop_gradient, so that no actor
-  gradient reaches the critic's encoder."""
-  if not config.cql.actor_on_critic_embedding:
-    return common.apply(policy, params["policy"], stats["policy"], images, states, tasks,
-                        update_stats=update_stats)
-  if embeddings is None:
-    embeddings, _ = common.apply(critic, params["critic"], stats["critic"], images,
-                                 method=type(critic).encode)
-  return common.apply(policy, params["policy"], stats["policy"],
-                      jax.lax.stop_gradient(_actor_embedding(embeddings, config)), states, tasks,
-                      method=type(policy).head, update_stats=update_stats)
 
 
 def create(config, rng, batch: Batch) -> AgentState:
@@ -110,15 +66,8 @@ def create(config, rng, batch: Batch) -> AgentState:
   critic_params, critic_stats = common.split_variables(common.init_variables(critic, 
       critic_key, example.images, example.tasks, example.actions,
       common.critic_states(config, example.states)))
-  if config.cql.actor_on_critic_embedding:  # the policy's head alone, on the critic's embedding
-    embeddings, _ = common.apply(critic, critic_params, critic_stats, example.images,
-                                 method=type(critic).encode)
-    policy_inputs = (_actor_embedding(embeddings, config),)
-    policy_method = type(policy).head
-  else:
-    policy_inputs, policy_method = (example.images,), None
   policy_params, policy_stats = common.split_variables(common.init_variables(
-      policy, policy_key, *policy_inputs, example.states, example.tasks, method=policy_method))
+      policy, policy_key, example.images, example.states, example.tasks))
   params = dict(critic=critic_params, policy=policy_params,
                 temperature=jnp.log(jnp.asarray(config.init_temperature, jnp.float32)))
   if config.cql.lagrange:
@@ -171,9 +120,8 @@ def _prepare(state: AgentState, batch: Batch, config) -> tuple[jax.Array, _Prepa
   params, stats, cql = state.params, state.batch_stats, config.cql
   images = augment(augment_key, batch.images, config.augment)
   next_images = augment(next_augment_key, batch.next_images, config.augment)
-  (next_mean, next_log_std), _ = policy_distribution(policy, critic, params, stats, next_images,
-                                                     batch.next_states, batch.tasks,
-                                                     config=config)
+  (next_mean, next_log_std), _ = common.apply(policy, params["policy"], stats["policy"],
+                                               next_images, batch.next_states, batch.tasks)
   num_backup = cql.num_backup_actions if cql.backup == "max" else 1
   next_actions, next_log_probs = TanhGaussian.sample(next_mean, next_log_std, backup_key,
                                                      num_backup)
@@ -209,20 +157,20 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
 
   embeddings, critic_stats = common.apply(critic, params["critic"], stats["critic"], p.images,
                                           method=type(critic).encode, update_stats=True)
-  (mean, log_std), policy_stats = policy_distribution(policy, critic, params, stats, p.images,
-                                                      batch.states, batch.tasks, config=config,
-                                                      embeddings=embeddings, update_stats=True)
+  (mean, log_std), policy_stats = common.apply(policy, params["policy"], stats["policy"],
+                                               p.images, batch.states, batch.tasks,
+                                               update_stats=True)
   # Every action the critic scores at s, as one (S, B, A) decoder batch on one embedding.
   groups = [batch.actions[None]]
   if _cql_active(config):
     uniform = jax.random.uniform(p.uniform_key, (num_samples, batch_size, action_dim),
                                  minval=-1.0, maxval=1.0)
-    policy_actions, policy_log_probs = _penalty_samples(
-        *jax.lax.stop_gradient((mean, log_std)), p.policy_sample_key, num_samples, config)
+    policy_actions, policy_log_probs = TanhGaussian.sample(
+        *jax.lax.stop_gradient((mean, log_std)), p.policy_sample_key, num_samples)
     groups += [uniform, policy_actions]
     if cql.sample_next_actions:  # pi(.|s') samples scored at s [reference CQL]
-      extra, extra_log_probs = _penalty_samples(p.next_mean, p.next_log_std, p.next_sample_key,
-                                                num_samples, config)
+      extra, extra_log_probs = TanhGaussian.sample(p.next_mean, p.next_log_std,
+                                                   p.next_sample_key, num_samples)
       groups.append(extra)
       policy_log_probs = jnp.concatenate([policy_log_probs, extra_log_probs], axis=0)
   q_all = _decode(critic, params["critic"], stats["critic"], embeddings, batch.tasks,
@@ -241,25 +189,14 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
   actions, log_probs = TanhGaussian.sample(mean, log_std, p.actor_key, 1)
   deterministic = TanhGaussian.mode(mean)  # the action PTR evaluates
   actor_bc = losses.weighted_mse(deterministic, batch.actions, jnp.ones((batch_size,)))
-  choice = cql.gripper_choice_weight > 0
-  if choice:  # the gripper leaves dQ/da: the critic picks it over {-1, +1} at the actor's arm
-    actions = actions.at[..., -1].set(jax.lax.stop_gradient(actions[..., -1]))
-    arm = jax.lax.stop_gradient(actions[0])
-    actions = jnp.concatenate([actions, with_gripper(arm, (-1.0, 1.0))])
   q_actor = _decode(critic, jax.lax.stop_gradient(params["critic"]), stats["critic"],
                     jax.lax.stop_gradient(embeddings), batch.tasks, actions, critic_states,
-                    config)
-  actor_terms = cql.actor_bc_weight * actor_bc  # beside SAC's: the BC anchor, the choice
-  if choice:
-    q_closed, q_open = q_actor[:, 1:].min(axis=0)
-    chosen = jnp.where(q_open > q_closed, 1.0, -1.0)
-    actor_terms += cql.gripper_choice_weight * jnp.mean((deterministic[:, -1] - chosen) ** 2)
-  q_actor = q_actor[:, 0]
+                    config)[:, 0]
   temperature = jnp.exp(params["temperature"])
   terms = dict(
       critic=critic_loss,
       actor=(losses.actor_loss(q_actor, log_probs[0], jax.lax.stop_gradient(temperature))
-             + actor_terms),
+             + cql.actor_bc_weight * actor_bc),  # beside SAC's loss: the BC anchor (0 = off)
       temperature=losses.temperature_loss(params["temperature"], log_probs[0],
                                           _target_entropy(config, action_dim)))
   if cql.lagrange:
@@ -271,9 +208,6 @@ def loss_terms(params, state: AgentState, batch: Batch, prepared: _Prepared, *, 
                  actor_at_bound=_at_bound(deterministic), data_at_bound=_at_bound(batch.actions),
                  temperature=temperature, alpha=p.alpha,
                  target_q=p.target_q.mean(), reward=batch.rewards.mean())
-  if choice:  # how often the critic picks "open" at the actor's arm, beside the data's share
-    metrics.update(gripper_choice_open=(chosen > 0).mean(),
-                   data_gripper_open=(batch.actions[:, -1] > 0).mean())
   if _cql_active(config):
     metrics.update(q_uniform=q_all[:, 1:1 + num_samples].mean(),
                    q_policy=q_all[:, 1 + num_samples:1 + 2 * num_samples].mean())
@@ -309,10 +243,8 @@ def sample_actions(state: AgentState, images, states, tasks, rng=None, *, config
   deterministic: tanh(mean), as PTR evaluates; else one sample (rng required).
   """
   policy = common.make_policy(config, config.action_dim, train=False)
-  critic = common.make_critic(config, train=False)
-  (mean, log_std), _ = policy_distribution(policy, critic, state.params, state.batch_stats,
-                                           jnp.asarray(images, jnp.float32) / 255.0, states,
-                                           tasks, config=config)
+  (mean, log_std), _ = common.apply(policy, state.params["policy"], state.batch_stats["policy"],
+                                    jnp.asarray(images, jnp.float32) / 255.0, states, tasks)
   if deterministic:
     return TanhGaussian.mode(mean)
   if rng is None:

@@ -41,8 +41,8 @@ def make_norm(norm: str, *, num_groups: int, train: bool, dtype: Dtype, name: st
   raise ValueError(f"unknown norm {norm!r}; expected one of {NORMS}")
 
 
-class BasicBlock(nn.Module):
-  """ResNet v1 basic block: two 3x3 convs, projection shortcut when the shape changes."""
+class _ResidualBlock(nn.Module):
+  """What ResNet v1's two block types share: their fields and their norm and conv factories."""
 
   filters: int
   strides: int
@@ -51,11 +51,19 @@ class BasicBlock(nn.Module):
   train: bool
   dtype: Dtype
 
-  @nn.compact
-  def __call__(self, x):
+  def layers(self):
+    """(norm, conv): partials that build this block's normalisation and bias-free conv layers."""
     norm = functools.partial(make_norm, self.norm, num_groups=self.num_groups, train=self.train,
                              dtype=self.dtype)
-    conv = functools.partial(nn.Conv, use_bias=False, dtype=self.dtype)
+    return norm, functools.partial(nn.Conv, use_bias=False, dtype=self.dtype)
+
+
+class BasicBlock(_ResidualBlock):
+  """ResNet v1 basic block: two 3x3 convs, projection shortcut when the shape changes."""
+
+  @nn.compact
+  def __call__(self, x):
+    norm, conv = self.layers()
     residual = x
     y = conv(self.filters, (3, 3), strides=self.strides, name="conv1")(x)
     y = nn.relu(norm(name="norm1")(y))
@@ -67,21 +75,12 @@ class BasicBlock(nn.Module):
     return nn.relu(residual + y)
 
 
-class BottleneckBlock(nn.Module):
+class BottleneckBlock(_ResidualBlock):
   """ResNet v1 bottleneck block (1x1, 3x3, 1x1 with 4x expansion)."""
-
-  filters: int
-  strides: int
-  norm: str
-  num_groups: int
-  train: bool
-  dtype: Dtype
 
   @nn.compact
   def __call__(self, x):
-    norm = functools.partial(make_norm, self.norm, num_groups=self.num_groups, train=self.train,
-                             dtype=self.dtype)
-    conv = functools.partial(nn.Conv, use_bias=False, dtype=self.dtype)
+    norm, conv = self.layers()
     residual = x
     y = nn.relu(norm(name="norm1")(conv(self.filters, (1, 1), name="conv1")(x)))
     y = conv(self.filters, (3, 3), strides=self.strides, name="conv2")(y)
