@@ -32,6 +32,13 @@ match the checkpoint's, except for the loop lengths and logging (`resume.RESUMAB
 data are checked by their fingerprint, and the other entries (data paths, eval, mesh, log) may
 change.
 
+The loop. Each phase config may also set updates_per_dispatch (K, default 1; it must divide
+log_every and checkpoint_every): K updates run per jitted call (`dispatch.compiled_dispatch`, a
+lax.scan), with every batch drawn by the run's BatchMixer and its rows gathered on the
+accelerator from device-resident data (config.data.placement "device", the default for in-memory
+data) or on the host ("host": the streamed prior). Both give the same batches. Checkpoints are
+written in a background thread from a copy of the state (one host).
+
 Non-finite values. Every step records, on device, the first step at which each metric became
 NaN or Inf; log and checkpoint steps check the record, so a broken run raises
 `NonFiniteMetricsError` naming the metric and the step, before it could save a broken state.
