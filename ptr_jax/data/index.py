@@ -1,12 +1,26 @@
-"""The per-episode metadata index of an RLDS dataset, cached beside the data, and episode selection.
+"""The per-episode metadata index of an RLDS dataset, cached, and episode selection.
 
 Building the index is one sequential pass over the dataset with every image left JPEG-encoded:
 per episode it reads the record, parses file_path, normalises scene and task, and decodes only
 the first and last frame of each camera at 1/8 scale (JPEG DCT scaling) to tell real cameras
 from zero padding (the published has_image_* flags are always False). The same pass runs the
-validation checks (`validate.check_episode`), so the cache holds both the records and the
-`ValidationReport`; it is keyed by the dataset's TFDS metadata and the check settings, and is
-rebuilt when either changes.
+validation checks (`validate.check_episode`) and gathers the action statistics
+(`statistics.ActionStatistics`), so the cache holds the records, the `ValidationReport` and the
+statistics that "dataset" action normalisation reads.
+
+Damaged files. Each TFRecord shard is read on its own, so a read error (a truncated or
+corrupted record: TensorFlow's DataLossError) becomes a problem naming the shard file and the
+position of the episode it stopped at; a shard holding fewer episodes than dataset_info.json
+records is a problem too. The other shards are still indexed.
+
+The cache is keyed on the content it indexes: the name, size and modification time of every
+file in the builder directory (shards, dataset_info.json, features.json), plus the image size
+and the index format. A shard truncated or rewritten after caching therefore rebuilds the index
+(and replaces the stale cache) instead of being reported clean. It lives at `index_path` when
+given; else a cache beside the data (<builder_dir>/ptr_metadata_index.json) is read when one is
+there, and one is written there only when asked (cache_beside_data=True, `launch.validate_data
+--cache_beside_data`) or to refresh the one already there; otherwise the index goes to the user
+cache, <$XDG_CACHE_HOME or ~/.cache>/ptr_jax/index/. Nothing else is ever written beside the data.
 """
 
 from __future__ import annotations
@@ -23,10 +37,11 @@ import numpy as np
 
 from ptr_jax.data import layout as layout_lib
 from ptr_jax.data import metadata, rlds_io, validate
-from ptr_jax.data.episode import ACTION_DIMS, CAMERA_KEYS, STATE_DIMS
+from ptr_jax.data.episode import CAMERA_KEYS
+from ptr_jax.data.statistics import ActionStatistics
 from ptr_jax.types import ActionBounds
 
-INDEX_FORMAT_VERSION = 1
+INDEX_FORMAT_VERSION = 2
 INDEX_FILENAME = "ptr_metadata_index.json"
 # A camera holds a real image when a decoded (1/8-scale) first or last frame has a pixel above
 # this level; JPEG-encoded all-zero padding frames decode to (near) zero everywhere.
@@ -42,14 +57,16 @@ def record_key(file_path: str, episode_id: int) -> str:
 class EpisodeRecord:
   """Metadata of one stored episode (no images).
 
-  split: the TFDS split holding it. scene: normalised scene folder; task: normalised
-  instruction, or the normalised task folder when the instruction is empty. length: steps T.
-  cameras: camera keys whose frames are real images.
+  split: the TFDS split holding it. layout: its file_path layout ("v1", "v2"; "" when the path
+  is in none). scene: normalised scene folder; task: normalised instruction, or the normalised
+  task folder when the instruction is empty. length: steps T. cameras: camera keys whose frames
+  are real images. truncated: no step has is_last (see `labels`).
   """
 
   split: str
   file_path: str
   episode_id: int
+  layout: str
   collection: str
   scene_folder: str
   scene: str
@@ -58,6 +75,7 @@ class EpisodeRecord:
   instruction: str
   length: int
   cameras: tuple[str, ...]
+  truncated: bool
 
   @property
   def key(self) -> str:
@@ -77,77 +95,145 @@ class DatasetIndex:
 def load_index(data_dir: str, name: str, *, version: str | None = None,
                image_size: int = layout_lib.BRIDGE_IMAGE_SIZE,
                action_bounds: ActionBounds = ActionBounds(), index_path: str | None = None,
-               rebuild: bool = False, num_threads: int = 2,
+               cache_beside_data: bool = False, rebuild: bool = False, num_threads: int = 2,
                require_valid: bool = True) -> DatasetIndex:
   """The index of data_dir/name/version, from its cache when the cache is current.
 
   image_size: the stored frame size the layout must have (256 for bridge).
-  index_path: where the cache lives (default: beside the data, <builder_dir>/
-    ptr_metadata_index.json); when that is not writable the index is rebuilt on each call.
+  action_bounds: bounds whose clipped steps the report counts, besides the dataset's and the
+    WidowX's (e.g. a config's data.action_low / action_high); a cache without them is rebuilt.
+  index_path / cache_beside_data: where the cache lives (module docstring); an unwritable
+    location only logs a warning, and the index is then rebuilt on each call.
   require_valid: raise validate.DataValidationError, listing every problem, for a bad dataset.
   """
   builder_dir = rlds_io.builder_directory(data_dir, name, version)
-  index_path = index_path or os.path.join(builder_dir, INDEX_FILENAME)
-  fingerprint = _fingerprint(builder_dir, image_size, action_bounds)
-  index = None if rebuild else _read_cache(index_path, fingerprint, builder_dir, image_size)
+  fingerprint = _fingerprint(builder_dir, image_size)
+  readable, writable = cache_paths(builder_dir, index_path, cache_beside_data)
+  index, read_from = None, None
+  for path in [] if rebuild else readable:
+    index = _read_cache(path, fingerprint, builder_dir, image_size, action_bounds)
+    if index is not None:
+      read_from = path
+      break
   if index is None:
     index = build_index(builder_dir, image_size=image_size, action_bounds=action_bounds,
                         num_threads=num_threads)
-    if index.records or not index.report.problems:
-      _write_cache(index_path, fingerprint, index)
+  if read_from != writable and (read_from is None or cache_beside_data):
+    _write_cache(writable, fingerprint, index)
   if require_valid:
     validate.require_valid(index.report)
   return index
 
 
+def cache_paths(builder_dir: str, index_path: str | None = None,
+                cache_beside_data: bool = False) -> tuple[list[str], str]:
+  """(paths a current cache is read from, in order; the path a rebuilt index is written to)."""
+  if index_path:
+    return [index_path], index_path
+  beside = os.path.join(builder_dir, INDEX_FILENAME)
+  cache_home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+  directory = os.path.abspath(builder_dir)
+  digest = hashlib.sha256(directory.encode()).hexdigest()[:12]
+  dataset, version = os.path.basename(os.path.dirname(directory)), os.path.basename(directory)
+  user = os.path.join(cache_home, "ptr_jax", "index", f"{dataset}-{version}-{digest}.json")
+  writable = beside if cache_beside_data or os.path.exists(beside) else user
+  return [beside, user], writable
+
+
 def build_index(builder_dir: str, *, image_size: int = layout_lib.BRIDGE_IMAGE_SIZE,
                 action_bounds: ActionBounds = ActionBounds(), num_threads: int = 2) -> DatasetIndex:
-  """Scan a dataset once: layout check, then records and problems for every episode."""
+  """Scan a dataset once: layout check, then records and problems for every episode, shard by
+  shard (read errors name the shard file)."""
+  tf, _ = rlds_io.import_tf()
   builder = rlds_io.open_builder(builder_dir)
   layout_problems = layout_lib.compare_layouts(rlds_io.features_layout(builder.info.features),
                                                layout_lib.expected_layout(image_size))
   if layout_problems:
     episodes = sum(split.num_examples for split in builder.info.splits.values())
-    report = validate.ValidationReport(
-        dataset=builder_dir, episodes=episodes, steps=0, scenes=[], tasks=[], cameras=[],
-        action_min=[], action_max=[], state_min=[], state_max=[], problems=layout_problems)
+    report = validate.ValidationReport.failed(builder_dir, layout_problems, episodes)
     return DatasetIndex(builder_dir, image_size, (), report)
 
-  records, problems = [], []
-  ranges = {key: (np.full(dims, np.inf), np.full(dims, -np.inf))
-            for key, dims in (("action", ACTION_DIMS), ("state", STATE_DIMS))}
+  records, problems, actions, states = [], [], [], []
   for split in sorted(builder.info.splits.keys()):
-    for summary in _episode_summaries(builder, split, num_threads):
-      record, episode_problems = _record_from_summary(split, summary, action_bounds)
-      records.append(record)
-      problems.extend(episode_problems)
-      for key, (low, high) in ranges.items():
-        values = summary[key]
-        finite = np.isfinite(values)
-        np.minimum(low, np.min(values, axis=0, where=finite, initial=np.inf), out=low)
-        np.maximum(high, np.max(values, axis=0, where=finite, initial=-np.inf), out=high)
+    info = builder.info.splits[split]
+    start = 0
+    for shard_path, expected in zip(info.filepaths, info.shard_lengths):
+      read, last_key = 0, ""
+      try:
+        for summary in _episode_summaries(builder, split, start, start + expected, num_threads):
+          record, episode_problems = _record_from_summary(split, summary)
+          records.append(record)
+          problems.extend(episode_problems)
+          if not episode_problems:
+            actions.append(summary["action"])
+            states.append(summary["state"])
+          read, last_key = read + 1, record.key
+      except tf.errors.OpError as error:
+        problems.append(_read_problem(os.fspath(shard_path), read, expected, last_key, error))
+      else:
+        if read != expected:
+          problems.append(f"{os.fspath(shard_path)}: holds {read} episodes, dataset_info.json "
+                          f"records {expected}: the file is truncated or was replaced; "
+                          "re-download or re-write the dataset")
+      start += expected
   keys = [record.key for record in records]
   if len(set(keys)) != len(keys):
     duplicates = sorted({key for key in keys if keys.count(key) > 1})
     problems.append(f"duplicate (file_path, episode_id) for {len(duplicates)} episodes, e.g. "
                     f"{duplicates[0]}")
-  report = validate.ValidationReport(
-      dataset=builder_dir, episodes=len(records), steps=sum(record.length for record in records),
-      scenes=sorted({record.scene for record in records if record.scene}),
-      tasks=sorted({record.task for record in records if record.task}),
-      cameras=sorted({camera for record in records for camera in record.cameras}),
-      action_min=_finite_list(ranges["action"][0]), action_max=_finite_list(ranges["action"][1]),
-      state_min=_finite_list(ranges["state"][0]), state_max=_finite_list(ranges["state"][1]),
-      problems=problems)
+  report = make_report(builder_dir, records, problems, actions, states, action_bounds)
   return DatasetIndex(builder_dir, image_size, tuple(records), report)
 
 
-def _finite_list(values: np.ndarray) -> list[float]:
-  return [float(value) for value in values] if np.isfinite(values).all() else []
+def _read_problem(shard_path: str, read: int, expected: int, last_key: str, error) -> str:
+  message = str(getattr(error, "message", error)).strip().splitlines()[0][:200]
+  where = (f"at its episode {read} (counting from 0), after {last_key}" if read
+           else "at its first episode")
+  return (f"{shard_path}: unreadable {where}; {expected - read} of its {expected} episodes are "
+          f"not indexed ({type(error).__name__}: {message}): the file is damaged (truncated or "
+          "corrupted); re-download or re-write the dataset")
 
 
-def _episode_summaries(builder, split: str, num_threads: int):
-  """Numpy summaries of each episode of a split, in storage order (images never fully decoded)."""
+def make_report(dataset: str, records: Sequence[EpisodeRecord], problems: list[str],
+                actions: Sequence[np.ndarray], states: Sequence[np.ndarray],
+                action_bounds: ActionBounds = ActionBounds()) -> validate.ValidationReport:
+  """The report of a dataset from its records, its problems and the (T, 7) action and state
+  arrays of its episodes without problems (statistics and ranges cover those)."""
+  scene_counts: dict[str, list[int]] = {}
+  task_counts: dict[str, list[int]] = {}
+  layouts: dict[str, int] = {}
+  for record in records:
+    for counts, name in ((scene_counts, record.scene), (task_counts, record.task)):
+      if name:
+        entry = counts.setdefault(name, [0, 0])
+        entry[0] += 1
+        entry[1] += record.length
+    if record.layout:
+      layouts[record.layout] = layouts.get(record.layout, 0) + 1
+  truncated = [record for record in records if record.truncated]
+  statistics = None
+  if actions:
+    statistics = ActionStatistics.from_actions(np.concatenate(actions),
+                                               requested=[action_bounds]).to_json()
+  state_min = state_max = []
+  if states:
+    all_states = np.concatenate(states)
+    state_min = [float(value) for value in all_states.min(axis=0)]
+    state_max = [float(value) for value in all_states.max(axis=0)]
+  return validate.ValidationReport(
+      dataset=dataset, episodes=len(records), steps=sum(record.length for record in records),
+      layouts=dict(sorted(layouts.items())), scenes=sorted(scene_counts),
+      tasks=sorted(task_counts), scene_counts=dict(sorted(scene_counts.items())),
+      task_counts=dict(sorted(task_counts.items())),
+      cameras=sorted({camera for record in records for camera in record.cameras}),
+      truncated=len(truncated), truncated_example=truncated[0].key if truncated else "",
+      action_statistics=statistics, state_min=state_min, state_max=state_max,
+      problems=list(problems))
+
+
+def _episode_summaries(builder, split: str, start: int, stop: int, num_threads: int):
+  """Numpy summaries of episodes start..stop-1 of a split, in storage order (images never fully
+  decoded)."""
   tf, _ = rlds_io.import_tf()
 
   def camera_peak(jpegs):
@@ -178,65 +264,81 @@ def _episode_summaries(builder, split: str, num_threads: int):
         "camera_peaks": tf.stack([camera_peak(observation[camera]) for camera in CAMERA_KEYS]),
     }
 
-  episodes = rlds_io.episode_dataset(builder, [split], num_threads=num_threads,
-                                     deterministic=True, seed=0)
+  episodes = rlds_io.episode_range_dataset(builder, split, start, stop, num_threads=num_threads)
   episodes = episodes.map(summarise, num_parallel_calls=num_threads, deterministic=True)
   yield from episodes.prefetch(num_threads).as_numpy_iterator()
 
 
-def _record_from_summary(split: str, summary: dict, action_bounds: ActionBounds
-                         ) -> tuple[EpisodeRecord, list[str]]:
+def _record_from_summary(split: str, summary: dict) -> tuple[EpisodeRecord, list[str]]:
   file_path = summary["file_path"].decode()
   episode_id = int(summary["episode_id"])
   where = f"{file_path} (episode_id {episode_id})"
-  problems = validate.check_episode(where, summary, action_bounds)
+  problems = validate.check_episode(where, summary)
   instruction = next((text.decode() for text in summary["instruction"] if text), "")
+  record = episode_record(split, file_path, episode_id, instruction,
+                          length=int(summary["action"].shape[0]),
+                          cameras=tuple(camera for camera, peak
+                                        in zip(CAMERA_KEYS, summary["camera_peaks"])
+                                        if peak > CAMERA_PIXEL_THRESHOLD),
+                          truncated=validate.is_truncated(summary["is_last"]), problems=problems)
+  return record, problems
+
+
+def episode_record(split: str, file_path: str, episode_id: int, instruction: str, *,
+                   length: int, cameras: tuple[str, ...], truncated: bool,
+                   problems: list[str]) -> EpisodeRecord:
+  """The record of one episode; an unparsable file_path or a nameless task is appended to
+  `problems` (and leaves the fields it would give empty)."""
+  where = f"{file_path} (episode_id {episode_id})"
   try:
     source = metadata.parse_file_path(file_path)
   except ValueError as error:
     problems.append(f"{where}: {error}")
-    source = metadata.SourcePath("", "", "", "", "")
+    source = metadata.SourcePath("", "", "", "", "", "")
   try:
     task = metadata.normalize_task(instruction, source.task_folder)
   except ValueError:
     problems.append(f"{where}: empty language_instruction and no task folder to name the task")
     task = ""
-  record = EpisodeRecord(
-      split=split, file_path=file_path, episode_id=episode_id, collection=source.collection,
-      scene_folder=source.scene_folder,
+  return EpisodeRecord(
+      split=split, file_path=file_path, episode_id=episode_id, layout=source.layout,
+      collection=source.collection, scene_folder=source.scene_folder,
       scene=metadata.normalize_scene(source.scene_folder) if source.scene_folder else "",
-      task_folder=source.task_folder, task=task, instruction=instruction,
-      length=int(summary["action"].shape[0]),
-      cameras=tuple(camera for camera, peak in zip(CAMERA_KEYS, summary["camera_peaks"])
-                    if peak > CAMERA_PIXEL_THRESHOLD))
-  return record, problems
+      task_folder=source.task_folder, task=task, instruction=instruction, length=length,
+      cameras=cameras, truncated=truncated)
 
 
-def _fingerprint(builder_dir: str, image_size: int, action_bounds: ActionBounds) -> dict:
-  digest = hashlib.sha256()
-  for filename in ("dataset_info.json", "features.json"):
-    path = os.path.join(builder_dir, filename)
-    if os.path.exists(path):
-      with open(path, "rb") as file:
-        digest.update(file.read())
-  return {"format": INDEX_FORMAT_VERSION, "tfds_metadata_sha256": digest.hexdigest(),
-          "image_size": image_size,
-          "action_bounds": [list(action_bounds.low), list(action_bounds.high)],
-          "camera_pixel_threshold": CAMERA_PIXEL_THRESHOLD}
+def _is_cache_file(filename: str) -> bool:
+  return filename == INDEX_FILENAME or filename.startswith(f"{INDEX_FILENAME}.tmp-")
 
 
-def _read_cache(index_path: str, fingerprint: dict, builder_dir: str,
-                image_size: int) -> DatasetIndex | None:
+def _fingerprint(builder_dir: str, image_size: int) -> dict:
+  """What the cache is keyed on: every data and metadata file's name, size and mtime."""
+  files = []
+  for entry in sorted(os.scandir(builder_dir), key=lambda entry: entry.name):
+    if entry.is_file() and not _is_cache_file(entry.name):
+      stat = entry.stat()
+      files.append([entry.name, stat.st_size, stat.st_mtime_ns])
+  return {"format": INDEX_FORMAT_VERSION, "image_size": image_size,
+          "camera_pixel_threshold": CAMERA_PIXEL_THRESHOLD, "files": files}
+
+
+def _read_cache(index_path: str, fingerprint: dict, builder_dir: str, image_size: int,
+                action_bounds: ActionBounds) -> DatasetIndex | None:
+  """The cached index when it is current and counts `action_bounds`' clipping, else None."""
   try:
     with open(index_path) as file:
       cached = json.load(file)
-  except (OSError, ValueError):
+    if cached.get("fingerprint") != fingerprint:
+      return None
+    records = tuple(EpisodeRecord(**{**record, "cameras": tuple(record["cameras"])})
+                    for record in cached["records"])
+    report = validate.ValidationReport.from_json({**cached["report"], "dataset": builder_dir})
+  except (OSError, ValueError, KeyError, TypeError):
+    return None  # absent, unreadable or of another format: rebuilt
+  statistics = report.statistics
+  if statistics is not None and statistics.clipping_for(action_bounds) is None:
     return None
-  if cached.get("fingerprint") != fingerprint:
-    return None
-  records = tuple(EpisodeRecord(**{**record, "cameras": tuple(record["cameras"])})
-                  for record in cached["records"])
-  report = validate.ValidationReport.from_json({**cached["report"], "dataset": builder_dir})
   return DatasetIndex(builder_dir, image_size, records, report)
 
 
@@ -247,6 +349,7 @@ def _write_cache(index_path: str, fingerprint: dict, index: DatasetIndex) -> Non
              "report": index.report.to_json()}
   temporary = f"{index_path}.tmp-{os.getpid()}"
   try:
+    os.makedirs(os.path.dirname(os.path.abspath(index_path)), exist_ok=True)
     with open(temporary, "w") as file:
       json.dump(content, file)
     os.replace(temporary, index_path)
@@ -264,6 +367,7 @@ class EpisodeFilter:
     these. task_pattern: a regular expression that must match (re.search) the task or the task
     folder, e.g. "pnp|put .* in" for pick-and-place. splits: TFDS splits to read (None = all).
     min_length: shortest usable episode (a transition needs 2 steps).
+    drop_truncated: leave out truncated episodes (no is_last step; see `labels`).
   """
 
   tasks: tuple[str, ...] | None = None
@@ -273,6 +377,13 @@ class EpisodeFilter:
   exclude_scenes: tuple[str, ...] = ()
   splits: tuple[str, ...] | None = None
   min_length: int = 2
+  drop_truncated: bool = False
+
+  def describe(self) -> str:
+    """The fields that differ from the defaults ("every episode" when none does)."""
+    fields = [f"{field.name}={getattr(self, field.name)!r}" for field in dataclasses.fields(self)
+              if getattr(self, field.name) != field.default]
+    return ", ".join(fields) or "every episode"
 
   def accepts(self, record: EpisodeRecord) -> bool:
     def tasks_of(names):
@@ -282,6 +393,7 @@ class EpisodeFilter:
       return {metadata.normalize_scene(name) for name in names}
 
     return (record.length >= self.min_length
+            and not (self.drop_truncated and record.truncated)
             and (self.splits is None or record.split in self.splits)
             and (self.tasks is None or record.task in tasks_of(self.tasks))
             and record.task not in tasks_of(self.exclude_tasks)

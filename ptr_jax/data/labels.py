@@ -7,6 +7,11 @@ observation after the last action. Transition t is (o_t, a_t, r_t, o_{t+1}, mask
   o_{t+1} = the next stored frame, except at the final step t = T-1, where no o_T exists and the
     final-step rule repeats the current frame: s' = s. Its mask is 0, so the Bellman target never
     reads that s'.
+A truncated episode (the recording stops before the episode ended: no step has is_last) has no
+success to reward: every r_t = reward_shift and every mask_t = 1. Its final step keeps s' = s
+with mask 1, so the target bootstraps from the same state, the usual estimate for a time-limit
+cut (the successor was never recorded). `EpisodeFilter(drop_truncated=True)` leaves such
+episodes out instead.
 Both loaders call `label_episode` on every episode, so their labels agree by construction.
 """
 
@@ -65,8 +70,10 @@ class EpisodeLabels:
   next_steps: np.ndarray
 
 
-def label_episode(raw_actions: np.ndarray, config: TransitionConfig) -> EpisodeLabels:
-  """Labels for an episode whose raw actions are (T, A); see the module docstring for the rules."""
+def label_episode(raw_actions: np.ndarray, config: TransitionConfig,
+                  truncated: bool = False) -> EpisodeLabels:
+  """Labels for an episode whose raw actions are (T, A); see the module docstring for the rules
+  (truncated: the episode has no is_last step)."""
   raw_actions = np.asarray(raw_actions, np.float32)
   if raw_actions.ndim != 2 or raw_actions.shape[0] == 0:
     raise ValueError(f"label_episode: expected (T >= 1, A) actions, got shape {raw_actions.shape}")
@@ -75,7 +82,8 @@ def label_episode(raw_actions: np.ndarray, config: TransitionConfig) -> EpisodeL
                      f"have {config.action_bounds.dims}")
   length = raw_actions.shape[0]
   steps = np.arange(length)
-  success = (steps >= length - config.reward_steps).astype(np.float32)
+  success = (steps >= length - config.reward_steps) & (not truncated)
+  success = success.astype(np.float32)
   return EpisodeLabels(
       actions=config.action_bounds.normalize(raw_actions),
       rewards=(config.reward_scale * success + config.reward_shift).astype(np.float32),

@@ -78,10 +78,12 @@ def compare_layouts(actual: dict[str, FeatureSpec],
     if actual[path] != expected[path]:
       problems.append(f"layout: feature {path} is {actual[path].describe()}, "
                       f"expected {expected[path].describe()}")
-  stored_sizes = {actual[path].shape for path in actual
-                   if path.startswith("steps/observation/image_") and path in expected}
-  if problems and len(stored_sizes) == 1 and all("steps/observation/image_" in problem
-                                                 for problem in problems):
+  images = [path for path in actual
+            if path.startswith("steps/observation/image_") and path in expected]
+  stored_sizes = {actual[path].shape for path in images}
+  resized = any(actual[path].shape != expected[path].shape for path in images)
+  if resized and len(stored_sizes) == 1 and all("steps/observation/image_" in problem
+                                                for problem in problems):
     height, width, _ = stored_sizes.pop()
     problems.append(f"layout: the stored frames are {height}x{width}; if that is intended (e.g. "
                     f"a simulated dataset), validate with image_size={height} "

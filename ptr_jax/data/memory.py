@@ -67,8 +67,9 @@ class InMemoryDataset:
 
     vocab: maps each episode's task (task_of(episode), by default its normalised instruction or
       task folder) to an id; None builds one from the episodes' tasks.
-    Raises DataValidationError listing every problem (one-step episodes, non-finite values,
-    actions outside config.action_bounds, a missing camera), and ValueError for unknown tasks.
+    Raises DataValidationError listing every problem (one-step episodes, actions or states of
+    the wrong shape or dtype, non-finite values, a missing camera), and ValueError for unknown
+    tasks. Actions beyond config.action_bounds are no problem: normalisation clips them.
     """
     episodes = list(episodes)
     if not episodes:
@@ -80,7 +81,7 @@ class InMemoryDataset:
       problems += check_episode(where, {
           "action": episode.actions, "state": episode.states, "reward": np.zeros(length),
           "discount": np.ones(length), "is_first": np.arange(length) == 0,
-          "is_last": np.arange(length) == length - 1}, config.action_bounds)
+          "is_last": (np.arange(length) == length - 1) & (not episode.truncated)})
       if config.camera not in episode.images:
         problems.append(f"{where}: no {config.camera} frames (cameras: {sorted(episode.images)})")
     if problems:
@@ -92,7 +93,8 @@ class InMemoryDataset:
 
     lengths = np.asarray([len(episode) for episode in episodes], np.int64)
     episode_starts = np.concatenate([[0], np.cumsum(lengths)])
-    labels = [label_episode(episode.actions, config) for episode in episodes]
+    labels = [label_episode(episode.actions, config, truncated=episode.truncated)
+              for episode in episodes]
     return cls(
         images=np.concatenate([resize_frames(episode.images[config.camera], config.image_size)
                                for episode in episodes]),

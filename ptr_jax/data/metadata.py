@@ -1,10 +1,19 @@
 """Parsing bridge source paths and normalising scene and task names (pure Python).
 
 Bridge's `episode_metadata/file_path` is the path of the numpy file the episode was converted
-from, e.g. ".../numpy_256/bridge_data_v2/datacol2_toykitchen7/drawer_pnp/01/train/out.npy". The
-segments after "numpy_256/" (or "scripted_numpy_256/") are <collection...>/<scene>/<task>/<run>/
-<split>; collections can span several segments ("bridge_data_v1/berkeley"), so the last four
-directories are read from the end.
+from. The segments after "numpy_256/" (or "scripted_numpy_256/") follow one of two layouts:
+
+  v2  <collection>/<scene>/<task>/<run>/<split>/out.npy
+      "bridge_data_v2/datacol2_toykitchen7/drawer_pnp/01/train/out.npy"; also the icra, rss and
+      flap collections, and our simulator's "ptr_sim" (whose run folder is the dataset's name).
+      The run folder is numeric or a date in the published data.
+  v1  bridge_data_v1/<institution>/<scene>/<task>/<split>/out.npy
+      "bridge_data_v1/berkeley/toykitchen1/put_corn_in_pot/train/out.npy": a two-folder
+      collection and no run folder.
+
+The layout is told from the collection ("bridge_data_v1" opens a v1 path), not from counting
+folders from the end: both layouts have five folders, and reading v1 as v2 would take
+"berkeley" for the scene and the scene for the task.
 """
 
 from __future__ import annotations
@@ -13,6 +22,13 @@ import dataclasses
 import re
 
 PATH_MARKERS = ("scripted_numpy_256/", "numpy_256/")
+V1_COLLECTION = "bridge_data_v1"
+LAYOUTS = {
+    "v2": ".../numpy_256/<collection>/<scene>/<task>/<run>/<split>/<file> (BridgeData V2, "
+          "icra, rss, flap, the simulator)",
+    "v1": ".../numpy_256/bridge_data_v1/<institution>/<scene>/<task>/<split>/<file> "
+          "(BridgeData V1)",
+}
 
 # Collection prefixes and room/setup suffixes that bridge glues onto scene folder names. Removing
 # them makes every variant of a physical scene ("datacol1_toykitchen6", "toykitchen6_room8052")
@@ -23,8 +39,12 @@ SCENE_SUFFIX_PATTERN = r"_(?:room\d+|bww|white_tray)"
 
 @dataclasses.dataclass(frozen=True)
 class SourcePath:
-  """The parsed directory segments of a bridge file_path (all strings, as stored)."""
+  """The parsed directory segments of a bridge file_path (all strings, as stored).
 
+  layout: "v1" or "v2" (see the module docstring); run: "" for v1 paths, which have none.
+  """
+
+  layout: str
   collection: str
   scene_folder: str
   task_folder: str
@@ -33,9 +53,9 @@ class SourcePath:
 
 
 def parse_file_path(file_path: str) -> SourcePath:
-  """Split a bridge file_path into collection/scene/task/run/split.
+  """Split a bridge file_path into its layout's collection/scene/task/run/split.
 
-  Raises ValueError when the path has no numpy_256 marker or fewer than five directories after it.
+  Raises ValueError, quoting the path and the known layouts, for any other layout.
   """
   for marker in PATH_MARKERS:
     position = file_path.find(marker)
@@ -43,16 +63,26 @@ def parse_file_path(file_path: str) -> SourcePath:
       tail = file_path[position + len(marker):]
       break
   else:
-    raise ValueError(f"file_path {file_path!r}: no {' or '.join(PATH_MARKERS)} segment; expected "
-                     "'.../numpy_256/<collection>/<scene>/<task>/<run>/<split>/<file>'")
+    raise ValueError(_unknown_layout(file_path, f"no {' or '.join(PATH_MARKERS)} segment"))
   segments = [segment for segment in tail.split("/") if segment]
   if segments and "." in segments[-1]:
     segments = segments[:-1]  # the file name ("out.npy")
-  if len(segments) < 5:
-    raise ValueError(f"file_path {file_path!r}: expected <collection>/<scene>/<task>/<run>/<split> "
-                     f"after the numpy_256 segment, got {len(segments)} directories {segments}")
-  return SourcePath(collection="/".join(segments[:-4]), scene_folder=segments[-4],
-                    task_folder=segments[-3], run=segments[-2], split=segments[-1])
+  if segments and segments[0] == V1_COLLECTION:
+    if len(segments) != 5:
+      raise ValueError(_unknown_layout(
+          file_path, f"a {V1_COLLECTION} path needs 5 folders after the numpy_256 segment, "
+          f"got {len(segments)} {segments}"))
+    return SourcePath("v1", "/".join(segments[:2]), segments[2], segments[3], "", segments[4])
+  if len(segments) != 5:
+    raise ValueError(_unknown_layout(
+        file_path, f"expected 5 folders after the numpy_256 segment, got {len(segments)} "
+        f"{segments}"))
+  return SourcePath("v2", *segments)
+
+
+def _unknown_layout(file_path: str, reason: str) -> str:
+  known = "; ".join(f"{name}: '{pattern}'" for name, pattern in LAYOUTS.items())
+  return f"file_path {file_path!r}: {reason}; the known layouts are {known}"
 
 
 def normalize_scene(scene_folder: str, prefix_pattern: str = SCENE_PREFIX_PATTERN,

@@ -5,7 +5,8 @@ Per element, in order:
      ("file_path#episode_id") against the episodes selected from the metadata index, before any
      step is parsed or any frame decoded;
   2. each surviving episode's steps become tensors and are labelled by `labels.label_episode`
-     (the same numpy code as the in-memory path, through tf.numpy_function, once per episode);
+     (the same numpy code as the in-memory path, through tf.numpy_function, once per episode;
+     an episode with no is_last step is labelled as truncated);
      o_t and o_t+1 are paired within the episode as two JPEG strings;
   3. transitions are shuffled while their frames are still encoded (a 256x256 bridge JPEG is
      ~10-20 KB, the decoded 128x128 pair 96 KiB), then decoded and resized in one map;
@@ -96,16 +97,18 @@ def transition_dataset(index: DatasetIndex, records: Sequence[EpisodeRecord],
                                num_threads=pipeline.num_threads,
                                deterministic=pipeline.deterministic, seed=pipeline.seed)
 
-  def label(raw_actions):
-    labels = label_episode(raw_actions, config)
+  def label(raw_actions, truncated):
+    labels = label_episode(raw_actions, config, truncated=bool(truncated))
     return labels.actions, labels.rewards, labels.masks, labels.next_steps
 
   def to_transitions(episode, task_id):
     steps = rlds_io.batch_steps(tf, episode["steps"])
     jpegs = steps["observation"][config.camera]
     states = steps["observation"]["state"]
+    truncated = tf.logical_not(tf.reduce_any(steps["is_last"]))  # as validate.is_truncated
     actions, rewards, masks, next_steps = tf.numpy_function(
-        label, [steps["action"]], [tf.float32, tf.float32, tf.float32, tf.int64], stateful=False)
+        label, [steps["action"], truncated], [tf.float32, tf.float32, tf.float32, tf.int64],
+        stateful=False)
     length = tf.shape(jpegs)[0]
     return {
         "jpeg": jpegs, "next_jpeg": tf.gather(jpegs, next_steps),
@@ -167,8 +170,7 @@ class RldsTransitionSource:
                      index_path: str | None = None) -> "RldsTransitionSource":
     """Validate and index data_dir/name (DataValidationError on problems), select, and stream."""
     index = load_index(data_dir, name, version=version, image_size=stored_image_size,
-                       action_bounds=config.action_bounds, index_path=index_path,
-                       num_threads=pipeline.num_threads)
+                       index_path=index_path, num_threads=pipeline.num_threads)
     return cls(index, select_episodes(index.records, episode_filter), vocab, config, pipeline)
 
   def _start(self) -> None:
@@ -238,8 +240,7 @@ def read_episodes(data_dir: str, name: str, *, config: TransitionConfig,
   its normalised task, in index order; validates the dataset first."""
   tf, _ = rlds_io.import_tf()
   index = load_index(data_dir, name, version=version, image_size=stored_image_size,
-                     action_bounds=config.action_bounds, index_path=index_path,
-                     num_threads=num_threads)
+                     index_path=index_path, num_threads=num_threads)
   records = select_episodes(index.records, episode_filter)
   builder = rlds_io.open_builder(index.builder_dir)
   episodes = selected_episodes(builder, records, range(len(records)), num_threads=num_threads,
@@ -259,6 +260,7 @@ def read_episodes(data_dir: str, name: str, *, config: TransitionConfig,
     record = records[position]
     episode = Episode(images={config.camera: item["frames"]}, states=item["states"],
                       actions=item["actions"], language_instruction=record.instruction,
-                      file_path=record.file_path, episode_id=record.episode_id)
+                      file_path=record.file_path, episode_id=record.episode_id,
+                      truncated=record.truncated)
     decoded[position] = (episode, record.task)
   return [decoded[position] for position in sorted(decoded)]

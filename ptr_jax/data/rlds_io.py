@@ -42,8 +42,12 @@ def builder_directory(data_dir: str, name: str, version: str | None = None) -> s
                       key=lambda text: tuple(int(part) for part in text.split(".") if part.isdigit())
                       ) if os.path.isdir(dataset_dir) else []
     if not versions:
+      found = sorted(os.listdir(dataset_dir)) if os.path.isdir(dataset_dir) else None
+      there = (f"{dataset_dir} does not exist" if found is None else
+               f"{dataset_dir} holds {found[:8] or 'nothing'}, no version folder")
       raise FileNotFoundError(f"no dataset {name!r} under {data_dir!r}: expected "
-                              f"{dataset_dir}/<version>/dataset_info.json")
+                              f"{dataset_dir}/<version>/dataset_info.json (e.g. version 1.0.0); "
+                              f"{there}")
     version = versions[-1]
   directory = os.path.join(dataset_dir, version)
   if not os.path.isfile(os.path.join(directory, "dataset_info.json")):
@@ -129,7 +133,27 @@ def episode_dataset(builder, splits: Sequence[str], *, num_threads: int, determi
   nested steps dataset (not yet read into tensors); filter on the metadata first, then call
   `batch_steps` on the survivors.
   """
-  tf, tfds = import_tf()
+  decoders, read_config = _read_options(num_threads, seed)
+  return builder.as_dataset(split="+".join(splits), decoders=decoders,
+                            shuffle_files=not deterministic, read_config=read_config)
+
+
+def episode_range_dataset(builder, split: str, start: int, stop: int, *, num_threads: int):
+  """Episodes start..stop-1 of a split, in storage order, as `episode_dataset` yields them.
+
+  With start/stop at shard boundaries (dataset_info's shard lengths) this reads exactly one
+  TFRecord file, so the index can tell which file a read error came from.
+  """
+  _, tfds = import_tf()
+  decoders, read_config = _read_options(num_threads, seed=0)
+  instruction = tfds.core.ReadInstruction(split, from_=start, to=stop, unit="abs")
+  return builder.as_dataset(split=instruction, decoders=decoders, shuffle_files=False,
+                            read_config=read_config)
+
+
+def _read_options(num_threads: int, seed: int):
+  """(decoders that leave every camera JPEG-encoded, the ReadConfig of `num_threads`)."""
+  _, tfds = import_tf()
   decoders = {"steps": {"observation": {camera: tfds.decode.SkipDecoding()
                                         for camera in CAMERA_KEYS}}}
   read_config = tfds.ReadConfig(
@@ -139,8 +163,7 @@ def episode_dataset(builder, splits: Sequence[str], *, num_threads: int, determi
       num_parallel_calls_for_decode=max(1, num_threads),
       # Datasets written with shuffling disabled may still be read with shuffled files.
       enable_ordering_guard=False)
-  return builder.as_dataset(split="+".join(splits), decoders=decoders,
-                            shuffle_files=not deterministic, read_config=read_config)
+  return decoders, read_config
 
 
 def episode_key(tf, metadata) -> Any:

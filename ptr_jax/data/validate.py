@@ -2,9 +2,16 @@
 
 `check_episode` inspects one episode's numeric step arrays (numpy only, so it also checks
 simulator episodes in memory). `ptr_jax.data.index.load_index` runs it on every episode while it
-builds the metadata index, compares the stored features with the bridge layout, and keeps the
-resulting `ValidationReport` in the index cache, so the trainer repeats the CLI's checks for free
-and refuses bad data with the same message (`DataValidationError`).
+builds the metadata index, compares the stored features with the bridge layout, turns read
+errors of damaged files into problems naming the file, and keeps the resulting
+`ValidationReport` in the index cache, so the trainer repeats the CLI's checks for free and
+refuses bad data with the same message (`DataValidationError`).
+
+A problem is something training must not read: a missing or mistyped feature, a damaged file,
+a non-finite value, an empty or one-step episode, misplaced is_first / is_last flags. Action
+magnitudes are not problems but statistics (`statistics.ActionStatistics`: real robots record
+actions beyond any nominal bound, and normalisation clips them), and a truncated episode (no
+is_last at all) is counted in one summary line.
 """
 
 from __future__ import annotations
@@ -14,32 +21,38 @@ import json
 
 import numpy as np
 
-from ptr_jax.types import ActionBounds
-
-# Raw actions may exceed the bounds by this much (float rounding in converted data) unflagged.
-ACTION_BOUND_TOLERANCE = 1e-5
+from ptr_jax.data.episode import ACTION_DIMS, STATE_DIMS
+from ptr_jax.data.statistics import ActionStatistics
 
 
 class DataValidationError(ValueError):
   """Raised when a dataset fails validation; the message lists every problem."""
 
 
-def check_episode(where: str, steps: dict[str, np.ndarray], action_bounds: ActionBounds,
-                  ) -> list[str]:
+def check_episode(where: str, steps: dict[str, np.ndarray]) -> list[str]:
   """Problems of one episode, each prefixed with `where` (its file_path and id) and a step index.
 
-  steps: "action" (T, A), "state" (T, 7), "reward" (T,), "discount" (T,), "is_first" (T,) bool,
+  steps: "action" (T, 7), "state" (T, 7), "reward" (T,), "discount" (T,), "is_first" (T,) bool,
     "is_last" (T,) bool and optionally "language_embedding_finite" (T,) bool.
-  Reports empty and one-step episodes, non-finite values, actions outside `action_bounds`, and
-  is_first/is_last flags that are not exactly at the first/last step.
+  Reports empty and one-step episodes, actions or states of another shape or of a non-float
+  dtype, non-finite values, an is_first not exactly at the first step, and an is_last anywhere
+  but the last step (no is_last at all is a truncated episode, not a problem).
   """
-  actions = np.asarray(steps["action"])
-  length = actions.shape[0]
+  length = len(steps["action"])
   if length == 0:
     return [f"{where}: empty episode (0 steps)"]
   problems = []
   if length == 1:
     problems.append(f"{where}: one-step episode (a transition needs two observations)")
+  malformed = []
+  for key, dims in (("action", ACTION_DIMS), ("state", STATE_DIMS)):
+    values = np.asarray(steps[key])
+    if values.shape != (length, dims):
+      malformed.append(f"{where}: {key} has shape {values.shape}, expected ({length}, {dims})")
+    elif not np.issubdtype(values.dtype, np.floating):
+      malformed.append(f"{where}: {key} has dtype {values.dtype}, expected float32")
+  if malformed:
+    return problems + malformed  # the checks below need well-formed arrays
   for key in ("action", "state", "reward", "discount"):
     values = np.asarray(steps[key], np.float64).reshape(length, -1)
     bad_steps = np.flatnonzero(~np.isfinite(values).all(axis=1))
@@ -51,44 +64,65 @@ def check_episode(where: str, steps: dict[str, np.ndarray], action_bounds: Actio
     if bad_steps.size:
       problems.append(f"{where} step {bad_steps[0]}: non-finite language_embedding "
                       f"({bad_steps.size} of {length} steps)")
-  low = np.asarray(action_bounds.low) - ACTION_BOUND_TOLERANCE
-  high = np.asarray(action_bounds.high) + ACTION_BOUND_TOLERANCE
-  with np.errstate(invalid="ignore"):
-    outside = (actions < low) | (actions > high)
-  for dim in np.flatnonzero(outside.any(axis=0)):
-    bad_steps = np.flatnonzero(outside[:, dim])
-    problems.append(
-        f"{where} step {bad_steps[0]}: action[{dim}] = {actions[bad_steps[0], dim]:.6g} outside "
-        f"[{action_bounds.low[dim]}, {action_bounds.high[dim]}] ({bad_steps.size} of {length} steps)")
-  expected_first = np.arange(length) == 0
-  expected_last = np.arange(length) == length - 1
-  for key, expected in (("is_first", expected_first), ("is_last", expected_last)):
-    wrong = np.flatnonzero(np.asarray(steps[key], bool) != expected)
-    if wrong.size:
-      problems.append(f"{where} step {wrong[0]}: {key} must be set exactly at step "
-                      f"{0 if key == 'is_first' else length - 1}")
+  first = np.asarray(steps["is_first"], bool)
+  wrong = np.flatnonzero(first != (np.arange(length) == 0))
+  if wrong.size:
+    problems.append(f"{where} step {wrong[0]}: is_first must be set exactly at step 0")
+  last = np.asarray(steps["is_last"], bool)
+  early = np.flatnonzero(last[:-1])
+  if early.size:
+    problems.append(f"{where} step {early[0]}: is_last must be set only at the last step "
+                    f"{length - 1} (or at no step, for a truncated episode)")
   return problems
+
+
+def is_truncated(is_last: np.ndarray) -> bool:
+  """An episode is truncated when no step has is_last: the recording stops before its end."""
+  return not np.asarray(is_last, bool).any()
 
 
 @dataclasses.dataclass
 class ValidationReport:
-  """What `launch.validate_data` prints; `to_json` has the keys the CLI's --json promises."""
+  """What `launch.validate_data` prints; `to_json` has the keys the CLI's --json promises.
+
+  layouts: episodes per file_path layout ("v1", "v2"; `metadata.LAYOUTS`).
+  scene_counts / task_counts: name -> [episodes, steps].
+  truncated: episodes with no is_last step; truncated_example: the key of the first.
+  action_statistics: `ActionStatistics.to_json()`, None when no action could be read.
+  """
 
   dataset: str
   episodes: int
   steps: int
+  layouts: dict[str, int]
   scenes: list[str]
   tasks: list[str]
+  scene_counts: dict[str, list[int]]
+  task_counts: dict[str, list[int]]
   cameras: list[str]
-  action_min: list[float]
-  action_max: list[float]
+  truncated: int
+  truncated_example: str
+  action_statistics: dict | None
   state_min: list[float]
   state_max: list[float]
   problems: list[str]
 
+  @classmethod
+  def failed(cls, dataset: str, problems: list[str], episodes: int = 0) -> "ValidationReport":
+    """The report of a dataset that could not be read at all (its layout or its file)."""
+    return cls(dataset=dataset, episodes=episodes, steps=0, layouts={}, scenes=[], tasks=[],
+               scene_counts={}, task_counts={}, cameras=[], truncated=0, truncated_example="",
+               action_statistics=None, state_min=[], state_max=[], problems=list(problems))
+
   @property
   def ok(self) -> bool:
     return not self.problems
+
+  @property
+  def statistics(self) -> ActionStatistics | None:
+    if self.action_statistics is None:
+      return None
+    return ActionStatistics.from_json(self.action_statistics)
 
   def to_json(self) -> dict:
     return dataclasses.asdict(self)
@@ -102,21 +136,45 @@ class ValidationReport:
     lines += [f"  - {problem}" for problem in self.problems]
     return "\n".join(lines)
 
+  def truncation_line(self) -> str:
+    """The one-line summary of truncated episodes (what training does with them)."""
+    if not self.truncated:
+      return "truncated episodes: none"
+    return (f"truncated episodes: {self.truncated} of {self.episodes} have no is_last step (e.g. "
+            f"{self.truncated_example}): their last steps get no reward and are not terminal; "
+            "leave them out with drop_truncated=True in the episode filter "
+            "(data.prior_filter / data.target_filter)")
+
   def format_text(self) -> str:
     def numbers(values):
       return "[" + ", ".join(f"{value:.4g}" for value in values) + "]"
+    layouts = ", ".join(f"{name} {count}" for name, count in sorted(self.layouts.items()))
     lines = [
         f"dataset: {self.dataset}",
-        f"episodes: {self.episodes}",
+        f"episodes: {self.episodes}" + (f" (file_path layouts: {layouts})" if layouts else ""),
         f"steps: {self.steps}",
-        f"scenes ({len(self.scenes)}): {', '.join(self.scenes)}",
-        f"tasks ({len(self.tasks)}): {', '.join(json.dumps(task) for task in self.tasks)}",
         f"cameras with real images: {', '.join(self.cameras) or 'none'}",
-        f"action range: min {numbers(self.action_min)} max {numbers(self.action_max)}",
-        f"state range: min {numbers(self.state_min)} max {numbers(self.state_max)}",
+        *count_table("scenes", self.scene_counts),
+        *count_table("tasks", {json.dumps(task): counts
+                               for task, counts in self.task_counts.items()}),
+        self.truncation_line(),
     ]
+    statistics = self.statistics
+    if statistics is not None:
+      lines += statistics.format_text()
+    if self.state_min:
+      lines.append(f"state range: min {numbers(self.state_min)} max {numbers(self.state_max)}")
     lines.append(self.format_problems() if self.problems else "problems: none")
     return "\n".join(lines)
+
+
+def count_table(title: str, counts: dict[str, list[int]]) -> list[str]:
+  """"<title> (n):" and one "name  episodes  steps" row per entry, names aligned."""
+  width = max([len(name) for name in counts] + [len(title) + 5])
+  lines = [f"{title} ({len(counts)}):".ljust(width + 2) + f"{'episodes':>10}{'steps':>10}"]
+  lines += [f"  {name.ljust(width)}{episodes:>10}{steps:>10}"
+            for name, (episodes, steps) in sorted(counts.items())]
+  return lines
 
 
 def require_valid(report: ValidationReport) -> None:

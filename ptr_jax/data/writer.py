@@ -4,8 +4,9 @@ Per step, as bridge stores them: reward = 1 at the last step only, discount = 1,
 first step, is_last = is_terminal at the last step, language_instruction and a 512-d
 language_embedding (zeros unless an embedding function is given: bridge's comes from a sentence
 encoder we do not ship). Cameras an episode lacks are all-zero frames; has_image_0..3 are False,
-as in the published data. Episodes go to the TFDS split named by their file_path ("train" or
-"val"), stored in the order given.
+as in the published data. A truncated `Episode` is written with no is_last / is_terminal step
+and no reward, as a recording cut before its end. Episodes go to the TFDS split named by their
+file_path ("train" or "val"), stored in the order given.
 
 The dataset is built in a temporary folder under data_dir and renamed into place, so a failure
 never leaves a half-written dataset where a reader would find it. Records are serialised with
@@ -117,7 +118,8 @@ def _write_split(tf, tfds, features, directory: str, name: str, split: str,
                                            dataset_name=name, split=split,
                                            filetype_suffix="tfrecord")
   for index, records in enumerate(shards):
-    with tf.io.TFRecordWriter(os.fspath(template.sharded_filepath(shard_index=index, num_shards=len(shards)))) as file:
+    path = template.sharded_filepath(shard_index=index, num_shards=len(shards))
+    with tf.io.TFRecordWriter(os.fspath(path)) as file:
       for record in records:
         file.write(record)
   return tfds.core.SplitInfo(name=split, shard_lengths=[len(records) for records in shards],
@@ -156,7 +158,8 @@ def episode_example(episode: Episode, image_size: int,
     if embedding.shape != (layout_lib.LANGUAGE_EMBEDDING_DIMS,):
       raise ValueError(f"{where}: language_embedding_fn returned shape {embedding.shape}, "
                        f"expected ({layout_lib.LANGUAGE_EMBEDDING_DIMS},)")
-  last = np.arange(length) == length - 1
+  # A truncated episode is stored as bridge stores a cut recording: no step is last or terminal.
+  last = (np.arange(length) == length - 1) & (not episode.truncated)
   steps = {
       "observation": observation,
       "action": actions,

@@ -1,9 +1,24 @@
 """Session-scoped tiny datasets in exactly the bridge layout (episodes from toy_bridge)."""
 
+import os
+
 import pytest
 
 from ptr_jax.data import Episode, load_index, write_rlds_dataset
 from tests.data.toy_bridge import DATASET_NAME, EPISODE_SPECS, IMAGE_SIZE, make_episode
+
+
+@pytest.fixture(scope="session", autouse=True)
+def index_cache_home(tmp_path_factory):
+  """The user cache the metadata indexes go to (XDG_CACHE_HOME), a temporary folder for the
+  session so that tests never write into the developer's ~/.cache; subprocesses inherit it."""
+  previous = os.environ.get("XDG_CACHE_HOME")
+  os.environ["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("cache_home"))
+  yield os.environ["XDG_CACHE_HOME"]
+  if previous is None:
+    del os.environ["XDG_CACHE_HOME"]
+  else:
+    os.environ["XDG_CACHE_HOME"] = previous
 
 
 @pytest.fixture(scope="session")

@@ -21,6 +21,16 @@ def test_final_step_rule_repeats_the_last_observation():
   assert labels.masks[-1] == 0
 
 
+def test_truncated_episode_has_no_reward_and_no_terminal():
+  """A recording cut before its end (no is_last) never reached the goal: its last steps are
+  neither successes nor terminal; the final step bootstraps from s' = s."""
+  config = TransitionConfig(reward_steps=3, reward_scale=11.0, reward_shift=-1.0)
+  labels = label_episode(np.zeros((5, 7), np.float32), config, truncated=True)
+  np.testing.assert_array_equal(labels.rewards, [-1, -1, -1, -1, -1])
+  np.testing.assert_array_equal(labels.masks, [1, 1, 1, 1, 1])
+  np.testing.assert_array_equal(labels.next_steps, [1, 2, 3, 4, 4])
+
+
 @pytest.mark.parametrize("scale, shift", [(1.0, 0.0), (10.0, -1.0)])
 def test_reward_scale_and_shift(scale, shift):
   labels = label_episode(np.zeros((4, 7), np.float32),

@@ -78,15 +78,41 @@ def test_refuses_bad_episodes(episodes):
   one_step = make_episode(50, "sim", "kitchen", "pick", "pick", 1)
   with pytest.raises(DataValidationError, match="episode_id 50.*one-step"):
     InMemoryDataset.from_episodes([episodes[0], one_step])
-  outside = make_episode(51, "sim", "kitchen", "pick", "pick", 3)
-  outside.actions[2, 1] = 0.3
-  with pytest.raises(DataValidationError, match=r"step 2: action\[1\] = 0.3 outside"):
-    InMemoryDataset.from_episodes([outside])
+  not_finite = make_episode(51, "sim", "kitchen", "pick", "pick", 3)
+  not_finite.actions[2, 1] = np.nan
+  with pytest.raises(DataValidationError, match=r"episode_id 51\) step 2: non-finite action"):
+    InMemoryDataset.from_episodes([not_finite])
+  six_dims = make_episode(53, "sim", "kitchen", "pick", "pick", 3)
+  six_dims.actions = six_dims.actions[:, :6]
+  with pytest.raises(DataValidationError, match=r"action has shape \(3, 6\), expected \(3, 7\)"):
+    InMemoryDataset.from_episodes([six_dims])
+  integer_states = make_episode(54, "sim", "kitchen", "pick", "pick", 3)
+  integer_states.states = integer_states.states.astype(np.int64)
+  with pytest.raises(DataValidationError, match="state has dtype int64, expected float32"):
+    InMemoryDataset.from_episodes([integer_states])
   wrist_only = make_episode(52, "sim", "kitchen", "pick", "pick", 3, cameras=("image_2",))
   with pytest.raises(DataValidationError, match="no image_0 frames"):
     InMemoryDataset.from_episodes([wrist_only])
   with pytest.raises(ValueError, match="unknown task 'open drawer'"):
     InMemoryDataset.from_episodes([episodes[2]], vocab=TaskVocabulary(("pick",)))
+
+
+def test_large_actions_are_clipped_not_refused():
+  """Real robots record actions beyond the nominal bounds: they are data, clipped to [-1, 1]."""
+  wide = make_episode(55, "sim", "kitchen", "pick", "pick", 3)
+  wide.actions[2, 1] = 0.3  # WidowX: +-0.05 m
+  dataset = InMemoryDataset.from_episodes([wide])
+  assert dataset.actions[2, 1] == 1.0
+
+
+def test_truncated_episodes_are_labelled_as_such():
+  complete = make_episode(56, "sim", "kitchen", "pick", "pick", 4)
+  truncated = make_episode(57, "sim", "kitchen", "pick", "pick", 4, truncated=True)
+  dataset = InMemoryDataset.from_episodes([complete, truncated],
+                                          config=TransitionConfig(image_size=16, reward_steps=2))
+  np.testing.assert_array_equal(dataset.rewards, [-1, -1, 10, 10, -1, -1, -1, -1])
+  np.testing.assert_array_equal(dataset.masks, [1, 1, 0, 0, 1, 1, 1, 1])
+  np.testing.assert_array_equal(dataset.next_rows, [1, 2, 3, 3, 5, 6, 7, 7])
 
 
 def test_imports_neither_tensorflow_nor_jax():

@@ -88,6 +88,36 @@ def test_final_step_rule_in_the_pipeline(bridge_index, vocab, memory):
   assert finals > 0
 
 
+def test_truncated_episodes_through_both_loaders(tmp_path):
+  """An episode without is_last: no reward, no terminal step, in tf.data and in memory alike;
+  drop_truncated leaves it out before any frame is decoded."""
+  from tests.data.toy_bridge import make_episode
+  from ptr_jax.data import load_index, write_rlds_dataset
+  episodes = [make_episode(0, "bridge_data_v2", "toykitchen1", "pick_cube", "pick", 5),
+              make_episode(1, "bridge_data_v2", "toykitchen1", "pick_cube", "pick", 4,
+                           truncated=True)]
+  write_rlds_dataset(episodes, str(tmp_path), "cut", image_size=IMAGE_SIZE)
+  index = load_index(str(tmp_path), "cut", image_size=IMAGE_SIZE)
+  vocab = TaskVocabulary(("pick",))
+  source = RldsTransitionSource(index, index.records, vocab, CONFIG, PipelineConfig(
+      batch_size=9, shuffle_buffer=9, deterministic=True, num_threads=1))
+  batch = source.sample(36)
+  episode_ids, steps = batch.states[:, 0].astype(int), batch.states[:, 1].astype(int)
+  assert set(zip(episode_ids, steps)) == {(0, t) for t in range(5)} | {(1, t) for t in range(4)}
+  complete = episode_ids == 0
+  np.testing.assert_array_equal(batch.rewards[~complete], -1.0)
+  np.testing.assert_array_equal(batch.masks[~complete], 1.0)
+  np.testing.assert_array_equal(batch.rewards[complete], np.where(steps[complete] >= 2, 10., -1.))
+  memory = InMemoryDataset.from_rlds(str(tmp_path), "cut", vocab=vocab, config=CONFIG,
+                                     stored_image_size=IMAGE_SIZE)
+  np.testing.assert_array_equal(memory.rewards, [-1, -1, 10, 10, 10, -1, -1, -1, -1])
+  np.testing.assert_array_equal(memory.masks, [1, 1, 0, 0, 0, 1, 1, 1, 1])
+  kept = InMemoryDataset.from_rlds(str(tmp_path), "cut", vocab=vocab, config=CONFIG,
+                                   stored_image_size=IMAGE_SIZE,
+                                   episode_filter=EpisodeFilter(drop_truncated=True))
+  assert kept.episode_keys == (index.records[0].key,)
+
+
 def test_held_out_scene_never_streamed(bridge_index, vocab):
   source = _source(bridge_index, vocab, EpisodeFilter(exclude_scenes=("toykitchen6",)))
   episode_ids = set()

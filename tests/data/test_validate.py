@@ -154,39 +154,106 @@ def test_non_finite_values(tmp_path):
                              "(2 of 5 steps)"]
 
 
-def test_actions_outside_bounds(tmp_path):
+def test_large_actions_are_statistics_not_problems(tmp_path):
+  """Real episodes hold rotation deltas such as -0.254 rad: data, clipped by normalisation."""
   episode = _episode(length=5)
   episode.actions[1, 0] = 0.2
-  episode.actions[3, 6] = -1.0
-  write_rlds_dataset([episode], str(tmp_path), "bounds", image_size=SIZE)
-  report = load_index(str(tmp_path), "bounds", image_size=SIZE, require_valid=False).report
-  prefix = f"{episode.file_path} (episode_id 0)"
-  assert report.problems == [f"{prefix} step 1: action[0] = 0.2 outside [-0.05, 0.05] (1 of 5 steps)",
-                             f"{prefix} step 3: action[6] = -1 outside [0.0, 1.0] (1 of 5 steps)"]
+  episode.actions[3, 5] = -0.254
+  write_rlds_dataset([episode], str(tmp_path), "large", image_size=SIZE)
+  report = load_index(str(tmp_path), "large", image_size=SIZE, require_valid=False).report
+  assert report.problems == []
+  statistics = report.statistics
+  assert statistics.max[0] == pytest.approx(0.2) and statistics.min[5] == pytest.approx(-0.254)
+  widowx = statistics.clipping_for(ActionBounds())
+  assert widowx.steps == 2 and widowx.per_dim == (1, 0, 0, 0, 0, 1, 0)
+  assert ("fixed (WidowX 250): 2 of 5 steps (40.0%) clipped\n"
+          "    low  [-0.05, -0.05, -0.05, -0.25, -0.25, -0.25, 0]\n"
+          "    high [0.05, 0.05, 0.05, 0.25, 0.25, 0.25, 1]\n") in report.format_text()
 
 
 def test_check_episode_other_fields():
   steps = {"action": np.zeros((3, 7)), "state": np.zeros((3, 7)), "reward": np.array([0, np.nan, 0]),
            "discount": np.ones(3), "is_first": np.array([True, True, False]),
-           "is_last": np.array([False, False, False]),
+           "is_last": np.array([False, True, False]),
            "language_embedding_finite": np.array([True, True, False])}
-  assert check_episode("ep", steps, ActionBounds()) == [
+  assert check_episode("ep", steps) == [
       "ep step 1: non-finite reward (1 of 3 steps)",
       "ep step 2: non-finite language_embedding (1 of 3 steps)",
       "ep step 1: is_first must be set exactly at step 0",
-      "ep step 2: is_last must be set exactly at step 2"]
+      "ep step 1: is_last must be set only at the last step 2 (or at no step, for a truncated "
+      "episode)"]
+  truncated = {**steps, "reward": np.zeros(3), "is_first": np.array([True, False, False]),
+               "is_last": np.zeros(3, bool), "language_embedding_finite": np.ones(3, bool)}
+  assert check_episode("ep", truncated) == []
+
+
+def test_check_episode_shapes_and_dtypes():
+  steps = {"action": np.zeros((3, 6), np.float32), "state": np.zeros((3, 7), np.int32),
+           "reward": np.zeros(3), "discount": np.ones(3), "is_first": np.array([1, 0, 0], bool),
+           "is_last": np.array([0, 0, 1], bool)}
+  assert check_episode("ep", steps) == ["ep: action has shape (3, 6), expected (3, 7)",
+                                        "ep: state has dtype int32, expected float32"]
+
+
+def test_missing_camera_and_wrong_action_size_are_refused_by_the_trainer(tmp_path):
+  """A feature spec that is not bridge's fails before training, naming the feature."""
+  from experiments.configs import ptr_bridge
+  from ptr_jax import train
+
+  def no_image_3(layout):
+    layout.pop("steps/observation/image_3")
+
+  def drop_image_3(steps):
+    steps["observation"].pop("image_3")
+
+  def six_actions(layout):
+    layout["steps/action"] = FeatureSpec("tensor", (6,), "float32")
+
+  def cut_actions(steps):
+    steps["action"] = steps["action"][:, :6]
+
+  for name, edit_layout, edit_steps, problem in (
+      ("nocamera", no_image_3, drop_image_3,
+       "layout: missing feature steps/observation/image_3 (expected image[16, 16, 3] uint8, jpeg)"),
+      ("sixdims", six_actions, cut_actions,
+       "layout: feature steps/action is tensor[6] float32, expected tensor[7] float32")):
+    report = _write_modified(tmp_path, name, edit_layout=edit_layout, edit_steps=edit_steps)
+    assert report.problems == [problem]
+    config = ptr_bridge.get_config("ptr,smoke")
+    config.data.update(prior_path=str(tmp_path / name), target_path=str(tmp_path / name),
+                       stored_image_size=SIZE)
+    with pytest.raises(DataValidationError) as error:
+      train.load_datasets(config.data)
+    assert str(error.value) == report.format_problems()
+
+
+def test_dataset_without_version_folder(tmp_path):
+  os.makedirs(tmp_path / "bridge_dataset" / "downloads")
+  with pytest.raises(FileNotFoundError) as error:
+    load_index(str(tmp_path), "bridge_dataset")
+  message = str(error.value)
+  assert f"{tmp_path}/bridge_dataset/<version>/dataset_info.json" in message
+  assert "holds ['downloads'], no version folder" in message
+  from experiments.configs import ptr_bridge
+  from ptr_jax import train
+  config = ptr_bridge.get_config("ptr,smoke")
+  config.data.update(prior_path=str(tmp_path / "bridge_dataset"))
+  with pytest.raises(FileNotFoundError, match="no version folder"):
+    train.load_datasets(config.data)
+  assert os.listdir(tmp_path / "bridge_dataset") == ["downloads"], "nothing may be written"
 
 
 def test_trainer_refuses_bad_data_with_the_same_message(tmp_path):
   episode = _episode(length=3)
-  episode.actions[0, 2] = 1.0
+  episode.actions[0, 2] = np.inf
   write_rlds_dataset([episode], str(tmp_path), "bad", image_size=SIZE)
   report = load_index(str(tmp_path), "bad", image_size=SIZE, require_valid=False).report
   with pytest.raises(DataValidationError) as error:
     RldsTransitionSource.from_directory(str(tmp_path), "bad", vocab=TaskVocabulary(("pick the cube",)),
                                         stored_image_size=SIZE)
   assert str(error.value) == report.format_problems()
-  assert report.problems[0] in str(error.value)
+  assert report.problems == [f"{episode.file_path} (episode_id 0) step 0: non-finite action "
+                             "(1 of 3 steps)"]
 
 
 def _run_cli_in_process(argv, capsys):
@@ -205,23 +272,51 @@ def test_cli_text_output_on_clean_data(bridge_data_dir, capsys):
   code, output = _run_cli_in_process([f"--data_dir={bridge_data_dir}", f"--dataset={DATASET_NAME}",
                                       f"--image_size={IMAGE_SIZE}"], capsys)
   assert code == 0
-  assert "episodes: 10\n" in output and "steps: 55\n" in output
-  assert "scenes (4): tabletop, toykitchen2, toykitchen6, toysink3" in output
+  assert "episodes: 10 (file_path layouts: v1 1, v2 9)\n" in output and "steps: 55\n" in output
+  assert ("scenes (4):    episodes     steps\n"
+          "  tabletop            1         2\n"
+          "  toykitchen2         3        19\n"
+          "  toykitchen6         4        20\n"
+          "  toysink3            2        14\n"
+          "tasks (4):                    episodes     steps\n") in output
+  assert '  "put the spoon in the pot"         4        24\n' in output
   assert "cameras with real images: image_0, image_1" in output
+  assert "truncated episodes: none" in output
+  assert "       dyaw" in output and "dataset (p1..p99, gripper 0..1)" in output
   assert output.rstrip().endswith("problems: none")
 
 
-def test_cli_action_bounds_flags(tmp_path, capsys):
+def test_cli_on_a_v1_dataset_reports_real_scenes_and_any_finite_action(tmp_path, capsys):
+  """Done-when of issue 47: BridgeData V1 paths give their scene folders, and finite actions of
+  any magnitude are no problem."""
+  episodes = [make_episode(0, "bridge_data_v1/berkeley", "toykitchen6_room8052", "put_corn_in_pot",
+                           "put corn in pot", 4, image_size=SIZE),
+              make_episode(1, "bridge_data_v1/berkeley", "toysink1", "put_pan_in_sink", "", 3,
+                           image_size=SIZE)]
+  episodes[0].actions[2, 3:6] = (-0.254, 0.9, -3.0)
+  write_rlds_dataset(episodes, str(tmp_path), "v1", image_size=SIZE)
+  code, output = _run_cli_in_process([f"--data_dir={tmp_path}", "--dataset=v1",
+                                      f"--image_size={SIZE}"], capsys)
+  assert code == 0, output
+  assert "(file_path layouts: v1 2)" in output
+  assert "scenes (2):" in output and "  toykitchen6 " in output and "  toysink1 " in output
+  assert "berkeley" not in output.split("tasks (")[0].split("scenes (")[1]
+  assert "fixed (WidowX 250): 1 of 7 steps (14.3%) clipped" in output
+  assert output.rstrip().endswith("problems: none")
+
+
+def test_cli_action_bounds_flags_count_clipped_steps(tmp_path, capsys):
   episode = _episode(length=4)
-  episode.actions[1, 0] = 0.08  # outside WidowX's +-0.05 m
+  episode.actions[1, 0] = 0.08  # outside WidowX's +-0.05 m: clipped, no problem
   write_rlds_dataset([episode], str(tmp_path), "wide", image_size=SIZE)
   argv = [f"--data_dir={tmp_path}", "--dataset=wide", f"--image_size={SIZE}"]
   code, output = _run_cli_in_process(argv, capsys)
-  assert code == 1 and "action[0] = 0.08 outside [-0.05, 0.05]" in output
+  assert code == 0 and "fixed (WidowX 250): 1 of 4 steps (25.0%) clipped" in output
   wide = ["--action_low=-0.1,-0.1,-0.1,-0.25,-0.25,-0.25,0",
           "--action_high=0.1,0.1,0.1,0.25,0.25,0.25,1"]
   code, output = _run_cli_in_process(argv + wide, capsys)
-  assert code == 0 and output.rstrip().endswith("problems: none")
+  assert code == 0 and ("fixed (requested): 0 of 4 steps (0.0%) clipped\n"
+                        "    low  [-0.1, -0.1, -0.1, -0.25, -0.25, -0.25, 0]\n") in output
   from launch import validate_data
   with pytest.raises(app.UsageError, match="need 7 values each, got 6 and 7"):
     validate_data.action_bounds(["0"] * 6, ["1"] * 7)
@@ -231,20 +326,37 @@ def test_cli_action_bounds_flags(tmp_path, capsys):
     validate_data.action_bounds(["x"] * 7, ["1"] * 7)
 
 
+def test_cli_needs_one_dataset(capsys):
+  from launch import validate_data
+  flags.FLAGS.unparse_flags()
+  flags.FLAGS(["validate_data", "--dataset=x"])
+  try:
+    with pytest.raises(app.UsageError, match="give --data_dir and --dataset"):
+      validate_data.main([])
+  finally:
+    flags.FLAGS.unparse_flags()
+
+
 def test_cli_json_and_exit_status_on_bad_data(tmp_path):
   episode = _episode(length=4)
   episode.states[1, 1] = np.nan
-  write_rlds_dataset([episode, _episode(1, length=1)], str(tmp_path), "bad", image_size=SIZE)
+  truncated = make_episode(2, "bridge_data_v2", "toykitchen1", "pick_cube", "pick the cube", 3,
+                           image_size=SIZE, truncated=True)
+  write_rlds_dataset([episode, _episode(1, length=1), truncated], str(tmp_path), "bad",
+                     image_size=SIZE)
   result = subprocess.run(
       [sys.executable, "-m", "launch.validate_data", f"--data_dir={tmp_path}", "--dataset=bad",
        f"--image_size={SIZE}", "--json"], cwd=REPO_ROOT, capture_output=True, text=True,
       env={**os.environ, "PYTHONPATH": REPO_ROOT}, timeout=120)
   assert result.returncode == 1, result.stderr[-2000:]
   report = json.loads(result.stdout)
-  assert {"episodes", "steps", "scenes", "tasks", "cameras", "problems"} <= set(report)
-  assert (report["episodes"], report["steps"]) == (2, 5)
+  assert {"episodes", "steps", "layouts", "scenes", "tasks", "scene_counts", "task_counts",
+          "cameras", "truncated", "action_statistics", "problems"} <= set(report)
+  assert (report["episodes"], report["steps"], report["truncated"]) == (3, 8, 1)
   assert report["scenes"] == ["toykitchen1"] and report["tasks"] == ["pick the cube"]
+  assert report["scene_counts"] == {"toykitchen1": [3, 8]}
   assert report["cameras"] == ["image_0"]
+  assert report["action_statistics"]["steps"] == 3  # the clean, truncated episode's steps
   assert report["problems"] == [
       f"{episode.file_path} (episode_id 0) step 1: non-finite state (1 of 4 steps)",
       f"{_episode(1, 1).file_path} (episode_id 1): one-step episode "

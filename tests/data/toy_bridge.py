@@ -40,8 +40,9 @@ EPISODE_SPECS = (
 
 def make_episode(episode_id: int, collection: str, scene: str, task: str, instruction: str,
                  length: int, cameras=("image_0",), split: str = "train",
-                 image_size: int = IMAGE_SIZE) -> Episode:
-  """A synthetic episode with in-bounds actions and smooth (JPEG-friendly) frames."""
+                 image_size: int = IMAGE_SIZE, truncated: bool = False) -> Episode:
+  """A synthetic episode with in-bounds actions and smooth (JPEG-friendly) frames; the path is
+  in BridgeData V1's layout for a "bridge_data_v1/<institution>" collection, else V2's."""
   rng = np.random.default_rng(episode_id)
   states = rng.uniform(-0.5, 0.5, (length, 7)).astype(np.float32)
   states[:, 0] = episode_id
@@ -59,9 +60,8 @@ def make_episode(episode_id: int, collection: str, scene: str, task: str, instru
       frames[step, :, :, 1] = np.clip(ramp[:, None], 0, 255)
       frames[step, :, :, 2] = 100 + shift % 100
     images[camera] = frames
-  # A multi-segment collection ("bridge_data_v1/berkeley") goes into the path root.
-  *outer, collection = collection.split("/")
-  root = "/".join(["/sim/bridge_data/numpy_256", *outer])
-  file_path = make_file_path(collection, scene, task, f"{episode_id:02d}", split, root=root)
+  # BridgeData V1 paths have no run folder; the others (V2's layout) take the id as their run.
+  run = None if collection.startswith("bridge_data_v1/") else f"{episode_id:02d}"
+  file_path = make_file_path(collection, scene, task, run, split)
   return Episode(images=images, states=states, actions=actions, language_instruction=instruction,
-                 file_path=file_path, episode_id=episode_id)
+                 file_path=file_path, episode_id=episode_id, truncated=truncated)
