@@ -75,13 +75,13 @@ from jax.sharding import Mesh
 from ptr_jax import checkpoints, metrics_writer, parallel
 from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState, stack_trees
-from ptr_jax.data.index import EpisodeFilter
+from ptr_jax.data import npz as data_npz
+from ptr_jax.data import plan as data_plan
 from ptr_jax.data.labels import TransitionConfig
 from ptr_jax.data.memory import InMemoryDataset, InMemorySampler
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule, TransitionSampler
 from ptr_jax.data.vocab import TaskVocabulary
 from ptr_jax.metrics_writer import MetricsWriter
-from ptr_jax.types import ActionBounds
 
 PHASES = ("pretrain", "finetune")
 # Phase-config keys a resumed run may change (they do not change what any step computes).
@@ -553,22 +553,14 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
 
 
 def _transition_config(data_config) -> TransitionConfig:
-  """data.action_low / data.action_high (raw robot units; default the WidowX bounds) map the
-  actions to [-1, 1]; checkpoints store them, and the policy maps its actions back with them."""
-  default = ActionBounds()
-  bounds = ActionBounds(tuple(data_config.get("action_low") or default.low),
-                        tuple(data_config.get("action_high") or default.high))
+  """The action bounds data.action_normalization chooses (`data_plan.action_bounds`: the
+  dataset's percentiles, or data.action_low / data.action_high, default the WidowX bounds) map
+  the actions to [-1, 1]; checkpoints store them, and the policy maps its actions back."""
+  bounds = data_plan.action_bounds(data_config)
   return TransitionConfig(camera=data_config.camera, image_size=data_config.image_size,
                           reward_steps=data_config.reward_steps,
                           reward_scale=data_config.reward_scale,
                           reward_shift=data_config.reward_shift, action_bounds=bounds)
-
-
-def _episode_filter(data_config, role: str) -> EpisodeFilter:
-  """data.<role>_filter (a dict of EpisodeFilter fields; lists become tuples)."""
-  fields = data_config.get(f"{role}_filter") or {}
-  return EpisodeFilter(**{key: tuple(value) if isinstance(value, (list, tuple)) else value
-                          for key, value in fields.items()})
 
 
 def load_datasets(data_config, *, include_prior: bool = True
@@ -583,8 +575,11 @@ def load_datasets(data_config, *, include_prior: bool = True
   image_size, camera, reward_steps, reward_scale, reward_shift, and for rlds optional
   stored_image_size (default 256, bridge's) and prior_filter / target_filter dicts of
   `EpisodeFilter` fields (e.g. exclude_scenes). Unset
-  paths (and the prior when not include_prior) give None.
+  paths (and the prior when not include_prior) give None. rlds configs are checked first
+  (`data_plan.check`: a filter selecting nothing, episodes in two roles, invalid datasets).
   """
+  if data_config.format == "rlds":
+    data_plan.check(data_config)
   transitions = _transition_config(data_config)
 
   def load(path: str | None, role: str) -> InMemoryDataset | None:
@@ -599,11 +594,13 @@ def load_datasets(data_config, *, include_prior: bool = True
       raise FileNotFoundError(f"dataset {path!r} does not exist: {hint}")
     if data_config.format == "npz":
       from envs.generation import load_episodes  # pylint: disable=import-outside-toplevel
-      return InMemoryDataset.from_episodes(load_episodes(path), config=transitions)
+      return InMemoryDataset.from_episodes(data_npz.load_checked(path, load_episodes),
+                                           config=transitions)
     if data_config.format == "rlds":
       data_dir, name = os.path.split(os.path.normpath(path))
       return InMemoryDataset.from_rlds(
-          data_dir, name, config=transitions, episode_filter=_episode_filter(data_config, role),
+          data_dir, name, config=transitions,
+          episode_filter=data_plan.episode_filter(data_config, role),
           stored_image_size=data_config.get("stored_image_size", BRIDGE_STORED_IMAGE_SIZE))
     raise ValueError(f"data.format must be 'npz' or 'rlds', got {data_config.format!r}")
 
@@ -625,7 +622,8 @@ def _prior_stream(config, transitions: TransitionConfig):
   index = index_lib.load_index(
       data_dir, name, action_bounds=transitions.action_bounds, num_threads=data_config.num_threads,
       image_size=data_config.get("stored_image_size", BRIDGE_STORED_IMAGE_SIZE))
-  return index, index_lib.select_episodes(index.records, _episode_filter(data_config, "prior"))
+  return index, index_lib.select_episodes(index.records,
+                                          data_plan.episode_filter(data_config, "prior"))
 
 
 def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = None

@@ -163,7 +163,7 @@ def data_labels(num_placeholders: int) -> dict:
       reward_steps=3,
       reward_scale=11.0,
       reward_shift=-1.0,
-      # Raw action bounds mapped to [-1, 1] (the WidowX 250's; data outside them is refused).
+      # Raw action bounds mapped to [-1, 1] (the WidowX 250's; actions outside are clipped).
       action_low=WIDOWX.low,
       action_high=WIDOWX.high,
       num_placeholders=num_placeholders,  # reserved one-hot slots for the target tasks

@@ -8,6 +8,9 @@ Both need the data on disk (RLDS/TFDS, read with TensorFlow: the target in memor
 streamed, see below):
 
   python -m launch.validate_data --data_dir=/data/tfds --dataset=bridge_dataset
+  python -m launch.inspect_data --config=experiments/configs/ptr_bridge.py:ptr \
+      --config.data.prior_path=/data/tfds/bridge_dataset \
+      --config.data.target_path=/data/tfds/my_toykitchen6_targets
   python -m launch.pretrain --config=experiments/configs/ptr_bridge.py:ptr \
       --config.data.prior_path=/data/tfds/bridge_dataset \
       --config.data.target_path=/data/tfds/my_toykitchen6_targets --workdir=runs/bridge_ptr
@@ -16,7 +19,16 @@ streamed, see below):
 
 Paths are "<tfds data_dir>/<dataset name>" and placeholders: the config refuses to run without
 them. The target demos hold out 20% of their episodes for checkpoint selection unless
-data.heldout_path names a separate set.
+data.heldout_path names a separate set. launch.inspect_data prints what the prior, target and
+held-out filters select; training refuses a filter that selects nothing and target episodes
+that are also prior episodes.
+
+Actions are normalised with the prior dataset's statistics (data.action_normalization =
+"dataset": per dimension its 1st..99th percentile maps to [-1, 1], the gripper 0..1): real
+BridgeData holds rotation deltas beyond the WidowX's nominal +-0.25 rad. "fixed" uses
+data.action_low / data.action_high (default the WidowX bounds) instead. Episodes without an
+is_last step (truncated recordings) are kept with their last steps unrewarded and not
+terminal; data.prior_filter.drop_truncated=True leaves them out.
 
 Real-robot hyperparameters (DESIGN section 2): alpha = 10, gamma = 0.96 (30-40-step episodes),
 128x128 images, ResNet-34 with GroupNorm and learned spatial embeddings, batch 64, tau = 0.9.
@@ -73,6 +85,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       image_size=32 if smoke else 128,
       stored_image_size=256,  # frame size in the RLDS files (bridge: 256x256 JPEGs)
       **methods.data_labels(num_placeholders=4),
+      action_normalization="dataset",  # real actions exceed the WidowX's nominal bounds
       prior_filter=_prior_filter(scenario),
       target_filter={},
       # Stream the prior with tf.data instead of holding it in memory (~100 GiB at 128x128);

@@ -56,7 +56,8 @@ def test_index_cached_in_the_user_cache_not_beside_the_data(bridge_index, index_
   assert not any(name.startswith(INDEX_FILENAME) for name in os.listdir(bridge_index.builder_dir))
   readable, writable = cache_paths(bridge_index.builder_dir)
   assert readable == [os.path.join(bridge_index.builder_dir, INDEX_FILENAME), writable]
-  assert writable.startswith(os.path.join(index_cache_home, "ptr_jax", "index", "toy_bridge-1.0.0-"))
+  assert writable.startswith(os.path.join(index_cache_home, "ptr_jax", "index",
+                                          "toy_bridge-1.0.0-"))
   with open(writable) as file:
     assert len(json.load(file)["records"]) == len(EPISODE_SPECS)
 
@@ -193,7 +194,8 @@ def test_held_out_scene_filter(bridge_index):
 
 def test_task_split_and_length_filters(bridge_index):
   def ids(**kwargs):
-    return sorted(r.episode_id for r in select_episodes(bridge_index.records, EpisodeFilter(**kwargs)))
+    selected = select_episodes(bridge_index.records, EpisodeFilter(**kwargs))
+    return sorted(record.episode_id for record in selected)
 
   assert ids(task_pattern="pnp|^put") == [0, 1, 3, 4, 5, 8, 9]
   assert ids(task_pattern="put_carrot") == [4, 5, 8]  # matches the task folder

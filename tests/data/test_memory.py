@@ -29,7 +29,8 @@ def test_rows_and_shapes(memory, episodes):
   np.testing.assert_array_equal(memory.episode_starts[-1], total)
   first = memory.rows(np.arange(len(episodes[0])))
   np.testing.assert_array_equal(first.states, episodes[0].states)
-  np.testing.assert_array_equal(first.tasks.argmax(axis=1), memory.vocab.id("put the spoon in the pot"))
+  np.testing.assert_array_equal(first.tasks.argmax(axis=1),
+                                memory.vocab.id("put the spoon in the pot"))
 
 
 def test_next_rows_and_final_step_rule(memory):
@@ -124,7 +125,8 @@ from ptr_jax.data import BatchMixer, InMemoryDataset, MixingSchedule, Transition
 dataset = InMemoryDataset.from_episodes(
     [make_episode(i, "sim", "kitchen", "pick", "pick", 5) for i in range(3)],
     config=TransitionConfig(image_size=16))
-mixer = BatchMixer(dataset.sampler(0), dataset.sampler(1), MixingSchedule.joint(0.5), 8, dataset.vocab)
+mixer = BatchMixer(dataset.sampler(0), dataset.sampler(1), MixingSchedule.joint(0.5), 8,
+                   dataset.vocab)
 batch, metrics = mixer.next()
 assert batch.images.shape == (8, 16, 16, 3), batch.images.shape
 heavy = sorted(name for name in sys.modules if name.split(".")[0] in ("tensorflow", "jax"))

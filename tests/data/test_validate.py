@@ -118,7 +118,8 @@ def test_oxe_bridge_layout_is_refused(tmp_path):
   report = load_index(str(tmp_path), "bridge", require_valid=False).report
   assert "Open X-Embodiment 'bridge' 0.1.0" in report.problems[0]
   assert "layout: missing feature steps/action (expected tensor[7] float32)" in report.problems
-  assert "layout: unexpected feature steps/action/world_vector (tensor[3] float32)" in report.problems
+  assert ("layout: unexpected feature steps/action/world_vector (tensor[3] float32)"
+          in report.problems)
   assert "layout: unexpected feature steps/observation/image (image[480, 640, 3] uint8, jpeg)" \
       in report.problems
   assert report.steps == 0 and report.episodes == 1
@@ -172,8 +173,9 @@ def test_large_actions_are_statistics_not_problems(tmp_path):
 
 
 def test_check_episode_other_fields():
-  steps = {"action": np.zeros((3, 7)), "state": np.zeros((3, 7)), "reward": np.array([0, np.nan, 0]),
-           "discount": np.ones(3), "is_first": np.array([True, True, False]),
+  steps = {"action": np.zeros((3, 7)), "state": np.zeros((3, 7)),
+           "reward": np.array([0, np.nan, 0]), "discount": np.ones(3),
+           "is_first": np.array([True, True, False]),
            "is_last": np.array([False, True, False]),
            "language_embedding_finite": np.array([True, True, False])}
   assert check_episode("ep", steps) == [
@@ -249,7 +251,8 @@ def test_trainer_refuses_bad_data_with_the_same_message(tmp_path):
   write_rlds_dataset([episode], str(tmp_path), "bad", image_size=SIZE)
   report = load_index(str(tmp_path), "bad", image_size=SIZE, require_valid=False).report
   with pytest.raises(DataValidationError) as error:
-    RldsTransitionSource.from_directory(str(tmp_path), "bad", vocab=TaskVocabulary(("pick the cube",)),
+    RldsTransitionSource.from_directory(str(tmp_path), "bad",
+                                        vocab=TaskVocabulary(("pick the cube",)),
                                         stored_image_size=SIZE)
   assert str(error.value) == report.format_problems()
   assert report.problems == [f"{episode.file_path} (episode_id 0) step 0: non-finite action "
