@@ -78,8 +78,8 @@ class DataPlan:
       lines += selection.format_text()
     lines.append(f"action normalisation: {self.normalization} ({self.bounds_source})")
     if self.action_bounds is not None:
-      lines.append(f"  low {_numbers(self.action_bounds.low)} high "
-                   f"{_numbers(self.action_bounds.high)}")
+      lines += [f"  low  {_numbers(self.action_bounds.low)}",
+                f"  high {_numbers(self.action_bounds.high)}"]
       statistics_of = self.selections.get("prior") or self.selections.get("target")
       statistics = statistics_of.index.report.statistics if statistics_of else None
       clipping = statistics.clipping_for(self.action_bounds) if statistics else None
