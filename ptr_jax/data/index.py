@@ -9,9 +9,9 @@ validation checks (`validate.check_episode`) and gathers the action statistics
 statistics that "dataset" action normalisation reads.
 
 Damaged files. Each TFRecord shard is read on its own, so a read error (a truncated or
-corrupted record: TensorFlow's DataLossError) becomes a problem naming the shard file and the
-position of the episode it stopped at; a shard holding fewer episodes than dataset_info.json
-records is a problem too. The other shards are still indexed.
+corrupted record: TensorFlow's DataLossError; a shard holding fewer episodes than
+dataset_info.json records) becomes a problem naming the shard file and the position of the
+episode it stopped at. The other shards are still indexed.
 
 The cache is keyed on the content it indexes: the name, size and modification time of every
 file in the builder directory (shards, dataset_info.json, features.json), plus the image size
@@ -169,12 +169,9 @@ def build_index(builder_dir: str, *, image_size: int = layout_lib.BRIDGE_IMAGE_S
             states.append(summary["state"])
           read, last_key = read + 1, record.key
       except tf.errors.OpError as error:
+        # A damaged record is a DataLossError; a file cut at a record boundary fails TFDS's
+        # check of the shard length dataset_info.json records (FailedPreconditionError).
         problems.append(_read_problem(os.fspath(shard_path), read, expected, last_key, error))
-      else:
-        if read != expected:
-          problems.append(f"{os.fspath(shard_path)}: holds {read} episodes, dataset_info.json "
-                          f"records {expected}: the file is truncated or was replaced; "
-                          "re-download or re-write the dataset")
       start += expected
   keys = [record.key for record in records]
   if len(set(keys)) != len(keys):
@@ -186,7 +183,9 @@ def build_index(builder_dir: str, *, image_size: int = layout_lib.BRIDGE_IMAGE_S
 
 
 def _read_problem(shard_path: str, read: int, expected: int, last_key: str, error) -> str:
-  message = str(getattr(error, "message", error)).strip().splitlines()[0][:200]
+  message = str(getattr(error, "message", error)).strip().splitlines()[0]
+  # TensorFlow wraps the reader's words in the name of the op that failed.
+  message = re.sub(r"\{\{function_node [^}]*\}\}\s*|\s*\[Op:[^\]]*\].*$", "", message)[:200]
   where = (f"at its episode {read} (counting from 0), after {last_key}" if read
            else "at its first episode")
   return (f"{shard_path}: unreadable {where}; {expected - read} of its {expected} episodes are "
