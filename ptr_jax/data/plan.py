@@ -108,12 +108,16 @@ def episode_filter(data_config: Any, role: str) -> EpisodeFilter:
                           for key, value in fields.items()})
 
 
-def load_role_index(data_config: Any, path: str, **kwargs) -> DatasetIndex:
-  """The validated index of the RLDS dataset at `path` ("<tfds data_dir>/<name>")."""
+def _require_exists(path: str) -> None:
   if not os.path.exists(path):
     raise FileNotFoundError(f"dataset {path!r} does not exist: data.prior_path / target_path / "
                             "heldout_path name bridge-layout RLDS datasets "
                             "'<tfds data_dir>/<name>' (docs/data.md)")
+
+
+def load_role_index(data_config: Any, path: str, **kwargs) -> DatasetIndex:
+  """The validated index of the RLDS dataset at `path` ("<tfds data_dir>/<name>")."""
+  _require_exists(path)
   data_dir, name = os.path.split(os.path.normpath(path))
   return index_lib.load_index(
       data_dir, name, image_size=data_config.get("stored_image_size",
@@ -168,6 +172,10 @@ def make_plan(data_config: Any) -> DataPlan:
   if data_config.get("format") != "rlds":
     raise ValueError(f"make_plan reads RLDS datasets (data.format='rlds'), got "
                      f"{data_config.get('format')!r}")
+  roles = (("prior", "prior_path"), ("target", "target_path"), ("heldout", "heldout_path"))
+  for _, key in roles:  # every missing path is named before any index is read
+    if data_config.get(key):
+      _require_exists(data_config.get(key))
   problems = []
   try:
     bounds, bounds_source = action_bounds(data_config), _bounds_source(data_config)
@@ -177,8 +185,7 @@ def make_plan(data_config: Any) -> DataPlan:
   # The indexes count the steps these bounds clip (the dataset's own bounds are always counted).
   counted = {} if bounds is None else {"action_bounds": bounds}
   selections = {}
-  for role, key in (("prior", "prior_path"), ("target", "target_path"),
-                    ("heldout", "heldout_path")):
+  for role, key in roles:
     path = data_config.get(key)
     if path:
       role_filter = episode_filter(data_config, role)

@@ -42,9 +42,11 @@ def builder_directory(data_dir: str, name: str, version: str | None = None) -> s
                       key=lambda text: tuple(int(part) for part in text.split(".") if part.isdigit())
                       ) if os.path.isdir(dataset_dir) else []
     if not versions:
-      found = sorted(os.listdir(dataset_dir)) if os.path.isdir(dataset_dir) else None
-      there = (f"{dataset_dir} does not exist" if found is None else
-               f"{dataset_dir} holds {found[:8] or 'nothing'}, no version folder")
+      if os.path.isdir(dataset_dir):
+        found = sorted(os.listdir(dataset_dir))[:8] or "nothing"
+        there = f"{dataset_dir} holds {found}, no version folder"
+      else:
+        there = f"{dataset_dir} {'is a file' if os.path.exists(dataset_dir) else 'does not exist'}"
       raise FileNotFoundError(f"no dataset {name!r} under {data_dir!r}: expected "
                               f"{dataset_dir}/<version>/dataset_info.json (e.g. version 1.0.0); "
                               f"{there}")

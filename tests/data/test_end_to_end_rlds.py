@@ -3,6 +3,8 @@ episodes written by the project's writer, validated, filtered by ptr_bridge's sc
 (toykitchen6 held out), streamed through the tf.data loader, 10 updates, a checkpoint, and
 `load_policy` on it with the dataset's own action bounds."""
 
+import os
+
 import numpy as np
 
 from experiments.configs import ptr_bridge
@@ -33,6 +35,7 @@ def test_v1_and_v2_bridge_data_train_stream_and_load_policy(tmp_path):
                           "put the cup in the bowl", 5, image_size=STORED_SIZE) for i in range(3)]
   write_rlds_dataset(prior, str(tmp_path), "bridge", image_size=STORED_SIZE)
   write_rlds_dataset(targets, str(tmp_path), "targets", image_size=STORED_SIZE)
+  written = {name: sorted(os.listdir(tmp_path / name / "1.0.0")) for name in ("bridge", "targets")}
   index = load_index(str(tmp_path), "bridge", image_size=STORED_SIZE)  # validated
   assert index.report.layouts == {"v1": 3, "v2": 4}
 
@@ -65,6 +68,8 @@ def test_v1_and_v2_bridge_data_train_stream_and_load_policy(tmp_path):
   # in the first reserved slot.
   assert policy.vocab.names[:5] == ("pnp sweep", "put carrot on plate", "put pan in sink",
                                     "put spoon in pot", "put the cup in the bowl")
+  for name, files in written.items():
+    assert sorted(os.listdir(tmp_path / name / "1.0.0")) == files, "nothing written beside data"
   images = np.zeros((2, STORED_SIZE, STORED_SIZE, 3), np.uint8)
   actions = policy(images, np.zeros((2, 7), np.float32), "put pan in sink")
   assert actions.shape == (2, 7)

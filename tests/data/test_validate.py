@@ -243,6 +243,9 @@ def test_dataset_without_version_folder(tmp_path):
   with pytest.raises(FileNotFoundError, match="no version folder"):
     train.load_datasets(config.data)
   assert os.listdir(tmp_path / "bridge_dataset") == ["downloads"], "nothing may be written"
+  (tmp_path / "demos.npz").write_bytes(b"")
+  with pytest.raises(FileNotFoundError, match=r"demos.npz is a file$"):
+    load_index(str(tmp_path), "demos.npz")
 
 
 def test_trainer_refuses_bad_data_with_the_same_message(tmp_path):
