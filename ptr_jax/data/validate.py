@@ -153,12 +153,13 @@ class ValidationReport:
         f"dataset: {self.dataset}",
         f"episodes: {self.episodes}" + (f" (file_path layouts: {layouts})" if layouts else ""),
         f"steps: {self.steps}",
-        f"cameras with real images: {', '.join(self.cameras) or 'none'}",
-        *count_table("scenes", self.scene_counts),
-        *count_table("tasks", {json.dumps(task): counts
-                               for task, counts in self.task_counts.items()}),
-        self.truncation_line(),
     ]
+    if self.steps:  # else nothing could be read (the layout or the file is wrong)
+      lines += [f"cameras with real images: {', '.join(self.cameras) or 'none'}",
+                *count_table("scenes", self.scene_counts),
+                *count_table("tasks", {json.dumps(task): counts
+                                       for task, counts in self.task_counts.items()}),
+                self.truncation_line()]
     statistics = self.statistics
     if statistics is not None:
       lines += statistics.format_text()

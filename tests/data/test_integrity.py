@@ -139,6 +139,7 @@ def test_truncated_npz(tmp_path, capsys):
                      f"  - {npz.npz_problems(path)[0]}")
   code, output = _validate_data([f"--npz_path={path}"], capsys)
   assert code == 1 and output.rstrip().endswith(message)
+  assert "scenes (" not in output, "nothing was read: no empty tables"
 
 
 def test_bit_flipped_npz_names_the_member_and_episode(tmp_path, capsys):

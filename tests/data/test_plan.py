@@ -12,7 +12,7 @@ from experiments.configs import ptr_bridge
 from ptr_jax.data import DataPlanError, load_index, make_plan, write_rlds_dataset
 from ptr_jax.data import plan as plan_lib
 from ptr_jax.types import ActionBounds
-from tests.data.toy_bridge import DATASET_NAME, IMAGE_SIZE, make_episode
+from tests.data.toy_bridge import DATASET_NAME, IMAGE_SIZE, make_episode, target_episodes
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # The toy fixture's episodes that the pnp_heldout_toykitchen6 prior filter keeps (put tasks,
@@ -25,9 +25,7 @@ TOYKITCHEN6_IDS = [0, 1, 2, 8]
 def target_dir(tmp_path_factory) -> str:
   """A separate target dataset: 3 toykitchen6 demos of a new task."""
   data_dir = str(tmp_path_factory.mktemp("targets"))
-  write_rlds_dataset([make_episode(100 + i, "bridge_data_v2", "toykitchen6", "put_cup_in_bowl",
-                                   "put the cup in the bowl", 4 + i) for i in range(3)],
-                     data_dir, "targets", image_size=IMAGE_SIZE)
+  write_rlds_dataset(target_episodes(), data_dir, "targets", image_size=IMAGE_SIZE)
   return data_dir
 
 

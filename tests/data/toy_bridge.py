@@ -1,5 +1,9 @@
 """Tiny episodes for datasets in exactly the bridge layout (shared by the tests/data fixtures).
 
+  python -m tests.data.toy_bridge DATA_DIR    # writes DATA_DIR/toy_bridge and DATA_DIR/toy_targets
+
+writes the fixture for trying launch.validate_data and launch.inspect_data (docs/data.md).
+
 The episodes cover what the loader must handle: several scenes including prefixed and suffixed
 toykitchen6 variants, empty instructions (task from the folder), zero-padded cameras, a second
 real camera on some episodes, varying lengths and both TFDS splits. Every state encodes its
@@ -9,12 +13,15 @@ batch row came from.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
-from ptr_jax.data import Episode, make_file_path
+from ptr_jax.data import Episode, make_file_path, write_rlds_dataset
 
 IMAGE_SIZE = 32
 DATASET_NAME = "toy_bridge"
+TARGETS_NAME = "toy_targets"
 
 # (collection, scene folder, task folder, instruction, length, cameras, split)
 EPISODE_SPECS = (
@@ -65,3 +72,21 @@ def make_episode(episode_id: int, collection: str, scene: str, task: str, instru
   file_path = make_file_path(collection, scene, task, run, split)
   return Episode(images=images, states=states, actions=actions, language_instruction=instruction,
                  file_path=file_path, episode_id=episode_id, truncated=truncated)
+
+
+def target_episodes() -> list[Episode]:
+  """Three toykitchen6 demos of a task the fixture does not hold: a target set of its own."""
+  return [make_episode(100 + i, "bridge_data_v2", "toykitchen6", "put_cup_in_bowl",
+                       "put the cup in the bowl", 4 + i) for i in range(3)]
+
+
+def main(argv: list[str]) -> None:
+  if len(argv) != 2:
+    raise SystemExit(f"usage: python -m tests.data.toy_bridge DATA_DIR (got {argv[1:]})")
+  episodes = [make_episode(episode_id, *spec) for episode_id, spec in enumerate(EPISODE_SPECS)]
+  for name, written in ((DATASET_NAME, episodes), (TARGETS_NAME, target_episodes())):
+    print(write_rlds_dataset(written, argv[1], name, image_size=IMAGE_SIZE, overwrite=True))
+
+
+if __name__ == "__main__":
+  main(sys.argv)
