@@ -118,25 +118,27 @@ def load_index(data_dir: str, name: str, *, version: str | None = None,
   if index is None:
     index = build_index(builder_dir, image_size=image_size, action_bounds=action_bounds,
                         num_threads=num_threads)
-  if read_from != writable and (read_from is None or cache_beside_data):
-    _write_cache(writable, fingerprint, index)
+  if read_from != writable[0] and (read_from is None or cache_beside_data):
+    # Beside the data first when chosen; a read-only dataset then falls back to the user cache.
+    any(_write_cache(path, fingerprint, index) for path in writable)
   if require_valid:
     validate.require_valid(index.report)
   return index
 
 
 def cache_paths(builder_dir: str, index_path: str | None = None,
-                cache_beside_data: bool = False) -> tuple[list[str], str]:
-  """(paths a current cache is read from, in order; the path a rebuilt index is written to)."""
+                cache_beside_data: bool = False) -> tuple[list[str], list[str]]:
+  """(paths a current cache is read from, in order; the paths a rebuilt index is written to,
+  the first writable one)."""
   if index_path:
-    return [index_path], index_path
+    return [index_path], [index_path]
   beside = os.path.join(builder_dir, INDEX_FILENAME)
   cache_home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
   directory = os.path.abspath(builder_dir)
   digest = hashlib.sha256(directory.encode()).hexdigest()[:12]
   dataset, version = os.path.basename(os.path.dirname(directory)), os.path.basename(directory)
   user = os.path.join(cache_home, "ptr_jax", "index", f"{dataset}-{version}-{digest}.json")
-  writable = beside if cache_beside_data or os.path.exists(beside) else user
+  writable = [beside, user] if cache_beside_data or os.path.exists(beside) else [user]
   return [beside, user], writable
 
 
@@ -341,8 +343,9 @@ def _read_cache(index_path: str, fingerprint: dict, builder_dir: str, image_size
   return DatasetIndex(builder_dir, image_size, records, report)
 
 
-def _write_cache(index_path: str, fingerprint: dict, index: DatasetIndex) -> None:
-  """Write atomically (temporary file + rename); an unwritable location only logs a warning."""
+def _write_cache(index_path: str, fingerprint: dict, index: DatasetIndex) -> bool:
+  """Write atomically (temporary file + rename); an unwritable location only logs a warning
+  (and gives False)."""
   content = {"fingerprint": fingerprint,
              "records": [dataclasses.asdict(record) for record in index.records],
              "report": index.report.to_json()}
@@ -355,6 +358,8 @@ def _write_cache(index_path: str, fingerprint: dict, index: DatasetIndex) -> Non
   except OSError as error:
     logging.warning("could not cache the metadata index at %s (%s); pass index_path to cache it "
                     "elsewhere", index_path, error)
+    return False
+  return True
 
 
 @dataclasses.dataclass(frozen=True)

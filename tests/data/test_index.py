@@ -54,7 +54,7 @@ def test_report_counts_and_ranges(bridge_index):
 def test_index_cached_in_the_user_cache_not_beside_the_data(bridge_index, index_cache_home):
   """Nothing is written into the dataset directory unless asked: the TFDS files only."""
   assert not any(name.startswith(INDEX_FILENAME) for name in os.listdir(bridge_index.builder_dir))
-  readable, writable = cache_paths(bridge_index.builder_dir)
+  readable, (writable,) = cache_paths(bridge_index.builder_dir)
   assert readable == [os.path.join(bridge_index.builder_dir, INDEX_FILENAME), writable]
   assert writable.startswith(os.path.join(index_cache_home, "ptr_jax", "index",
                                           "toy_bridge-1.0.0-"))
@@ -80,6 +80,27 @@ def test_cache_beside_the_data_when_asked(tmp_path):
     json.dump(cached, file)
   assert load_index(str(tmp_path), "beside", image_size=IMAGE_SIZE).records[0].scene == \
       "from beside"
+
+
+def test_read_only_dataset_with_a_stale_cache_beside_it(tmp_path):
+  """The rebuilt index goes to the user cache, so it is not rebuilt on every run."""
+  write_rlds_dataset([make_episode(0, "bridge_data_v2", "toykitchen1", "pick_cube", "pick", 3)],
+                     str(tmp_path), "shared", image_size=IMAGE_SIZE)
+  builder_dir = str(tmp_path / "shared" / "1.0.0")
+  load_index(str(tmp_path), "shared", image_size=IMAGE_SIZE, cache_beside_data=True)
+  beside = os.path.join(builder_dir, INDEX_FILENAME)
+  with open(beside) as file:
+    cached = json.load(file)
+  cached["fingerprint"]["format"] = -1  # stale
+  with open(beside, "w") as file:
+    json.dump(cached, file)
+  # Unwritable beside the data (a folder where the temporary file would go; chmod would not stop
+  # a test running as root).
+  os.mkdir(f"{beside}.tmp-{os.getpid()}")
+  load_index(str(tmp_path), "shared", image_size=IMAGE_SIZE)
+  _, (_, user) = cache_paths(builder_dir)
+  with open(user) as file:
+    assert json.load(file)["records"][0]["scene"] == "toykitchen1"
 
 
 def test_cache_is_used_and_invalidated(bridge_data_dir, tmp_path):

@@ -78,7 +78,7 @@ def test_tfrecord_damaged_after_caching(tmp_path, capsys, how, error):
                           "re-write the dataset")
   assert "function_node" not in problem and "[Op:" not in problem
   # The stale cache was replaced, not kept.
-  _, cache = cache_paths(index.builder_dir)
+  _, (cache,) = cache_paths(index.builder_dir)
   with open(cache) as file:
     assert json.load(file)["report"]["problems"] == [problem]
 
