@@ -103,7 +103,7 @@ def load_index(data_dir: str, name: str, *, version: str | None = None,
   action_bounds: bounds whose clipped steps the report counts, besides the dataset's and the
     WidowX's (e.g. a config's data.action_low / action_high); a cache without them is rebuilt.
   index_path / cache_beside_data: where the cache lives (module docstring); an unwritable
-    location only logs a warning, and the index is then rebuilt on each call.
+    location logs a warning (beside the data, the user cache is used instead).
   require_valid: raise validate.DataValidationError, listing every problem, for a bad dataset.
   """
   builder_dir = rlds_io.builder_directory(data_dir, name, version)

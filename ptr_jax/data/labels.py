@@ -47,7 +47,8 @@ class TransitionConfig:
 
   def __post_init__(self):
     if self.camera not in CAMERA_KEYS:
-      raise ValueError(f"TransitionConfig: camera must be one of {CAMERA_KEYS}, got {self.camera!r}")
+      raise ValueError(f"TransitionConfig: camera must be one of {CAMERA_KEYS}, got "
+                       f"{self.camera!r}")
     if self.image_size <= 0:
       raise ValueError(f"TransitionConfig: image_size must be positive, got {self.image_size}")
     if self.reward_steps < 1:
@@ -100,7 +101,8 @@ def resize_frames(frames: np.ndarray, image_size: int) -> np.ndarray:
   """
   frames = np.asarray(frames)
   if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-    raise ValueError(f"resize_frames: expected (T, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
+    raise ValueError(f"resize_frames: expected (T, H, W, 3) uint8, got {frames.shape} "
+                     f"{frames.dtype}")
   length, height, width, _ = frames.shape
   if (height, width) == (image_size, image_size):
     return frames

@@ -42,7 +42,8 @@ class MixingSchedule:
     if not 0.0 <= self.tau <= 1.0:
       raise ValueError(f"MixingSchedule: tau must be in [0, 1], got {self.tau}")
     if self.prior_only_steps < 0:
-      raise ValueError(f"MixingSchedule: prior_only_steps must be >= 0, got {self.prior_only_steps}")
+      raise ValueError(f"MixingSchedule: prior_only_steps must be >= 0, got "
+                       f"{self.prior_only_steps}")
 
   @classmethod
   def pretraining(cls) -> "MixingSchedule":
@@ -126,8 +127,9 @@ class BatchMixer:
     self.step = int(state["step"])
     for name, source in (("prior", self.prior), ("target", self.target)):
       if (source is None) != (state[name] is None):
-        raise ValueError(f"BatchMixer.set_state: the checkpoint {'has' if state[name] else 'lacks'}"
-                         f" a {name} source state but this mixer {'lacks' if source is None else 'has'}"
-                         " one")
+        checkpoint = "has" if state[name] else "lacks"
+        mixer = "lacks" if source is None else "has"
+        raise ValueError(f"BatchMixer.set_state: the checkpoint {checkpoint} a {name} source "
+                         f"state but this mixer {mixer} one")
       if source is not None:
         source.set_state(state[name])

@@ -26,8 +26,8 @@ def import_tf() -> tuple[Any, Any]:
     import tensorflow_datasets as tfds
   except ImportError as error:
     raise ImportError("the RLDS/tf.data path needs tensorflow and tensorflow-datasets "
-                      "(pip install -e '.[tf]'); the in-memory path (InMemoryDataset.from_episodes) "
-                      "works without them") from error
+                      "(pip install -e '.[tf]'); the in-memory path "
+                      "(InMemoryDataset.from_episodes) works without them") from error
   if tf.config.get_visible_devices("GPU"):
     tf.config.set_visible_devices([], "GPU")
   return tf, tfds
@@ -37,10 +37,12 @@ def builder_directory(data_dir: str, name: str, version: str | None = None) -> s
   """The folder holding dataset_info.json: data_dir/name/version (the newest version if None)."""
   dataset_dir = os.path.join(data_dir, name)
   if version is None:
+    def version_key(text):
+      return tuple(int(part) for part in text.split(".") if part.isdigit())
+
     versions = sorted((entry for entry in os.listdir(dataset_dir)
                        if os.path.isfile(os.path.join(dataset_dir, entry, "dataset_info.json"))),
-                      key=lambda text: tuple(int(part) for part in text.split(".") if part.isdigit())
-                      ) if os.path.isdir(dataset_dir) else []
+                      key=version_key) if os.path.isdir(dataset_dir) else []
     if not versions:
       if os.path.isdir(dataset_dir):
         found = sorted(os.listdir(dataset_dir))[:8] or "nothing"
@@ -96,7 +98,8 @@ def _dtype_name(dtype) -> str:
 
 
 def tfds_features(layout: dict[str, FeatureSpec]):
-  """The TFDS FeaturesDict (steps as an RLDS Dataset) of a flat layout; inverse of features_layout."""
+  """The TFDS FeaturesDict (steps as an RLDS Dataset) of a flat layout; the inverse of
+  features_layout."""
   _, tfds = import_tf()
   import numpy as np
   tree: dict = {}

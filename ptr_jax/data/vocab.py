@@ -4,7 +4,8 @@ PTR conditions the policy and the critics on a one-hot task id. Pre-training fix
 the one-hot, so new target tasks get an id in one of two ways (paper Sec. 4.2):
   - a placeholder slot reserved at pre-training time, never trained until fine-tuning, and bound
     to the target task with `bind_placeholder`;
-  - an alias that re-targets an existing id (`with_alias("put cup in new bowl", "put cup in bowl")`).
+  - an alias that re-targets an existing id
+    (`with_alias("put cup in new bowl", "put cup in bowl")`).
 The vocabulary is saved with every checkpoint (`to_dict` / `from_dict`), and a restore refuses a
 vocabulary whose trained ids moved (`check_compatible`).
 """
@@ -54,7 +55,8 @@ class TaskVocabulary:
             aliases: Mapping[str, str] | None = None) -> "TaskVocabulary":
     """Sorted unique `tasks` get ids 0..k-1, then `num_placeholders` reserved slots."""
     if num_placeholders < 0:
-      raise ValueError(f"TaskVocabulary.build: num_placeholders must be >= 0, got {num_placeholders}")
+      raise ValueError(f"TaskVocabulary.build: num_placeholders must be >= 0, got "
+                       f"{num_placeholders}")
     names = sorted(set(tasks)) + [placeholder_name(slot) for slot in range(num_placeholders)]
     return cls(tuple(names), aliases or {})
 
@@ -105,7 +107,8 @@ class TaskVocabulary:
                        "num_placeholders > 0 or alias the task to an existing one (with_alias)")
     slot = free[0] if slot is None else slot
     if slot not in free:
-      raise ValueError(f"bind_placeholder: {slot!r} is not a free reserved slot; free: {list(free)}")
+      raise ValueError(f"bind_placeholder: {slot!r} is not a free reserved slot; free: "
+                       f"{list(free)}")
     names = tuple(task if name == slot else name for name in self.names)
     return TaskVocabulary(names, self.aliases)
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from tests.data.toy_bridge import make_episode
-from ptr_jax.data import BatchMixer, InMemoryDataset, MixingSchedule, TaskVocabulary, TransitionConfig
+from ptr_jax.data import (BatchMixer, InMemoryDataset, MixingSchedule, TaskVocabulary,
+                          TransitionConfig)
 
 CONFIG = TransitionConfig(image_size=8)
 
@@ -95,5 +96,6 @@ def test_resume_exactly(prior, target, vocab):
   assert restored.step == 3
   for batch in expected:
     np.testing.assert_array_equal(restored.next()[0].states, batch.states)
-  with pytest.raises(ValueError, match="checkpoint has a target source state but this mixer lacks one"):
+  with pytest.raises(ValueError,
+                     match="checkpoint has a target source state but this mixer lacks one"):
     BatchMixer(prior.sampler(0), None, MixingSchedule.pretraining(), 12, vocab).set_state(state)

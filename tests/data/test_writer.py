@@ -26,7 +26,8 @@ def test_round_trip(bridge_data_dir, episodes):
   builder_dir = os.path.join(bridge_data_dir, DATASET_NAME, "1.0.0")
   builder, stored = _read_all(builder_dir)
   assert rlds_io.features_layout(builder.info.features) == expected_layout(IMAGE_SIZE)
-  assert builder.info.splits["train"].num_examples == 8 and builder.info.splits["val"].num_examples == 2
+  splits = builder.info.splits
+  assert splits["train"].num_examples == 8 and splits["val"].num_examples == 2
   assert sorted(stored) == [episode.episode_id for episode in episodes]
   for episode in episodes:
     split, record, steps = stored[episode.episode_id]
@@ -37,12 +38,13 @@ def test_round_trip(bridge_data_dir, episodes):
     assert not any(metadata[f"has_{camera}"] for camera in CAMERA_KEYS)
     assert bool(metadata["has_language"]) == bool(episode.language_instruction)
     assert len(steps) == length
-    np.testing.assert_array_equal(np.stack([s["observation"]["state"] for s in steps]), episode.states)
+    np.testing.assert_array_equal(np.stack([s["observation"]["state"] for s in steps]),
+                                  episode.states)
     np.testing.assert_array_equal(np.stack([s["action"] for s in steps]), episode.actions)
     np.testing.assert_array_equal([s["is_first"] for s in steps], np.arange(length) == 0)
-    np.testing.assert_array_equal([s["is_last"] for s in steps], np.arange(length) == length - 1)
-    np.testing.assert_array_equal([s["is_terminal"] for s in steps], np.arange(length) == length - 1)
-    np.testing.assert_array_equal([s["reward"] for s in steps], np.arange(length) == length - 1)
+    last = np.arange(length) == length - 1
+    for key in ("is_last", "is_terminal", "reward"):
+      np.testing.assert_array_equal([s[key] for s in steps], last, err_msg=key)
     np.testing.assert_array_equal([s["discount"] for s in steps], np.ones(length))
     assert {s["language_instruction"].decode() for s in steps} == {episode.language_instruction}
     assert steps[0]["language_embedding"].shape == (512,)
