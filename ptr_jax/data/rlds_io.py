@@ -26,8 +26,8 @@ def import_tf() -> tuple[Any, Any]:
     import tensorflow_datasets as tfds
   except ImportError as error:
     raise ImportError("the RLDS/tf.data path needs tensorflow and tensorflow-datasets "
-                      "(pip install -e '.[tf]'); the in-memory path (InMemoryDataset.from_episodes) "
-                      "works without them") from error
+                      "(pip install -e '.[tf]'); the in-memory path "
+                      "(InMemoryDataset.from_episodes) works without them") from error
   if tf.config.get_visible_devices("GPU"):
     tf.config.set_visible_devices([], "GPU")
   return tf, tfds
@@ -37,13 +37,21 @@ def builder_directory(data_dir: str, name: str, version: str | None = None) -> s
   """The folder holding dataset_info.json: data_dir/name/version (the newest version if None)."""
   dataset_dir = os.path.join(data_dir, name)
   if version is None:
+    def version_key(text):
+      return tuple(int(part) for part in text.split(".") if part.isdigit())
+
     versions = sorted((entry for entry in os.listdir(dataset_dir)
                        if os.path.isfile(os.path.join(dataset_dir, entry, "dataset_info.json"))),
-                      key=lambda text: tuple(int(part) for part in text.split(".") if part.isdigit())
-                      ) if os.path.isdir(dataset_dir) else []
+                      key=version_key) if os.path.isdir(dataset_dir) else []
     if not versions:
+      if os.path.isdir(dataset_dir):
+        found = sorted(os.listdir(dataset_dir))[:8] or "nothing"
+        there = f"{dataset_dir} holds {found}, no version folder"
+      else:
+        there = f"{dataset_dir} {'is a file' if os.path.exists(dataset_dir) else 'does not exist'}"
       raise FileNotFoundError(f"no dataset {name!r} under {data_dir!r}: expected "
-                              f"{dataset_dir}/<version>/dataset_info.json")
+                              f"{dataset_dir}/<version>/dataset_info.json (e.g. version 1.0.0); "
+                              f"{there}")
     version = versions[-1]
   directory = os.path.join(dataset_dir, version)
   if not os.path.isfile(os.path.join(directory, "dataset_info.json")):
@@ -90,7 +98,8 @@ def _dtype_name(dtype) -> str:
 
 
 def tfds_features(layout: dict[str, FeatureSpec]):
-  """The TFDS FeaturesDict (steps as an RLDS Dataset) of a flat layout; inverse of features_layout."""
+  """The TFDS FeaturesDict (steps as an RLDS Dataset) of a flat layout; the inverse of
+  features_layout."""
   _, tfds = import_tf()
   import numpy as np
   tree: dict = {}
@@ -129,7 +138,27 @@ def episode_dataset(builder, splits: Sequence[str], *, num_threads: int, determi
   nested steps dataset (not yet read into tensors); filter on the metadata first, then call
   `batch_steps` on the survivors.
   """
-  tf, tfds = import_tf()
+  decoders, read_config = _read_options(num_threads, seed)
+  return builder.as_dataset(split="+".join(splits), decoders=decoders,
+                            shuffle_files=not deterministic, read_config=read_config)
+
+
+def episode_range_dataset(builder, split: str, start: int, stop: int, *, num_threads: int):
+  """Episodes start..stop-1 of a split, in storage order, as `episode_dataset` yields them.
+
+  With start/stop at shard boundaries (dataset_info's shard lengths) this reads exactly one
+  TFRecord file, so the index can tell which file a read error came from.
+  """
+  _, tfds = import_tf()
+  decoders, read_config = _read_options(num_threads, seed=0)
+  instruction = tfds.core.ReadInstruction(split, from_=start, to=stop, unit="abs")
+  return builder.as_dataset(split=instruction, decoders=decoders, shuffle_files=False,
+                            read_config=read_config)
+
+
+def _read_options(num_threads: int, seed: int):
+  """(decoders that leave every camera JPEG-encoded, the ReadConfig of `num_threads`)."""
+  _, tfds = import_tf()
   decoders = {"steps": {"observation": {camera: tfds.decode.SkipDecoding()
                                         for camera in CAMERA_KEYS}}}
   read_config = tfds.ReadConfig(
@@ -139,8 +168,7 @@ def episode_dataset(builder, splits: Sequence[str], *, num_threads: int, determi
       num_parallel_calls_for_decode=max(1, num_threads),
       # Datasets written with shuffling disabled may still be read with shuffled files.
       enable_ordering_guard=False)
-  return builder.as_dataset(split="+".join(splits), decoders=decoders,
-                            shuffle_files=not deterministic, read_config=read_config)
+  return decoders, read_config
 
 
 def episode_key(tf, metadata) -> Any:

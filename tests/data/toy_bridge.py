@@ -1,5 +1,9 @@
 """Tiny episodes for datasets in exactly the bridge layout (shared by the tests/data fixtures).
 
+  python -m tests.data.toy_bridge DATA_DIR    # writes DATA_DIR/toy_bridge and DATA_DIR/toy_targets
+
+writes the fixture for trying launch.validate_data and launch.inspect_data (docs/data.md).
+
 The episodes cover what the loader must handle: several scenes including prefixed and suffixed
 toykitchen6 variants, empty instructions (task from the folder), zero-padded cameras, a second
 real camera on some episodes, varying lengths and both TFDS splits. Every state encodes its
@@ -9,12 +13,15 @@ batch row came from.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
-from ptr_jax.data import Episode, make_file_path
+from ptr_jax.data import Episode, make_file_path, write_rlds_dataset
 
 IMAGE_SIZE = 32
 DATASET_NAME = "toy_bridge"
+TARGETS_NAME = "toy_targets"
 
 # (collection, scene folder, task folder, instruction, length, cameras, split)
 EPISODE_SPECS = (
@@ -40,8 +47,9 @@ EPISODE_SPECS = (
 
 def make_episode(episode_id: int, collection: str, scene: str, task: str, instruction: str,
                  length: int, cameras=("image_0",), split: str = "train",
-                 image_size: int = IMAGE_SIZE) -> Episode:
-  """A synthetic episode with in-bounds actions and smooth (JPEG-friendly) frames."""
+                 image_size: int = IMAGE_SIZE, truncated: bool = False) -> Episode:
+  """A synthetic episode with in-bounds actions and smooth (JPEG-friendly) frames; the path is
+  in BridgeData V1's layout for a "bridge_data_v1/<institution>" collection, else V2's."""
   rng = np.random.default_rng(episode_id)
   states = rng.uniform(-0.5, 0.5, (length, 7)).astype(np.float32)
   states[:, 0] = episode_id
@@ -59,9 +67,26 @@ def make_episode(episode_id: int, collection: str, scene: str, task: str, instru
       frames[step, :, :, 1] = np.clip(ramp[:, None], 0, 255)
       frames[step, :, :, 2] = 100 + shift % 100
     images[camera] = frames
-  # A multi-segment collection ("bridge_data_v1/berkeley") goes into the path root.
-  *outer, collection = collection.split("/")
-  root = "/".join(["/sim/bridge_data/numpy_256", *outer])
-  file_path = make_file_path(collection, scene, task, f"{episode_id:02d}", split, root=root)
+  # BridgeData V1 paths have no run folder; the others (V2's layout) take the id as their run.
+  run = None if collection.startswith("bridge_data_v1/") else f"{episode_id:02d}"
+  file_path = make_file_path(collection, scene, task, run, split)
   return Episode(images=images, states=states, actions=actions, language_instruction=instruction,
-                 file_path=file_path, episode_id=episode_id)
+                 file_path=file_path, episode_id=episode_id, truncated=truncated)
+
+
+def target_episodes() -> list[Episode]:
+  """Three toykitchen6 demos of a task the fixture does not hold: a target set of its own."""
+  return [make_episode(100 + i, "bridge_data_v2", "toykitchen6", "put_cup_in_bowl",
+                       "put the cup in the bowl", 4 + i) for i in range(3)]
+
+
+def main(argv: list[str]) -> None:
+  if len(argv) != 2:
+    raise SystemExit(f"usage: python -m tests.data.toy_bridge DATA_DIR (got {argv[1:]})")
+  episodes = [make_episode(episode_id, *spec) for episode_id, spec in enumerate(EPISODE_SPECS)]
+  for name, written in ((DATASET_NAME, episodes), (TARGETS_NAME, target_episodes())):
+    print(write_rlds_dataset(written, argv[1], name, image_size=IMAGE_SIZE, overwrite=True))
+
+
+if __name__ == "__main__":
+  main(sys.argv)
