@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import functools
 import logging
 import time
 from typing import Callable, Sequence
@@ -72,7 +71,6 @@ import tqdm
 from jax.sharding import Mesh
 
 from ptr_jax import checkpoints, dispatch, host_shares, metrics_writer, parallel, resume
-from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState, stack_trees
 from ptr_jax.data.memory import InMemorySampler
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule
@@ -99,34 +97,6 @@ class TrainResult:
   metrics: dict[str, float]
   workdir: str
   train_seconds: float = 0.0
-
-
-_COMPILED_UPDATES: dict[tuple[str, str, Mesh | None, int], Callable] = {}
-
-
-def compiled_update(agent_config, mesh: Mesh | None = None,
-                    state: AgentState | None = None, num_seeds: int = 0) -> Callable:
-  """jax.jit(agent.update) for `agent_config` with the state donated, built once per process,
-  config, mesh and seed count (a notebook or test that trains twice compiles once).
-
-  mesh: None for one device; else the step is `parallel.jit_update` on `mesh` (state replicated,
-  batch rows split), and `state` (any state of this agent config) gives the state's structure.
-  num_seeds > 0: the update vmapped over a leading seed axis of state and batch (one device).
-  """
-  key = (agent_config.kind, agent_config.to_json_best_effort(sort_keys=True), mesh, num_seeds)
-  if key not in _COMPILED_UPDATES:
-    update = functools.partial(get_agent(agent_config.kind).update, config=agent_config)
-    if num_seeds:
-      if mesh is not None:
-        raise ValueError("compiled_update: seed-vmapped updates run on one device (mesh=None)")
-      _COMPILED_UPDATES[key] = jax.jit(jax.vmap(update), donate_argnums=0)
-    elif mesh is None:
-      _COMPILED_UPDATES[key] = jax.jit(update, donate_argnums=0)
-    elif state is None:
-      raise ValueError("compiled_update: a mesh needs `state` for the state shardings")
-    else:
-      _COMPILED_UPDATES[key] = parallel.jit_update(update, mesh, state)
-  return _COMPILED_UPDATES[key]
 
 
 def _raise_if_nonfinite(first_bad_step: dict, workdir: str, saver: "_Saver") -> None:

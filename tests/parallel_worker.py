@@ -30,6 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.configs import ptr_sim  # noqa: E402
 from ptr_jax import checkpoints, device_data, host_shares, parallel, train  # noqa: E402
+from ptr_jax.agents import cql  # noqa: E402
 from ptr_jax.agents.augment import augment  # noqa: E402
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig  # noqa: E402
 from ptr_jax.types import ActionBounds  # noqa: E402
@@ -113,8 +114,8 @@ def check_update(workdir: str) -> dict:
   jax.monitoring.register_event_duration_secs_listener(
       lambda event, seconds, **kwargs: compiles.append(event)
       if event == "/jax/core/compile/backend_compile_duration" else None)
-  # The trainer's step (parallel.jit_update on the mesh), which check_train's runs then reuse.
-  jitted = train.compiled_update(config, mesh, host_state)
+  # The data-parallel step on the mesh (what the trainer's dispatch scans over).
+  jitted = parallel.jit_update(functools.partial(cql.update, config=config), mesh, host_state)
   step_compiles, metrics_per_step = [], []  # compilations during each step call
 
   def step(state, global_batch):

@@ -7,6 +7,7 @@ they run in one subprocess (tests/parallel_worker.py) whose JSON results the tes
 this process keeps the suite's single device.
 """
 
+import functools
 import json
 import os
 import socket
@@ -50,7 +51,7 @@ def runs(tmp_path_factory):
                               workdir], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True)
   try:
-    update = train.compiled_update(config)  # the step train_config(1)'s run below reuses
+    update = jax.jit(functools.partial(cql.update, config=config), donate_argnums=0)
     reference = dict(metrics=[])
     for i in range(parallel_worker.NUM_STEPS):
       # It donates the state it is given: a copy keeps reference[f"step{i}"] readable.
