@@ -28,6 +28,7 @@ from ptr_jax.agents import configs as agent_configs
 from ptr_jax.agents.common import AgentState
 from ptr_jax.data import npz as data_npz
 from ptr_jax.data import plan as data_plan
+from ptr_jax.data.filters import select_episodes
 from ptr_jax.data.labels import TransitionConfig
 from ptr_jax.data.memory import InMemoryDataset, InMemorySampler
 from ptr_jax.data.mixing import MixingSchedule, TransitionSampler
@@ -231,8 +232,7 @@ def _prior_stream(config, transitions: TransitionConfig):
   index = index_lib.load_index(
       data_dir, name, action_bounds=transitions.action_bounds, num_threads=data_config.num_threads,
       image_size=data_config.get("stored_image_size", BRIDGE_STORED_IMAGE_SIZE))
-  return index, index_lib.select_episodes(index.records,
-                                          data_plan.episode_filter(data_config, "prior"))
+  return index, select_episodes(index.records, data_plan.episode_filter(data_config, "prior"))
 
 
 def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = None

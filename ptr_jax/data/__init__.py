@@ -7,8 +7,8 @@ because it needs jax.
 """
 
 from ptr_jax.data.episode import CAMERA_KEYS, Episode, make_file_path
-from ptr_jax.data.index import (DatasetIndex, EpisodeFilter, EpisodeRecord, build_index,
-                                load_index, select_episodes, split_by_episode)
+from ptr_jax.data.filters import EpisodeFilter, select_episodes, split_by_episode
+from ptr_jax.data.index import DatasetIndex, EpisodeRecord, build_index, load_index
 from ptr_jax.data.labels import EpisodeLabels, TransitionConfig, label_episode, resize_frames
 from ptr_jax.data.layout import compare_layouts, expected_layout
 from ptr_jax.data.memory import InMemoryDataset, InMemorySampler, episode_task

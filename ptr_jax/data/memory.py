@@ -20,7 +20,8 @@ import numpy as np
 
 from ptr_jax.data import metadata
 from ptr_jax.data.episode import Episode
-from ptr_jax.data.index import EpisodeFilter, record_key, split_by_episode
+from ptr_jax.data.filters import EpisodeFilter, split_by_episode
+from ptr_jax.data.index import record_key
 from ptr_jax.data.labels import TransitionConfig, label_episode, resize_frames
 from ptr_jax.data.validate import DataValidationError, check_episode
 from ptr_jax.data.vocab import TaskVocabulary
@@ -183,7 +184,7 @@ class InMemoryDataset:
         episode_keys=tuple(self.episode_keys[p] for p in positions))
 
   def split(self, val_fraction: float, seed: int) -> tuple["InMemoryDataset", "InMemoryDataset"]:
-    """Seeded (train, val) split by whole episode (`index.split_by_episode`)."""
+    """Seeded (train, val) split by whole episode (`filters.split_by_episode`)."""
     train, val = split_by_episode(list(range(self.num_episodes)), val_fraction, seed,
                                   key=lambda position: self.episode_keys[position])
     return self.episodes_subset(train), self.episodes_subset(val)

@@ -24,8 +24,8 @@ import numpy as np
 
 from ptr_jax.data import rlds_io
 from ptr_jax.data.episode import Episode
-from ptr_jax.data.index import (DatasetIndex, EpisodeFilter, EpisodeRecord, load_index,
-                                select_episodes)
+from ptr_jax.data.filters import EpisodeFilter, select_episodes
+from ptr_jax.data.index import DatasetIndex, EpisodeRecord, load_index
 from ptr_jax.data.labels import TransitionConfig, label_episode
 from ptr_jax.data.vocab import TaskVocabulary
 from ptr_jax.types import Batch

@@ -9,7 +9,7 @@ An RLDS experiment's `data` config names up to three sets of episodes:
 wrong: a filter that selects no episode (named with the dataset's scenes and tasks), or target
 or held-out episodes that are also prior episodes, or held-out episodes that are also target
 ones (by episode identity, "file_path#episode_id"). `check` raises those problems;
-`train.load_datasets` calls it, and `launch.inspect_data` prints the plan so a user sees before
+`training_data.load_datasets` calls it, and `launch.inspect_data` prints the plan so a user sees before
 training what each role holds (that the held-out kitchen is really held out).
 
 `action_bounds` gives the bounds that map actions to [-1, 1], as data.action_normalization
@@ -25,7 +25,8 @@ from typing import Any
 from ptr_jax.data import index as index_lib
 from ptr_jax.data import layout as layout_lib
 from ptr_jax.data import validate
-from ptr_jax.data.index import DatasetIndex, EpisodeFilter, EpisodeRecord
+from ptr_jax.data.filters import EpisodeFilter, select_episodes, split_by_episode
+from ptr_jax.data.index import DatasetIndex, EpisodeRecord
 from ptr_jax.data.statistics import NORMALIZATIONS
 from ptr_jax.types import ActionBounds
 
@@ -192,7 +193,7 @@ def make_plan(data_config: Any) -> DataPlan:
       index = load_role_index(data_config, path, **counted)
       source = f"data.{'target' if role == 'heldout' else role}_filter: {role_filter.describe()}"
       selections[role] = RoleSelection(role, path, source, index,
-                                       tuple(index_lib.select_episodes(index.records,
+                                       tuple(select_episodes(index.records,
                                                                        role_filter)))
   for selection in selections.values():
     if not selection.records:
@@ -200,7 +201,7 @@ def make_plan(data_config: Any) -> DataPlan:
   fraction = data_config.get("heldout_fraction") or 0.0
   target = selections.get("target")
   if target is not None and "heldout" not in selections and fraction > 0 and target.records:
-    kept, heldout = index_lib.split_by_episode(list(target.records), fraction,
+    kept, heldout = split_by_episode(list(target.records), fraction,
                                                data_config.get("split_seed") or 0)
     selections["target"] = dataclasses.replace(target, records=tuple(kept))
     selections["heldout"] = RoleSelection(

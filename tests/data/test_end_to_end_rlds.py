@@ -8,7 +8,7 @@ import os
 import numpy as np
 
 from experiments.configs import ptr_bridge
-from ptr_jax import checkpoints, train
+from ptr_jax import checkpoints, train, training_data
 from ptr_jax.data import RldsTransitionSource, load_index, write_rlds_dataset
 from ptr_jax.data import plan as plan_lib
 from tests import conftest
@@ -50,7 +50,7 @@ def test_v1_and_v2_bridge_data_train_stream_and_load_policy(tmp_path):
   assert kept == set(range(len(PRIOR))) - HELD_OUT
   assert {record.layout for record in plan.selections["prior"].records} == {"v1", "v2"}
 
-  data, _ = train.experiment_data(config, "pretrain")
+  data, _ = training_data.experiment_data(config, "pretrain")
   assert isinstance(data.prior, RldsTransitionSource)
   assert {record.episode_id for record in data.prior.records} == kept
   bounds = index.report.statistics.dataset_bounds()

@@ -14,7 +14,7 @@ from absl import flags
 
 from envs.generation import load_episodes, save_episodes
 from experiments.configs import methods, ptr_bridge
-from ptr_jax import train
+from ptr_jax import training_data
 from ptr_jax.data import DataValidationError, load_index, npz, write_rlds_dataset
 from ptr_jax.data import plan as plan_lib
 from ptr_jax.data.index import cache_paths
@@ -88,7 +88,7 @@ def test_tfrecord_damaged_after_caching(tmp_path, capsys, how, error):
   config = ptr_bridge.get_config("ptr,smoke")
   config.data.update(prior_path=str(tmp_path / "cut"), stored_image_size=SIZE)
   with pytest.raises(DataValidationError) as refused:
-    train.load_datasets(config.data)
+    training_data.load_datasets(config.data)
   assert str(refused.value) == index.report.format_problems()
 
 
@@ -133,7 +133,7 @@ def test_truncated_npz(tmp_path, capsys):
       f"{path}: not a readable .npz file (BadZipFile: File is not a zip file): it is truncated "
       "or was not written completely; regenerate it (python -m launch.generate_data)"]
   with pytest.raises(DataValidationError) as refused:
-    train.load_datasets(_npz_config(path))
+    training_data.load_datasets(_npz_config(path))
   message = str(refused.value)
   assert message == (f"dataset {path} failed validation with 1 problem(s):\n"
                      f"  - {npz.npz_problems(path)[0]}")
@@ -154,7 +154,7 @@ def test_bit_flipped_npz_names_the_member_and_episode(tmp_path, capsys):
   with pytest.raises(zipfile.BadZipFile, match="Bad CRC-32"):
     load_episodes(path)  # what numpy alone says: no dataset file, no episode
   with pytest.raises(DataValidationError) as refused:
-    train.load_datasets(_npz_config(path))
+    training_data.load_datasets(_npz_config(path))
   message = str(refused.value)
   assert message == (
       f"dataset {path} failed validation with 1 problem(s):\n"

@@ -41,7 +41,7 @@ def _ids(selection):
 
 
 def test_plan_matches_what_the_trainer_loads(bridge_data_dir, target_dir):
-  from ptr_jax import train
+  from ptr_jax import training_data
   config = _config(f"{bridge_data_dir}/{DATASET_NAME}", f"{target_dir}/targets",
                    heldout_fraction=0.34)
   plan = make_plan(config.data)
@@ -51,7 +51,7 @@ def test_plan_matches_what_the_trainer_loads(bridge_data_dir, target_dir):
   assert sorted(_ids(plan.selections["target"]) + _ids(plan.selections["heldout"])) == \
       [100, 101, 102]
   assert len(plan.selections["heldout"].records) == 1
-  prior, target, heldout = train.load_datasets(config.data)
+  prior, target, heldout = training_data.load_datasets(config.data)
   for role, dataset in (("prior", prior), ("target", target), ("heldout", heldout)):
     assert sorted(dataset.episode_keys) == sorted(
         record.key for record in plan.selections[role].records), role
@@ -75,7 +75,7 @@ def test_plan_text_names_each_role(bridge_data_dir, target_dir):
 
 
 def test_filter_that_selects_nothing_is_refused_before_training(bridge_data_dir, target_dir):
-  from ptr_jax import train
+  from ptr_jax import training_data
   config = _config(f"{bridge_data_dir}/{DATASET_NAME}", f"{target_dir}/targets")
   config.data.target_filter = dict(scenes=("toykitchen9",))
   with pytest.raises(DataPlanError) as error:
@@ -85,12 +85,12 @@ def test_filter_that_selects_nothing_is_refused_before_training(bridge_data_dir,
           f"{target_dir}/targets (3 episodes; scenes: toykitchen6; tasks: put the cup in the "
           "bowl); change the filter") in message
   with pytest.raises(DataPlanError) as trainer_error:
-    train.load_datasets(config.data)
+    training_data.load_datasets(config.data)
   assert str(trainer_error.value) == message
 
 
 def test_target_that_overlaps_the_prior_is_refused(bridge_data_dir):
-  from ptr_jax import train
+  from ptr_jax import training_data
   dataset = f"{bridge_data_dir}/{DATASET_NAME}"
   config = _config(dataset, dataset, heldout_fraction=0.0)  # every episode as the target
   plan = make_plan(config.data)
@@ -99,7 +99,7 @@ def test_target_that_overlaps_the_prior_is_refused(bridge_data_dir):
       f"{plan.selections['prior'].records[0].key}); exclude them from the prior with "
       "data.prior_filter (exclude_scenes / exclude_tasks) or give the target a dataset of its own"]
   with pytest.raises(DataPlanError, match="4 of its 10 episodes are also prior episodes"):
-    train.load_datasets(config.data)
+    training_data.load_datasets(config.data)
   # Disjoint filters on one dataset are fine: the toykitchen6 demos as the target.
   config.data.target_filter = dict(scenes=("toykitchen6",))
   assert _ids(make_plan(config.data).selections["target"]) == TOYKITCHEN6_IDS

@@ -200,7 +200,7 @@ def test_check_episode_shapes_and_dtypes():
 def test_missing_camera_and_wrong_action_size_are_refused_by_the_trainer(tmp_path):
   """A feature spec that is not bridge's fails before training, naming the feature."""
   from experiments.configs import ptr_bridge
-  from ptr_jax import train
+  from ptr_jax import training_data
 
   def no_image_3(layout):
     layout.pop("steps/observation/image_3")
@@ -225,7 +225,7 @@ def test_missing_camera_and_wrong_action_size_are_refused_by_the_trainer(tmp_pat
     config.data.update(prior_path=str(tmp_path / name), target_path=str(tmp_path / name),
                        stored_image_size=SIZE)
     with pytest.raises(DataValidationError) as error:
-      train.load_datasets(config.data)
+      training_data.load_datasets(config.data)
     assert str(error.value) == report.format_problems()
 
 
@@ -237,11 +237,11 @@ def test_dataset_without_version_folder(tmp_path):
   assert f"{tmp_path}/bridge_dataset/<version>/dataset_info.json" in message
   assert "holds ['downloads'], no version folder" in message
   from experiments.configs import ptr_bridge
-  from ptr_jax import train
+  from ptr_jax import training_data
   config = ptr_bridge.get_config("ptr,smoke")
   config.data.update(prior_path=str(tmp_path / "bridge_dataset"))
   with pytest.raises(FileNotFoundError, match="no version folder"):
-    train.load_datasets(config.data)
+    training_data.load_datasets(config.data)
   assert os.listdir(tmp_path / "bridge_dataset") == ["downloads"], "nothing may be written"
   (tmp_path / "demos.npz").write_bytes(b"")
   with pytest.raises(FileNotFoundError, match=r"demos.npz is a file$"):
