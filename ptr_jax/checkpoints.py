@@ -11,6 +11,12 @@ Orbax writes every step to a temporary directory and renames it only once all it
 so a run killed mid-save leaves the previous checkpoint as the latest one; older checkpoints are
 deleted only after a newer save succeeded.
 
+Faults. `save` refuses to start a checkpoint that the filesystem has no room for, and a disk that
+fills during a save ends in one `CheckpointSpaceError` naming the path and the space needed, its
+partial files removed. A checkpoint whose files cannot be read raises `DamagedCheckpointError`
+(`resume` moves it aside and resumes from the newest intact one); a state that does not fit the
+template still raises ValueError naming the leaves, since that is a config or code mismatch.
+
     checkpoints.save(workdir, state, step=100, metadata=meta, data_state=mixer.get_state())
     state, meta, data_state = checkpoints.restore(workdir)   # latest step, template from meta
     checkpoints.check_compatible(meta, agent_config, vocab, image_size=64)  # ValueError if not
@@ -20,11 +26,19 @@ deleted only after a newer save succeeded.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import functools
+import glob
 import json
+import logging
 import os
-from typing import Any, Iterable, Mapping
+import re
+import shutil
+import sys
+import time
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import jax
 import ml_collections
@@ -46,6 +60,35 @@ CHECKPOINT_SUBDIR = "checkpoints"
 #   action_bounds: {"low": [...], "high": [...]}, raw robot units
 #   image_size:    side of the square frames the networks saw
 REQUIRED_METADATA = ("agent_config", "vocab", "action_bounds", "image_size")
+DAMAGED_PREFIX = "damaged_"  # checkpoints/damaged_<step>: a damaged checkpoint moved aside
+
+
+class DamagedCheckpointError(Exception):
+  """A checkpoint whose files cannot be read (truncated, deleted or corrupted); `workdir`,
+  `step` and `path` name it."""
+
+  def __init__(self, workdir: str, step: int, cause: BaseException, hint: str = ""):
+    self.workdir, self.step, self.cause = workdir, int(step), cause
+    self.path = os.path.join(checkpoint_dir(workdir), str(int(step)))
+    super().__init__(f"checkpoint {step} in {checkpoint_dir(workdir)} is damaged: its files "
+                     f"cannot be read ({_summary(cause)})" + (f". {hint}" if hint else ""))
+
+
+class CheckpointSpaceError(OSError):
+  """The filesystem of a checkpoint directory has no room for the next checkpoint."""
+
+  def __init__(self, message: str):
+    super().__init__(errno.ENOSPC, message)
+    self.message = message
+
+  def __str__(self) -> str:
+    return self.message
+
+
+def _summary(error: BaseException) -> str:
+  """An orbax or tensorstore error in one line (their messages carry kilobytes of specs)."""
+  text = str(error).strip().split("\n")[0].split(" [tensorstore_spec")[0]
+  return f"{type(error).__name__}: {text[:300]}"
 
 
 def checkpoint_dir(workdir: str) -> str:
@@ -128,24 +171,151 @@ def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, A
   metadata: JSON-ready dict with at least `REQUIRED_METADATA`; the step and the format version
     are added. data_state: JSON-ready sampler state (None when there is none).
   max_to_keep: keep only the newest this many checkpoints (None keeps all).
+  Raises CheckpointSpaceError, before writing anything, when the filesystem has less room than
+  the checkpoint needs, and when it fills during the save (the partial files removed).
   """
   missing = [key for key in REQUIRED_METADATA if key not in metadata]
   if missing:
     raise ValueError(f"checkpoints.save: metadata lacks {missing}; required: "
                      f"{list(REQUIRED_METADATA)}")
   metadata = {**metadata, "step": int(step), "format_version": FORMAT_VERSION}
-  with _manager(workdir, max_to_keep=max_to_keep) as manager:
-    if step in manager.all_steps():
-      raise ValueError(f"checkpoints.save: step {step} already exists in {checkpoint_dir(workdir)}")
-    saved = manager.save(int(step), args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state),
-        metadata=ocp.args.JsonSave(metadata),
-        data_state=ocp.args.JsonSave({"data_state": data_state})))
-    manager.wait_until_finished()
+  if step in all_steps(workdir):
+    raise ValueError(f"checkpoints.save: step {step} already exists in {checkpoint_dir(workdir)}")
+  needed = _bytes_needed(workdir, state)
+  if _free_bytes(checkpoint_dir(workdir)) < needed:
+    raise _space_error(workdir, step, needed)
+  try:
+    with _manager(workdir, max_to_keep=max_to_keep) as manager, _orbax_operation(_out_of_space):
+      saved = manager.save(int(step), args=ocp.args.Composite(
+          state=ocp.args.StandardSave(state),
+          metadata=ocp.args.JsonSave(metadata),
+          data_state=ocp.args.JsonSave({"data_state": data_state})))
+      manager.wait_until_finished()
+  except Exception as error:  # pylint: disable=broad-except
+    if not _out_of_space(error):
+      raise
+    for partial in glob.glob(os.path.join(checkpoint_dir(workdir), f"{int(step)}.orbax-*")):
+      shutil.rmtree(partial, ignore_errors=True)  # the space it took is free again
+    raise _space_error(workdir, step, needed) from error
   if not saved:
     raise RuntimeError(f"checkpoints.save: orbax declined to save step {step} in "
                        f"{checkpoint_dir(workdir)}")
   return os.path.join(checkpoint_dir(workdir), str(int(step)))
+
+
+def _bytes_needed(workdir: str, state: AgentState) -> int:
+  """What the next checkpoint takes on disk: the latest one's size (the same state structure),
+  else the state's bytes (orbax compresses, so that is an upper bound), plus 1 MiB of JSON."""
+  steps = all_steps(workdir)
+  if steps:
+    directory = os.path.join(checkpoint_dir(workdir), str(steps[-1]))
+    return 2**20 + sum(os.path.getsize(os.path.join(root, name))
+                       for root, _, names in os.walk(directory) for name in names)
+  return 2**20 + sum(int(np.prod(leaf.shape)) * (8 if jax.dtypes.issubdtype(
+      leaf.dtype, jax.dtypes.prng_key) else leaf.dtype.itemsize) for leaf in jax.tree.leaves(state))
+
+
+def _free_bytes(path: str) -> int:
+  while not os.path.exists(path):  # before the first save: the workdir's filesystem
+    path = os.path.dirname(path)
+  return shutil.disk_usage(path).free
+
+
+def _format_bytes(count: float) -> str:
+  if count < 1024:
+    return f"{int(count)} bytes"
+  for unit in ("KiB", "MiB", "GiB", "TiB"):
+    count /= 1024
+    if count < 1024 or unit == "TiB":
+      return f"{count:.1f} {unit}"
+  raise AssertionError("unreachable")
+
+
+def _space_error(workdir: str, step: int, needed: int) -> CheckpointSpaceError:
+  latest = latest_step(workdir)
+  resumes = (f"it resumes from checkpoint {latest}, the newest complete one" if latest is not None
+             else "it starts again from step 0 (no checkpoint was saved)")
+  return CheckpointSpaceError(
+      f"out of disk space: checkpoint {step} needs about {_format_bytes(needed)} in "
+      f"{checkpoint_dir(workdir)}, where {_format_bytes(_free_bytes(checkpoint_dir(workdir)))} "
+      f"are free. Free space there (or move the workdir elsewhere) and re-run the same command: "
+      f"{resumes}")
+
+
+_NO_SPACE = re.compile(r"No space left on device|Disk quota exceeded|os_error_code='(28|122)'")
+
+
+def _out_of_space(error: BaseException | None) -> bool:
+  """Whether `error` or an error it was raised from is ENOSPC (or EDQUOT). Tensorstore reports
+  it as a ValueError whose text carries the OS error, so the text is read too."""
+  seen = set()
+  while error is not None and id(error) not in seen:
+    seen.add(id(error))
+    if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):
+      return True
+    if _NO_SPACE.search(str(error)):
+      return True
+    error = error.__cause__ or error.__context__
+  return False
+
+
+_LAST_ABORTED_CALLBACK = [0.0]  # time.monotonic() of the last callback _ignore_aborted dropped
+
+
+def _ignore_aborted_callbacks() -> None:
+  """From now on, drop the "Event loop is closed" RuntimeErrors of tensorstore callbacks.
+
+  When one write or read of an orbax operation fails, orbax closes its event loop while
+  tensorstore still completes the others; each completion then prints a traceback through
+  sys.unraisablehook, hundreds for a large state, and at interpreter shutdown more of them
+  (`ImportError: sys.meta_path is None`) bury the one error that matters. They carry no
+  information, so once an operation has failed they are dropped (and the hook stays: late
+  completions arrive until the process exits).
+  """
+  previous = sys.unraisablehook
+  if getattr(previous, "drops_aborted_tensorstore_callbacks", False):
+    return
+
+  def hook(unraisable):
+    if (isinstance(unraisable.exc_value, RuntimeError)
+        and str(unraisable.exc_value) == "Event loop is closed"):
+      _LAST_ABORTED_CALLBACK[0] = time.monotonic()
+      return
+    previous(unraisable)
+  hook.drops_aborted_tensorstore_callbacks = True
+  sys.unraisablehook = hook
+
+
+@contextlib.contextmanager
+def _orbax_operation(reported: Callable[[BaseException], bool]) -> Iterator[None]:
+  """Holds back orbax's error log records during an orbax operation. If it fails, waits until
+  tensorstore's aborted reads and writes have drained (no callback for 0.5 s, at most 10 s), so
+  that nothing prints after the caller's error. The records are logged, except for a failure
+  that `reported(error)` says the caller reports itself (orbax's threads log it once each)."""
+  held: list[logging.LogRecord] = []
+
+  def hold_errors(record: logging.LogRecord) -> bool:
+    if record.levelno >= logging.ERROR:
+      held.append(record)
+      return False
+    return True
+
+  logger = logging.getLogger("absl")  # orbax logs through absl
+  logger.addFilter(hold_errors)
+  try:
+    yield
+  except Exception as error:
+    _ignore_aborted_callbacks()
+    _LAST_ABORTED_CALLBACK[0] = deadline = time.monotonic()
+    while time.monotonic() < min(deadline + 10.0, _LAST_ABORTED_CALLBACK[0] + 0.5):
+      time.sleep(0.05)
+    if reported(error):
+      held.clear()
+    raise
+  finally:
+    logger.removeFilter(hold_errors)
+    for record in held:
+      logger.handle(record)
 
 
 def _resolve_step(workdir: str, step: int | None) -> int:
@@ -160,12 +330,35 @@ def _resolve_step(workdir: str, step: int | None) -> int:
   return step
 
 
+# What reading a damaged checkpoint raises: tensorstore's DATA_LOSS, OUT_OF_RANGE or NOT_FOUND
+# (ValueError), truncated JSON (json.JSONDecodeError, a ValueError), a missing item (KeyError) or
+# file (OSError).
+_READ_ERRORS = (ValueError, KeyError, OSError)
+
+
 def restore_metadata(workdir: str, step: int | None = None) -> dict:
-  """Only the metadata of checkpoint `step` (default: the latest); cheap, no arrays are read."""
+  """Only the metadata of checkpoint `step` (default: the latest); cheap, no arrays are read.
+  Raises DamagedCheckpointError when it cannot be read."""
   step = _resolve_step(workdir, step)
   with _manager(workdir, for_reading=True) as manager:
-    restored = manager.restore(step, args=ocp.args.Composite(metadata=ocp.args.JsonRestore()))
-  return dict(restored.metadata)
+    try:
+      restored = manager.restore(step, args=ocp.args.Composite(metadata=ocp.args.JsonRestore()))
+      return dict(restored.metadata)
+    except _READ_ERRORS as error:
+      raise DamagedCheckpointError(workdir, step, error) from error
+
+
+def move_aside(workdir: str, step: int) -> str:
+  """Renames the damaged checkpoint `step` to checkpoints/damaged_<step> (damaged_<step>_<n> if
+  that exists), out of the steps orbax lists but kept for inspection; returns the new path."""
+  directory = checkpoint_dir(workdir)
+  target = os.path.join(directory, f"{DAMAGED_PREFIX}{step}")
+  suffix = 1
+  while os.path.exists(target):
+    target = os.path.join(directory, f"{DAMAGED_PREFIX}{step}_{suffix}")
+    suffix += 1
+  os.rename(os.path.join(directory, str(int(step))), target)
+  return target
 
 
 def example_batch(agent_config, *, vocab_size: int, image_size: int, batch_size: int = 2) -> Batch:
@@ -220,7 +413,8 @@ def restore(workdir: str, state_template=None, *, step: int | None = None,
     straight onto a device mesh.
   Returns (state, metadata, data_state); data_state is None when the run saved none.
   Raises FileNotFoundError when there is no such checkpoint, ValueError when its state does not
-  match the template (the message names the differing leaves).
+  match the template (the message names the differing arrays), DamagedCheckpointError when its
+  files cannot be read.
   """
   step = _resolve_step(workdir, step)
   metadata = restore_metadata(workdir, step)
@@ -229,14 +423,63 @@ def restore(workdir: str, state_template=None, *, step: int | None = None,
                                     vocab_size=len(metadata["vocab"]["names"]),
                                     image_size=int(metadata["image_size"]))
   target = _restore_target(state_template, shardings)
-  with _manager(workdir, for_reading=True) as manager:
+  differences = _state_differences(workdir, step, target)
+  if differences:
+    raise ValueError(f"checkpoint {step} in {checkpoint_dir(workdir)} does not match the state "
+                     f"template (was it written by another agent config?): {len(differences)} "
+                     f"array(s) differ: " + "; ".join(differences[:5]))
+  # The stored structure fits the template (or cannot be read): whatever fails now is the files.
+  with _manager(workdir, for_reading=True) as manager, _orbax_operation(
+      lambda error: isinstance(error, DamagedCheckpointError)):
     try:
       restored = manager.restore(step, args=ocp.args.Composite(
           state=ocp.args.StandardRestore(target), data_state=ocp.args.JsonRestore()))
-    except ValueError as error:
-      raise ValueError(f"checkpoint {step} in {checkpoint_dir(workdir)} does not match the state "
-                       f"template (was it written by another agent config?): {error}") from error
+    except _READ_ERRORS as error:
+      raise DamagedCheckpointError(workdir, step, error) from error
   return restored.state, metadata, restored.data_state["data_state"]
+
+
+def _leaf_name(path) -> str:
+  """A pytree path as orbax names the stored arrays: "opt_states.critic.0.mu.dense0.kernel"."""
+  parts = []
+  for entry in path:
+    for field in ("key", "name", "idx"):  # DictKey / FlattenedIndexKey, GetAttrKey, SequenceKey
+      if hasattr(entry, field):
+        parts.append(str(getattr(entry, field)))
+        break
+  return ".".join(parts)
+
+
+def _state_differences(workdir: str, step: int, target) -> list[str]:
+  """The arrays in which the stored state of checkpoint `step` and `target` differ in name or
+  shape (typed PRNG keys compare as their key data, which is what orbax stores). Empty when
+  orbax cannot read the stored shapes (it reads them from the array files, so damaged files
+  hide them): then the restore itself tells."""
+  path = os.path.join(checkpoint_dir(workdir), str(int(step)), "state")
+  try:
+    with ocp.StandardCheckpointer() as checkpointer:
+      stored_tree = checkpointer.metadata(path).item_metadata
+  except _READ_ERRORS:
+    return []
+  if stored_tree is None:
+    return []
+  stored = {_leaf_name(leaf_path): tuple(leaf.shape)
+            for leaf_path, leaf in jax.tree_util.tree_leaves_with_path(stored_tree)}
+  wanted = {}
+  for leaf_path, leaf in jax.tree_util.tree_leaves_with_path(target):
+    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+      leaf = jax.eval_shape(jax.random.key_data, leaf)
+    wanted[_leaf_name(leaf_path)] = tuple(leaf.shape)
+  differences = []
+  for name in sorted(set(stored) | set(wanted), key=lambda name: (name.split(".")[0] != "params",
+                                                                   name)):
+    if name not in stored:
+      differences.append(f"{name}: absent from the checkpoint")
+    elif name not in wanted:
+      differences.append(f"{name}: in the checkpoint only")
+    elif stored[name] != wanted[name]:
+      differences.append(f"{name}: shape {wanted[name]} here, {stored[name]} in the checkpoint")
+  return differences
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:

@@ -93,6 +93,15 @@ def jitted_update(agent, config, donate: bool = False, long_run: bool = False):
   return _COMPILED[key]
 
 
+def truncate_arrays(checkpoint: str) -> None:
+  """Cuts every array file of a checkpoint's state in half, as a crashed disk or copy would."""
+  for root, _, names in os.walk(os.path.join(checkpoint, "state")):
+    if os.path.basename(root) == "d":  # OCDBT's data files
+      for name in names:
+        path = os.path.join(root, name)
+        os.truncate(path, os.path.getsize(path) // 2)
+
+
 @pytest.fixture(scope="session")
 def batch():
   return random_batch()

@@ -1,18 +1,21 @@
-"""Checkpoints: exact round trips, atomicity, retention and refusal of incompatible runs."""
+"""Checkpoints: exact round trips, atomicity, retention, refusal of incompatible runs, damaged
+checkpoints and full disks."""
 
+import logging
 import os
 import shutil
 
 import jax
 import ml_collections
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from ptr_jax import checkpoints, resume
 from ptr_jax.agents import cql
 from ptr_jax.data import TaskVocabulary, resize_frames
 from ptr_jax.types import ActionBounds
-from tests.conftest import IMAGE_SIZE, tiny_cql_config
+from tests.conftest import IMAGE_SIZE, tiny_cql_config, truncate_arrays
 
 VOCAB = TaskVocabulary.build(["open the drawer", "put the spoon in the pot"], num_placeholders=1)
 # A numpy PCG64 state holds 128-bit integers; JSON must carry them exactly.
@@ -173,3 +176,70 @@ def test_load_policy_maps_raw_observations_to_raw_actions(tmp_path, config, stat
   np.testing.assert_allclose(actions, bounds.unnormalize(np.asarray(expected)), atol=1e-6)
   with pytest.raises(ValueError, match="unknown task 'sort the bins'"):
     policy(images, states, "sort the bins")
+
+
+def test_a_damaged_checkpoint_is_reported_as_damaged_not_as_a_mismatch(tmp_path, state, metadata):
+  for step in (2, 4):
+    checkpoints.save(tmp_path, state, step=step, metadata=metadata, data_state=None)
+  directory = checkpoints.checkpoint_dir(tmp_path)
+  truncate_arrays(os.path.join(directory, "4"))
+  with pytest.raises(checkpoints.DamagedCheckpointError,
+                     match=r"checkpoint 4 in .*checkpoints is damaged: its files cannot be read"):
+    checkpoints.restore(tmp_path, state, step=4)
+  with open(os.path.join(directory, "2", "metadata", "metadata"), "r+b") as file:
+    file.truncate(20)  # the JSON metadata cut short
+  with pytest.raises(checkpoints.DamagedCheckpointError, match=r"checkpoint 2 .*\(JSONDecodeError"):
+    checkpoints.restore_metadata(tmp_path, 2)
+
+  # A state of another config is still a mismatch, naming the arrays, not damage.
+  checkpoints.save(tmp_path, state, step=6, metadata=metadata, data_state=None)
+  other = checkpoints.abstract_state(tiny_cql_config(**{"critic.hidden_dims": (32, 16)}),
+                                     vocab_size=VOCAB.size, image_size=IMAGE_SIZE)
+  with pytest.raises(ValueError, match=r"does not match the state template .*: 12 array\(s\) "
+                                       r"differ: params\.critic\.critic_head\.dense1\.bias: shape "
+                                       r"\(2, 16\) here, \(2, 32\) in the checkpoint"):
+    checkpoints.restore(tmp_path, other, step=6)
+
+  assert checkpoints.move_aside(tmp_path, 4) == os.path.join(directory, "damaged_4")
+  assert checkpoints.all_steps(tmp_path) == [2, 6]  # orbax no longer lists it
+  assert os.path.isdir(os.path.join(directory, "damaged_4"))
+
+
+def test_save_refuses_a_checkpoint_the_disk_has_no_room_for(tmp_path, state, metadata,
+                                                              monkeypatch):
+  checkpoints.save(tmp_path, state, step=2, metadata=metadata, data_state=None)
+  real_usage = shutil.disk_usage
+  monkeypatch.setattr(shutil, "disk_usage",
+                      lambda path: real_usage(path)._replace(free=1000))
+  with pytest.raises(checkpoints.CheckpointSpaceError,
+                     match=r"out of disk space: checkpoint 4 needs about [0-9.]+ MiB in "
+                           r".*checkpoints, where 1000 bytes are free\. .* re-run the same "
+                           r"command: it resumes from checkpoint 2"):
+    checkpoints.save(tmp_path, state, step=4, metadata=metadata, data_state=None)
+  assert os.listdir(checkpoints.checkpoint_dir(tmp_path)) == ["2"]  # nothing was written
+
+
+def test_a_disk_that_fills_during_a_save_is_reported_once(tmp_path, state, metadata, monkeypatch,
+                                                          caplog):
+  """What orbax does when the disk fills mid-save (seen on a 4 MiB tmpfs): each of its threads
+  logs the tensorstore error, then the save raises it as a ValueError, leaving its temporary
+  directory behind."""
+  checkpoints.save(tmp_path, state, step=2, metadata=metadata, data_state=None)
+  tensorstore_error = ('RESOURCE_EXHAUSTED: Error writing "params.critic.kernel/0.0" in OCDBT '
+                       'database: Failed to write 251987 bytes to file 19: No space left on '
+                       "device [os_error_code='28']")
+
+  def full_disk_save(manager, step, args):
+    del args
+    os.makedirs(os.path.join(str(manager.directory), f"{step}.orbax-checkpoint-tmp", "state"))
+    for thread in ("array_type_handler", "write_metadata_after_commits"):
+      logging.getLogger("absl").error("[thread=%s] raised an exception: %s", thread,
+                                      tensorstore_error)
+    raise ValueError(tensorstore_error)
+
+  monkeypatch.setattr(ocp.CheckpointManager, "save", full_disk_save)
+  with caplog.at_level(logging.ERROR), pytest.raises(
+      checkpoints.CheckpointSpaceError, match="out of disk space: checkpoint 4 needs about"):
+    checkpoints.save(tmp_path, state, step=4, metadata=metadata, data_state=None)
+  assert not [record for record in caplog.records if "No space left" in record.getMessage()]
+  assert os.listdir(checkpoints.checkpoint_dir(tmp_path)) == ["2"]  # the partial save removed
