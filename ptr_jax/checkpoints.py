@@ -495,6 +495,8 @@ def config_differences(here: Mapping, stored: Mapping, ignore: Iterable[str] = (
   """Dotted keys whose values differ between two JSON config dicts, formatted for a message.
 
   ignore: dotted keys (or prefixes ending in ".") that may differ.
+  A key that only `here` has, set to None, matches: an optional field (a placeholder) added to
+  the configs after the checkpoint was written is unset there, as the older code behaved.
   """
   ignore = tuple(ignore)
   flat_here, flat_stored = _flatten(here), _flatten(stored)
@@ -504,7 +506,7 @@ def config_differences(here: Mapping, stored: Mapping, ignore: Iterable[str] = (
       continue
     missing = "<absent>"
     mine, theirs = flat_here.get(key, missing), flat_stored.get(key, missing)
-    if mine != theirs:
+    if mine != theirs and not (mine is None and theirs is missing):
       differences.append(f"{key}: {mine!r} here, {theirs!r} in the checkpoint")
   return differences
 

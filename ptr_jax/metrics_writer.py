@@ -42,7 +42,8 @@ JSONL_FILE = "metrics.jsonl"  # the JSONL log's name inside a phase workdir
 
 class JsonlWriter:
   """One line per write: {"step": s, "time": unix seconds, <metric>: value, ...}; appends, so
-  a resumed run continues the same file."""
+  a resumed run continues the same file (after `drop_rows_after` removed the rows past the step
+  it resumed from)."""
 
   def __init__(self, path: str):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -57,6 +58,34 @@ class JsonlWriter:
 
   def close(self) -> None:
     self._file.close()
+
+
+def drop_rows_after(path: str, step: int) -> int:
+  """Removes the rows of the JSONL log at `path` whose step is past `step`, and returns how
+  many: a run resumed from checkpoint `step` logs those steps again, and a run cut between two
+  checkpoints had logged them already. A missing file drops nothing.
+
+  The file is rewritten in place (truncated, not replaced), so that a JsonlWriter that has it
+  open in append mode keeps writing to it.
+  """
+  if not os.path.exists(path):
+    return 0
+
+  def row_step(line: str) -> int | None:  # None: a line cut short by a killed run
+    try:
+      return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+      return None
+
+  with open(path, "r+", encoding="utf-8") as file:
+    rows = [line for line in file.readlines() if line.strip()]
+    kept = [line for line in rows if (row := row_step(line)) is not None and row <= step]
+    if len(kept) == len(rows):
+      return 0
+    file.seek(0)
+    file.writelines(line if line.endswith("\n") else line + "\n" for line in kept)
+    file.truncate()
+  return len(rows) - len(kept)
 
 
 def read_jsonl(path: str) -> list[dict]:

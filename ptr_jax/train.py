@@ -218,11 +218,10 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   vmapped = len(runs) > 1
   if vmapped:
     _check_seed_runs(runs, phase)
+  for run in runs:  # bad step counts and sizes, an unfinished pre-training: before any work
+    resume.preflight(run.config, run.workdir, phase, run.init_workdir)
   config = runs[0].config
   phase_config = config[phase]
-  for key in ("log_every", "checkpoint_every", "batch_size"):
-    if phase_config[key] < 1:
-      raise ValueError(f"config.{phase}.{key} must be >= 1, got {phase_config[key]}")
   mesh = parallel.mesh_from_config(config.get("mesh"))
   if mesh is not None and phase_config.batch_size % mesh.size:
     raise ValueError(f"config.{phase}.batch_size={phase_config.batch_size} is not divisible by "
@@ -339,11 +338,12 @@ def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
       if needed and not config.data[f"{role}_path"]:
         raise ValueError(f"config.data.{role}_path is required: phase {phase!r} draws {role} "
                          f"data (tau={tau}); set it with --config.data.{role}_path=...")
-    data, _ = experiment_data(config, phase, loaded=loaded)
     run_dir = phase_workdir(workdir, phase)
     init_workdir = None
     if phase == "finetune":
       init_workdir = config.finetune.get("init_workdir") or phase_workdir(workdir, "pretrain")
+    resume.preflight(config, run_dir, phase, init_workdir)  # before the data are read
+    data, _ = experiment_data(config, phase, loaded=loaded)
     frozen_agent = None
     if config.agent.kind == "bc" and config.agent.awbc.enabled:
       frozen_agent = frozen_awbc_agent(config, data)

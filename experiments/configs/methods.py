@@ -111,6 +111,8 @@ def experiment_config(method: str, *, cql_agent: ml_collections.ConfigDict, arch
   config.finetune.enabled = two_phase
   # Another run's phase workdir to fine-tune from (default: <workdir>/pretrain).
   config.finetune.init_workdir = ml_collections.config_dict.placeholder(str)
+  # The checkpoint step of that run to fine-tune from (default: its latest, which must end it).
+  config.finetune.init_step = ml_collections.config_dict.placeholder(int)
   config.awbc_workdir = ml_collections.config_dict.placeholder(str)  # AW-BC: <PTR run>/finetune
   # Checkpoint selection (ptr_jax.selection): CQL runs by their Q curves on the held-out target
   # demos; BC runs by their held-out action MSE (the paper's App. D) or "last".

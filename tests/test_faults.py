@@ -1,0 +1,146 @@
+"""Faults and bad input (issue 50): phases that know their state, damaged checkpoints and
+metrics rows after a resume. The tiny CQL agent of test_train, compiled once."""
+
+import logging
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from ptr_jax import checkpoints, metrics_writer, train
+from tests.conftest import truncate_arrays
+from tests.test_train import experiment_config, make_data, params_of
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+  """A finished 6-step pre-training run with its metrics log, as test_train's."""
+  workdir = str(tmp_path_factory.mktemp("pretrain"))
+  writer = metrics_writer.make_writer(workdir, tensorboard=False)
+  result = train.train(experiment_config(), workdir, data=make_data(), writer=writer,
+                       progress=False)
+  writer.close()
+  return result
+
+
+def copy_run(source: str, destination) -> str:
+  shutil.copytree(source, destination)
+  return str(destination)
+
+
+def test_finetuning_refuses_an_unfinished_pretraining_unless_given_a_step(tmp_path, pretrained):
+  unfinished = copy_run(pretrained.workdir, tmp_path / "pretrain")  # as if stopped at step 4
+  shutil.rmtree(os.path.join(checkpoints.checkpoint_dir(unfinished), "6"))
+  config = experiment_config()
+  with pytest.raises(ValueError, match=r"needs a finished pretrain run, .* its latest checkpoint "
+                                       r"is step 4, its config ends it at step 6 \(config\."
+                                       r"pretrain\.num_steps=6\).*--config\.finetune\.init_step=N "
+                                       r"\(its checkpoints: \[2, 4\]\)"):
+    train.train(config, str(tmp_path / "a"), data=make_data(), phase="finetune",
+                init_workdir=unfinished, progress=False)
+  config.finetune.init_step = 5
+  with pytest.raises(ValueError, match=r"init_step=5: .* no checkpoint at that step; its "
+                                       r"checkpoints: \[2, 4\]"):
+    train.train(config, str(tmp_path / "b"), data=make_data(), phase="finetune",
+                init_workdir=unfinished, progress=False)
+  for refused in ("a", "b"):  # refused before any work: no state, no checkpoint
+    assert not os.path.exists(tmp_path / refused / checkpoints.CHECKPOINT_SUBDIR)
+  config.finetune.init_step = 2  # asked for explicitly: not the latest, and not the end
+  result = train.train(config, str(tmp_path / "c"), data=make_data(), phase="finetune",
+                       init_workdir=unfinished, progress=False)
+  assert result.step == 4 and checkpoints.restore_metadata(result.workdir)["init"]["step"] == 2
+
+
+@pytest.mark.parametrize("phase, key, value, message", [
+    ("pretrain", "num_steps", 0, r"config\.pretrain\.num_steps must be >= 1, got 0 \(a phase "
+                                 r"of no steps trains and saves nothing\)"),
+    ("pretrain", "checkpoint_every", -2, r"config\.pretrain\.checkpoint_every must be >= 1"),
+    ("pretrain", "max_to_keep", -1, r"config\.pretrain\.max_to_keep must be >= 0"),
+    ("pretrain", "tau", 1.5, r"config\.pretrain\.tau must be in \[0, 1\]"),
+    ("finetune", "batch_size", 1, r"config\.finetune\.batch_size=1 with tau=0\.5 gives "
+                                  r"floor\(1 x 0\.5\) = 0 prior rows"),
+    ("finetune", "init_step", -1, r"config\.finetune\.init_step must be a checkpoint step"),
+], ids=["no_steps", "negative_interval", "negative_max_to_keep", "tau", "no_prior_rows",
+        "negative_init_step"])
+def test_step_counts_and_sizes_are_refused_before_any_work(tmp_path, phase, key, value,
+                                                           message):
+  config = experiment_config()
+  config[phase][key] = value
+  with pytest.raises(ValueError, match=message):
+    train.train(config, str(tmp_path / "run"), data=make_data(), phase=phase,
+                init_workdir=str(tmp_path / "none"), progress=False)
+  assert not os.path.exists(tmp_path / "run" / checkpoints.CHECKPOINT_SUBDIR)
+
+
+def test_a_damaged_latest_checkpoint_is_moved_aside_and_the_run_resumes_before_it(
+    tmp_path, pretrained, caplog):
+  workdir = copy_run(pretrained.workdir, tmp_path / "run")
+  truncate_arrays(os.path.join(checkpoints.checkpoint_dir(workdir), "6"))
+  with caplog.at_level(logging.WARNING):
+    resumed = train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
+                          progress=False)
+  warnings = "\n".join(record.getMessage() for record in caplog.records)
+  assert "checkpoint 6 in" in warnings and "is damaged: its files cannot be read" in warnings
+  assert "moved it to " + os.path.join(checkpoints.checkpoint_dir(workdir), "damaged_6") in warnings
+  assert "resuming from step 4, the newest intact checkpoint" in warnings
+  assert "does not match the state template" not in warnings
+  assert checkpoints.all_steps(workdir) == [2, 4, 6]  # step 6 trained and saved again
+  for mine, theirs in zip(params_of(resumed.state), params_of(pretrained.state)):
+    np.testing.assert_array_equal(mine, theirs)  # the damage cost one interval, nothing else
+
+  # Every checkpoint damaged: nothing is moved (that would rather be a library change), and the
+  # message says how to start again.
+  for step in (2, 4, 6):
+    truncate_arrays(os.path.join(checkpoints.checkpoint_dir(workdir), str(step)))
+  with pytest.raises(checkpoints.DamagedCheckpointError,
+                     match=r"checkpoint 6 .* is damaged.*No checkpoint of that run can be read "
+                           r"\(steps \[2, 4, 6\]\)\. If their files are damaged, move them aside"):
+    train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
+                progress=False)
+  assert checkpoints.all_steps(workdir) == [2, 4, 6]
+
+
+class LogThenKill(metrics_writer.JsonlWriter):
+  """Writes the row of `step`, then 'kills' the run before that step's checkpoint is saved."""
+
+  def __init__(self, path: str, step: int):
+    super().__init__(path)
+    self.step = step
+
+  def write(self, step, metrics):
+    super().write(step, metrics)
+    if step == self.step:
+      raise KeyboardInterrupt(f"killed at step {step}")
+
+
+def test_a_resumed_run_logs_every_step_once(tmp_path):
+  workdir = str(tmp_path)
+  path = os.path.join(workdir, metrics_writer.JSONL_FILE)
+  writer = LogThenKill(path, step=4)
+  with pytest.raises(KeyboardInterrupt):
+    train.train(experiment_config(), workdir, data=make_data(), writer=writer, progress=False)
+  writer.close()
+  assert checkpoints.latest_step(workdir) == 2
+  assert [row["step"] for row in metrics_writer.read_jsonl(path)] == [2, 4]
+  writer = metrics_writer.make_writer(workdir, tensorboard=False)
+  train.train(experiment_config(), workdir, data=make_data(), writer=writer, progress=False)
+  writer.close()
+  assert [row["step"] for row in metrics_writer.read_jsonl(path)] == [2, 4, 6]
+
+
+def test_drop_rows_after_keeps_rows_up_to_the_step_and_skips_a_cut_line(tmp_path):
+  path = str(tmp_path / metrics_writer.JSONL_FILE)
+  writer = metrics_writer.JsonlWriter(path)
+  for step in (2, 4, 6):
+    writer.write(step, {"train/loss": float(step)})
+  # A row cut short by a kill.  pylint: disable-next=protected-access
+  writer._file.write('{"step": 8, "train/lo')
+  writer._file.flush()  # pylint: disable=protected-access
+  assert metrics_writer.drop_rows_after(path, 4) == 2
+  writer.write(6, {"train/loss": 6.5})  # the open writer appends after the kept rows
+  writer.close()
+  assert [(row["step"], row["train/loss"]) for row in metrics_writer.read_jsonl(path)] == [
+      (2, 2.0), (4, 4.0), (6, 6.5)]
+  assert metrics_writer.drop_rows_after(path, 6) == 0
+  assert metrics_writer.drop_rows_after(str(tmp_path / "absent.jsonl"), 0) == 0
