@@ -63,7 +63,7 @@ import numpy as np
 import tqdm
 from jax.sharding import Mesh
 
-from ptr_jax import checkpoints, host_shares, metrics_writer, parallel, resume
+from ptr_jax import checkpoints, host_shares, metrics_writer, parallel, resume, workdir_lock
 from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState, stack_trees
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule
@@ -201,6 +201,7 @@ def _check_seed_runs(runs: Sequence[SeedRun], phase: str) -> None:
     raise ValueError("train_seeds: several seeds run on one device; set config.mesh.num_devices=1")
 
 
+@workdir_lock.holding(lambda runs, **_: [run.workdir for run in runs])
 def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                 progress: bool = True) -> list[TrainResult]:
   """`train` for several runs that differ only in config.seed (and so in parameters and data
@@ -321,6 +322,8 @@ def run(config, workdir: str, phase: str, *, writer: MetricsWriter | None = None
   return run_seeds([config], [workdir], phase, writers=[writer], progress=progress)[0]
 
 
+@workdir_lock.holding(lambda configs, workdirs, phase, **_: [phase_workdir(workdir, phase)
+                                                            for workdir in workdirs])
 def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
               writers: Sequence[MetricsWriter | None] | None = None,
               progress: bool = True) -> list[TrainResult]:

@@ -1,14 +1,18 @@
-"""Faults and bad input (issue 50): phases that know their state, damaged checkpoints and
-metrics rows after a resume. The tiny CQL agent of test_train, compiled once."""
+"""Faults and bad input (issue 50): phases that know their state, damaged checkpoints, locked
+workdirs and metrics rows after a resume. The tiny CQL agent of test_train, compiled once."""
 
+import json
 import logging
 import os
 import shutil
+import socket
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints, metrics_writer, train
+from ptr_jax import checkpoints, metrics_writer, train, workdir_lock
 from tests.conftest import truncate_arrays
 from tests.test_train import experiment_config, make_data, params_of
 
@@ -144,3 +148,44 @@ def test_drop_rows_after_keeps_rows_up_to_the_step_and_skips_a_cut_line(tmp_path
       (2, 2.0), (4, 4.0), (6, 6.5)]
   assert metrics_writer.drop_rows_after(path, 6) == 0
   assert metrics_writer.drop_rows_after(str(tmp_path / "absent.jsonl"), 0) == 0
+
+
+def write_lock(workdir, **holder) -> str:
+  path = workdir_lock.lock_path(str(workdir))
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path, "w", encoding="utf-8") as file:
+    json.dump({"host": socket.gethostname(), "started": "2026-12-24T09:00:00+00:00",
+               "command": "python -m launch.pretrain --workdir=runs/x", **holder}, file)
+  return path
+
+
+def test_a_workdir_is_locked_by_the_run_that_uses_it(tmp_path, caplog):
+  holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+  try:
+    path = write_lock(tmp_path / "run", pid=holder.pid)
+    with pytest.raises(workdir_lock.WorkdirLockedError,
+                       match=rf"run is in use by another run \(pid {holder.pid} on host "
+                             rf"{socket.gethostname()}, started 2026-12-24T09:00:00\+00:00: "
+                             r"python -m launch\.pretrain --workdir=runs/x\)\. Wait for it"):
+      train.train(experiment_config(), str(tmp_path / "run"), data=make_data(), progress=False)
+    assert json.load(open(path, encoding="utf-8"))["pid"] == holder.pid  # left as it was
+    assert not os.path.exists(tmp_path / "run" / checkpoints.CHECKPOINT_SUBDIR)
+  finally:
+    holder.kill()
+    holder.wait()
+
+  # The holder is gone: its lock is stale and taken over, with a log line.
+  with caplog.at_level(logging.WARNING), workdir_lock.hold([str(tmp_path / "run")]):
+    assert json.load(open(path, encoding="utf-8"))["pid"] == os.getpid()
+    with workdir_lock.hold([str(tmp_path / "run")]):  # re-entrant: run_seeds, then train_seeds
+      pass
+    assert os.path.exists(path)
+  assert not os.path.exists(path)  # released
+  assert f"taking over the stale lock of pid {holder.pid}" in caplog.text
+
+  # Another host's lock cannot be checked from here: refused, with the command that removes it.
+  path = write_lock(tmp_path / "other", host="elsewhere", pid=holder.pid)
+  with pytest.raises(workdir_lock.WorkdirLockedError,
+                     match=rf"on another host\), delete the lock: rm {path}"):
+    with workdir_lock.hold([str(tmp_path / "other")]):
+      pass
