@@ -41,6 +41,7 @@ The measures are `selection_measures`', the figures `selection_plots`'.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from typing import Sequence
@@ -53,6 +54,7 @@ from ptr_jax.data.vocab import TaskVocabulary
 from ptr_jax.selection_measures import (CRITIC_SHARES, Q_MEASURES, CheckpointScore, Heldout,
                                         critic_shares, selection_score, squared_errors)
 from ptr_jax.selection_plots import plot_action_mse, plot_actions, plot_q_curves
+from ptr_jax.data.memory import InMemoryDataset
 from ptr_jax.training_data import load_datasets, with_vocabulary
 from ptr_jax.types import Batch
 from ptr_jax.workdirs import last_phase_workdir
@@ -147,16 +149,51 @@ def write_selection(out_dir: str, scores: Sequence[CheckpointScore], best: Check
   return record
 
 
+def episode_digests(dataset: InMemoryDataset) -> list[str]:
+  """One sha256 per episode of its states and actions: what identifies a demonstration.
+
+  Not its key (file_path#episode_id): the simulator names episodes by dataset and position, so
+  the held-out demos that `launch.generate_data --seed=1` writes carry the very keys of the
+  training demos (seed 0) while being other demonstrations.
+  """
+  starts = dataset.episode_starts
+  return [hashlib.sha256(np.ascontiguousarray(dataset.states[start:end]).tobytes() +
+                         np.ascontiguousarray(dataset.actions[start:end]).tobytes()).hexdigest()
+          for start, end in zip(starts[:-1], starts[1:])]
+
+
+def check_heldout_disjoint(heldout: InMemoryDataset, target: InMemoryDataset | None,
+                           data_config) -> None:
+  """Refuses held-out episodes that are also training target episodes (same states and
+  actions), naming how many: scores on demos the checkpoints were trained on select for
+  memorisation, not for the critic the paper looks for."""
+  if target is None:
+    return
+  training = set(episode_digests(target))
+  overlap = sum(digest in training for digest in episode_digests(heldout))
+  if overlap:
+    where = (f"config.data.heldout_path={data_config.get('heldout_path')!r}"
+             if data_config.get("heldout_path") else "the held-out split")
+    raise ValueError(
+        f"{overlap} of the {heldout.num_episodes} held-out episodes ({where}) are also training "
+        f"episodes of config.data.target_path={data_config.target_path!r} (the same states and "
+        "actions): selection would score the checkpoints on data they were trained on. Hold out "
+        "other demos (launch.generate_data --datasets=target with another --seed and "
+        "--out_dir), or set config.data.heldout_path=None and "
+        "config.data.heldout_fraction > 0 to split them off the target data")
+
+
 def heldout_trajectories(config, vocab: TaskVocabulary) -> list[Batch]:
   """The held-out target episodes that `config.data` names, each a Batch of its steps in time
   order with one-hot tasks of `vocab` (a checkpoint's vocabulary); ValueError if it names
-  none."""
-  _, _, heldout = load_datasets(config.data, include_prior=False)
+  none, or names episodes that are also training target episodes (`check_heldout_disjoint`)."""
+  _, target, heldout = load_datasets(config.data, include_prior=False)
   if heldout is None:
     raise ValueError("checkpoint selection needs held-out target episodes: set "
                      "config.data.heldout_path or config.data.heldout_fraction > 0"
                      + ("" if config.agent.kind == "cql" else
                         " (or config.selection.bc_metric='last' for the last checkpoint)"))
+  check_heldout_disjoint(heldout, target, config.data)
   return with_vocabulary(heldout, vocab).trajectories()
 
 

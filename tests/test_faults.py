@@ -1,6 +1,8 @@
 """Faults and bad input (issue 50): phases that know their state, damaged checkpoints, locked
-workdirs and metrics rows after a resume. The tiny CQL agent of test_train, compiled once."""
+workdirs, held-out data that is training data and metrics rows after a resume. The tiny CQL
+agent of test_train, compiled once."""
 
+import dataclasses
 import json
 import logging
 import os
@@ -12,9 +14,10 @@ import sys
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints, metrics_writer, train, workdir_lock
+from ptr_jax import checkpoints, metrics_writer, selection, train, training_data, workdir_lock
 from tests.conftest import truncate_arrays
-from tests.test_train import experiment_config, make_data, params_of
+from tests.test_train import (TARGET_TASK, episodes, experiment_config, make_data, params_of,
+                              sim_experiment_config)
 
 
 @pytest.fixture(scope="module")
@@ -189,3 +192,28 @@ def test_a_workdir_is_locked_by_the_run_that_uses_it(tmp_path, caplog):
                      match=rf"on another host\), delete the lock: rm {path}"):
     with workdir_lock.hold([str(tmp_path / "other")]):
       pass
+
+
+def test_selection_refuses_heldout_episodes_that_are_training_episodes(tmp_path):
+  config, _ = sim_experiment_config(tmp_path)
+  vocab = training_data.experiment_data(config)[0].vocab
+  assert len(selection.heldout_trajectories(config, vocab)) == 2  # other demos: accepted
+  config.data.heldout_path = config.data.target_path  # the target demos themselves
+  with pytest.raises(ValueError, match=r"2 of the 2 held-out episodes \(config\.data\."
+                                       r"heldout_path='.*target\.npz'\) are also training "
+                                       r"episodes of config\.data\.target_path"):
+    selection.heldout_trajectories(config, vocab)
+
+
+def test_heldout_episodes_are_told_apart_by_content_not_by_key(tmp_path):
+  """The simulator's held-out demos (another seed) carry the keys of the training demos."""
+  import envs
+  config, bin_sort = sim_experiment_config(tmp_path)
+  target = episodes([TARGET_TASK] * 2, 10, instruction=bin_sort)  # the training target demos
+  another_demo = dataclasses.replace(target[0], states=target[0].states + 0.01)
+  config.data.heldout_path = str(tmp_path / "same_keys.npz")
+  envs.save_episodes(config.data.heldout_path, [another_demo, target[1]])
+  _, training, heldout = training_data.load_datasets(config.data, include_prior=False)
+  assert heldout.episode_keys == training.episode_keys
+  with pytest.raises(ValueError, match=r"1 of the 2 held-out episodes"):
+    selection.heldout_trajectories(config, training_data.experiment_data(config)[0].vocab)
