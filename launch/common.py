@@ -1,13 +1,73 @@
-"""What every experiment launcher shares: the two flags and the start-up that precedes one call
-into the library (multi-host JAX first, then TensorFlow kept off the GPUs)."""
+"""What every experiment launcher shares: the two flags, the start-up that precedes one call
+into the library (multi-host JAX first, then TensorFlow kept off the GPUs), and `run`, which
+ends every refusal with exit status 1 and one last line that says what to do."""
 
+import functools
 import importlib.util
 import json
+import sys
+import traceback
 
 from absl import app, flags
 from ml_collections import config_flags
 
-from ptr_jax import parallel, train
+from ptr_jax import checkpoints, parallel, train, workdir_lock
+
+_TRACEBACK = flags.DEFINE_bool(
+    "traceback", False, "Also print the Python traceback of a refusal (a bad config, an "
+    "unfinished or damaged run, a full disk, ...) above its message; other errors always print "
+    "theirs.")
+
+# What a launcher refuses with: the message names the value, the path and what to do, so a
+# traceback would only bury it. Any other exception is a bug and keeps its traceback.
+REFUSALS = (ValueError, OSError, train.NonFiniteMetricsError, checkpoints.DamagedCheckpointError,
+            workdir_lock.WorkdirLockedError)
+EXIT_REFUSED, EXIT_ERROR, EXIT_INTERRUPTED = 1, 2, 130
+
+
+def _show_traceback() -> bool:
+  return flags.FLAGS.is_parsed() and _TRACEBACK.value
+
+
+def _exit(message: str, status: int) -> None:
+  """Prints `message` as the last lines on stderr, the first line last (a multi-line message
+  lists its details first, then says what they are), and exits with `status`."""
+  sys.stdout.flush()
+  lines = message.strip().splitlines() or [""]
+  for line in lines[1:]:
+    print(line, file=sys.stderr)
+  summary = lines[0].rstrip(":") + (" (listed above)" if len(lines) > 1 else "")
+  print(f"error: {summary}", file=sys.stderr, flush=True)
+  sys.exit(status)
+
+
+def guarded(main):
+  """`main` with its failures turned into exit statuses: a refusal (`REFUSALS`) exits 1 with
+  its message as the last line (its traceback above it with --traceback), any other error
+  exits 2 with its traceback and a last line naming it, Ctrl-C exits 130."""
+  @functools.wraps(main)
+  def guarded_main(argv):
+    try:
+      return main(argv)
+    except app.UsageError:  # absl prints the usage and exits 1
+      raise
+    except KeyboardInterrupt:
+      _exit("interrupted: re-run the same command to resume from the latest checkpoint",
+            EXIT_INTERRUPTED)
+    except REFUSALS as error:
+      if _show_traceback():
+        traceback.print_exc()
+      _exit(str(error), EXIT_REFUSED)
+    except Exception as error:  # pylint: disable=broad-except
+      traceback.print_exc()
+      _exit(f"unexpected {type(error).__name__} (a bug? the traceback is above): {error}",
+            EXIT_ERROR)
+  return guarded_main
+
+
+def run(main) -> None:
+  """What each launcher's `if __name__ == "__main__"` calls: absl's app.run of `guarded(main)`."""
+  app.run(guarded(main))
 
 
 def hide_gpus_from_tensorflow() -> None:

@@ -10,8 +10,6 @@ its summary (method, suite, seed, step, selection score, success rate).
 
 import json
 
-from absl import app
-
 from launch import common
 from ptr_jax import evaluation
 
@@ -28,4 +26,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  common.run(main)

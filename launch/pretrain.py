@@ -11,8 +11,6 @@ multiples of the device count). Several hosts: the same command on every host wi
 --config.mesh.multi_host=True (jax.distributed is started here, before any other jax call).
 """
 
-from absl import app
-
 from launch import common
 
 _CONFIG, _WORKDIR = common.experiment_flags(
@@ -25,4 +23,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  common.run(main)

@@ -11,7 +11,7 @@ GPU-scale results and their status are in the README.
 from absl import app, flags
 from ml_collections import config_flags
 
-from launch.common import hide_gpus_from_tensorflow
+from launch import common
 from ptr_jax import reproduce
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -23,11 +23,11 @@ _WORKDIR = flags.DEFINE_string("workdir", "runs/quickstart", "Where data, runs a
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  hide_gpus_from_tensorflow()
+  common.hide_gpus_from_tensorflow()
   report = reproduce.quickstart(_CONFIG.value, _WORKDIR.value)
   print(f"wrote {report} (a small-scale run; the GPU-scale results and their status are in "
         "the README)")
 
 
 if __name__ == "__main__":
-  app.run(main)
+  common.run(main)

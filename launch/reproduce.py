@@ -11,7 +11,7 @@ Re-running the same command skips finished method-seeds and resumes interrupted 
 import json
 import math
 
-from absl import app, flags
+from absl import flags
 
 from launch import common
 from ptr_jax import reproduce
@@ -40,4 +40,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  common.run(main)

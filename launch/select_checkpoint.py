@@ -12,8 +12,6 @@ action_mse.png) there; prints the selected step and its score.
 
 import json
 
-from absl import app
-
 from launch import common
 from ptr_jax import selection
 
@@ -30,4 +28,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  common.run(main)

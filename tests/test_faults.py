@@ -1,6 +1,7 @@
 """Faults and bad input (issue 50): phases that know their state, damaged checkpoints, locked
-workdirs, held-out data that is training data and metrics rows after a resume. The tiny CQL
-agent of test_train, compiled once."""
+workdirs, held-out data that is training data, metrics rows after a resume, and launchers that
+end every refusal with exit status 1 and one clear last line. The tiny CQL agent of test_train,
+compiled once."""
 
 import dataclasses
 import json
@@ -13,11 +14,13 @@ import sys
 
 import numpy as np
 import pytest
+from absl import app
 
+from launch import common
 from ptr_jax import checkpoints, metrics_writer, selection, train, training_data, workdir_lock
 from tests.conftest import truncate_arrays
-from tests.test_train import (TARGET_TASK, episodes, experiment_config, make_data, params_of,
-                              sim_experiment_config)
+from tests.test_train import (REPO_ROOT, TARGET_TASK, episodes, experiment_config, make_data,
+                              params_of, sim_experiment_config)
 
 
 @pytest.fixture(scope="module")
@@ -217,3 +220,61 @@ def test_heldout_episodes_are_told_apart_by_content_not_by_key(tmp_path):
   assert heldout.episode_keys == training.episode_keys
   with pytest.raises(ValueError, match=r"1 of the 2 held-out episodes"):
     selection.heldout_trajectories(config, training_data.experiment_data(config)[0].vocab)
+
+
+def run_launcher(*args, timeout=300):
+  return subprocess.run([sys.executable, "-m", *args], cwd=REPO_ROOT, capture_output=True,
+                        text=True, timeout=timeout,
+                        env={**os.environ, "PYTHONPATH": REPO_ROOT, "JAX_PLATFORMS": "cpu"})
+
+
+def test_a_launcher_refusal_exits_1_with_one_clear_last_line(tmp_path):
+  result = run_launcher("launch.pretrain", "--config=experiments/configs/ptr_sim.py:ptr,smoke",
+                        f"--workdir={tmp_path}", "--config.pretrain.num_steps=0")
+  assert result.returncode == common.EXIT_REFUSED, result.stderr[-3000:]
+  assert result.stderr.strip().splitlines()[-1] == (
+      "error: config.pretrain.num_steps must be >= 1, got 0 (a phase of no steps trains and "
+      "saves nothing)")
+  assert "Traceback" not in result.stderr
+
+
+def test_guarded_main_exit_statuses(monkeypatch, capsys):
+  def refuse(argv):
+    raise checkpoints.CheckpointSpaceError("out of disk space: checkpoint 4 needs about 2.4 MiB")
+
+  with pytest.raises(SystemExit) as exit_info:
+    common.guarded(refuse)(["prog"])
+  assert exit_info.value.code == common.EXIT_REFUSED
+  stderr = capsys.readouterr().err
+  assert stderr.splitlines() == ["error: out of disk space: checkpoint 4 needs about 2.4 MiB"]
+
+  monkeypatch.setattr(common, "_show_traceback", lambda: True)  # --traceback
+  with pytest.raises(SystemExit):
+    common.guarded(refuse)(["prog"])
+  stderr = capsys.readouterr().err
+  assert stderr.startswith("Traceback") and stderr.splitlines()[-1].startswith("error: out of")
+
+  def invalid_data(argv):  # a message that lists problems: the list first, the summary last
+    raise ValueError("2 problem(s) in the episodes:\n  - a.npz: NaN state\n  - b.npz: no frames")
+
+  with pytest.raises(SystemExit):
+    common.guarded(invalid_data)(["prog"])
+  assert capsys.readouterr().err.splitlines()[-3:] == [
+      "  - a.npz: NaN state", "  - b.npz: no frames",
+      "error: 2 problem(s) in the episodes (listed above)"]
+
+  def bug(argv):
+    return {}["missing"]
+
+  with pytest.raises(SystemExit) as exit_info:
+    common.guarded(bug)(["prog"])
+  assert exit_info.value.code == common.EXIT_ERROR
+  stderr = capsys.readouterr().err
+  assert "Traceback" in stderr and stderr.splitlines()[-1] == (
+      "error: unexpected KeyError (a bug? the traceback is above): 'missing'")
+
+  def usage(argv):
+    raise app.UsageError("unexpected arguments: ['x']")
+
+  with pytest.raises(app.UsageError):  # absl prints the usage
+    common.guarded(usage)(["prog", "x"])
