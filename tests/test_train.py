@@ -186,14 +186,17 @@ class PoisonedSampler:
 
 
 def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
+  """NaN rewards from step 5 on, mid-run: two checkpoints and a log step after the start, and
+  between two checkpoint steps, so the NaN is caught at step 6 before it could be saved."""
   data = make_data()
-  data = dataclasses.replace(data, prior=PoisonedSampler(data.prior, from_draw=3))
+  data = dataclasses.replace(data, prior=PoisonedSampler(data.prior, from_draw=5))
   with pytest.raises(train.NonFiniteMetricsError,
-                     match=r"train/bellman_loss became non-finite .* at step 3.*train/critic_loss"
-                           r".*last good checkpoint is step 2"):
+                     match=r"train/bellman_loss became non-finite .* at step 5.*train/critic_loss"
+                           r".*last good checkpoint is step 4"):
     train.train(experiment_config(), str(tmp_path), data=data, phase="pretrain", progress=False)
-  assert checkpoints.all_steps(tmp_path) == [2]
-  state, _, _ = checkpoints.restore(tmp_path)
+  assert checkpoints.all_steps(tmp_path) == [2, 4] and checkpoints.latest_step(tmp_path) == 4
+  state, metadata, _ = checkpoints.restore(tmp_path)
+  assert metadata["step"] == int(state.step) == 4
   assert all(np.isfinite(leaf).all() for leaf in jax.tree.leaves(jax.device_get(state.params)))
 
 
