@@ -30,6 +30,7 @@ import contextlib
 import dataclasses
 import errno
 import functools
+import gc
 import glob
 import json
 import logging
@@ -259,21 +260,33 @@ def _out_of_space(error: BaseException | None) -> bool:
   return False
 
 
-_LAST_ABORTED_CALLBACK = [0.0]  # time.monotonic() of the last callback _ignore_aborted dropped
+_LAST_ABORTED_CALLBACK = [0.0]  # time.monotonic() of the last aborted callback dropped
 
 
-def _ignore_aborted_callbacks() -> None:
-  """From now on, drop the "Event loop is closed" RuntimeErrors of tensorstore callbacks.
+def _from_orbax(error: BaseException | None) -> bool:
+  traceback = getattr(error, "__traceback__", None)
+  while traceback is not None:
+    if f"{os.sep}orbax{os.sep}" in traceback.tb_frame.f_code.co_filename:
+      return True
+    traceback = traceback.tb_next
+  return False
 
-  When one write or read of an orbax operation fails, orbax closes its event loop while
-  tensorstore still completes the others; each completion then prints a traceback through
-  sys.unraisablehook, hundreds for a large state, and at interpreter shutdown more of them
-  (`ImportError: sys.meta_path is None`) bury the one error that matters. They carry no
-  information, so once an operation has failed they are dropped (and the hook stays: late
-  completions arrive until the process exits).
+
+def _silence_aborted_orbax_work() -> None:
+  """Drops the echoes of a failed orbax operation, from the first orbax operation on.
+
+  When one write or read fails, orbax closes its event loop while tensorstore still completes
+  the others: each completion prints an "Event loop is closed" traceback through
+  sys.unraisablehook, and each of orbax's other write tasks, when garbage-collected (at the
+  latest at interpreter shutdown), logs "Task exception was never retrieved" (or
+  "_GatheringFuture exception ...") with the same error. For a large state that is hundreds of tracebacks after the one error that matters (a
+  full disk on the GPU table ended in 92, the cause 1,500 lines up). They carry no information
+  the caller's error lacks, and the first ones arrive before orbax raises, so the hooks are
+  installed before the first operation and stay (late ones arrive until the process exits).
+  Nothing else is dropped: other unraisable errors and log records pass on.
   """
   previous = sys.unraisablehook
-  if getattr(previous, "drops_aborted_tensorstore_callbacks", False):
+  if getattr(previous, "drops_aborted_orbax_work", False):
     return
 
   def hook(unraisable):
@@ -282,8 +295,14 @@ def _ignore_aborted_callbacks() -> None:
       _LAST_ABORTED_CALLBACK[0] = time.monotonic()
       return
     previous(unraisable)
-  hook.drops_aborted_tensorstore_callbacks = True
+
+  def unretrieved_orbax_task(record: logging.LogRecord) -> bool:
+    return not ("exception was never retrieved" in record.getMessage()
+                and record.exc_info is not None and _from_orbax(record.exc_info[1]))
+
+  hook.drops_aborted_orbax_work = True
   sys.unraisablehook = hook
+  logging.getLogger("asyncio").addFilter(unretrieved_orbax_task)
 
 
 @contextlib.contextmanager
@@ -292,6 +311,7 @@ def _orbax_operation(reported: Callable[[BaseException], bool]) -> Iterator[None
   tensorstore's aborted reads and writes have drained (no callback for 0.5 s, at most 10 s), so
   that nothing prints after the caller's error. The records are logged, except for a failure
   that `reported(error)` says the caller reports itself (orbax's threads log it once each)."""
+  _silence_aborted_orbax_work()
   held: list[logging.LogRecord] = []
 
   def hold_errors(record: logging.LogRecord) -> bool:
@@ -305,10 +325,10 @@ def _orbax_operation(reported: Callable[[BaseException], bool]) -> Iterator[None
   try:
     yield
   except Exception as error:
-    _ignore_aborted_callbacks()
     _LAST_ABORTED_CALLBACK[0] = deadline = time.monotonic()
     while time.monotonic() < min(deadline + 10.0, _LAST_ABORTED_CALLBACK[0] + 0.5):
       time.sleep(0.05)
+    gc.collect()  # orbax's abandoned tasks: their "never retrieved" logs now, not at exit
     if reported(error):
       held.clear()
     raise
