@@ -19,9 +19,10 @@ _TRACEBACK = flags.DEFINE_bool(
     "theirs.")
 
 # What a launcher refuses with: the message names the value, the path and what to do, so a
-# traceback would only bury it. Any other exception is a bug and keeps its traceback.
-REFUSALS = (ValueError, OSError, train.NonFiniteMetricsError, checkpoints.DamagedCheckpointError,
-            workdir_lock.WorkdirLockedError)
+# traceback would only bury it (ImportError: an optional dependency the config asks for, such as
+# TensorFlow for RLDS data or wandb). Any other exception is a bug and keeps its traceback.
+REFUSALS = (ValueError, OSError, ImportError, train.NonFiniteMetricsError,
+            checkpoints.DamagedCheckpointError, workdir_lock.WorkdirLockedError)
 EXIT_REFUSED, EXIT_ERROR, EXIT_INTERRUPTED = 1, 2, 130
 
 

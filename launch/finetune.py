@@ -4,8 +4,9 @@ r"""Phase 2: fine-tune the pre-trained agent on the prior/target mixture (PTR, B
       [--config.seed=1 --config.finetune.tau=0.7 ...]
 
 Continues the latest checkpoint of <workdir>/pretrain (or of config.finetune.init_workdir) with
-the very same agent and optimiser state, after checking that the config and task vocabulary
-are compatible. Writes <workdir>/finetune/: orbax checkpoints (all kept, for checkpoint
+the very same agent and optimiser state, after checking that pre-training finished and that the
+config and task vocabulary are compatible; --config.finetune.init_step=N starts from checkpoint
+N instead (of a finished or unfinished pre-training). Writes <workdir>/finetune/: orbax checkpoints (all kept, for checkpoint
 selection), metrics.jsonl and TensorBoard events. Re-running the same command resumes from the
 latest fine-tuning checkpoint.
 
