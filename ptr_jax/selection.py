@@ -183,17 +183,20 @@ def check_heldout_disjoint(heldout: InMemoryDataset, target: InMemoryDataset | N
         "config.data.heldout_fraction > 0 to split them off the target data")
 
 
-def heldout_trajectories(config, vocab: TaskVocabulary) -> list[Batch]:
+def heldout_trajectories(config, vocab: TaskVocabulary, *,
+                         allow_training_episodes: bool = False) -> list[Batch]:
   """The held-out target episodes that `config.data` names, each a Batch of its steps in time
   order with one-hot tasks of `vocab` (a checkpoint's vocabulary); ValueError if it names
-  none, or names episodes that are also training target episodes (`check_heldout_disjoint`)."""
+  none, or names episodes that are also training target episodes (`check_heldout_disjoint`),
+  unless allow_training_episodes (diagnostics that read the training demos on purpose)."""
   _, target, heldout = load_datasets(config.data, include_prior=False)
   if heldout is None:
     raise ValueError("checkpoint selection needs held-out target episodes: set "
                      "config.data.heldout_path or config.data.heldout_fraction > 0"
                      + ("" if config.agent.kind == "cql" else
                         " (or config.selection.bc_metric='last' for the last checkpoint)"))
-  check_heldout_disjoint(heldout, target, config.data)
+  if not allow_training_episodes:
+    check_heldout_disjoint(heldout, target, config.data)
   return with_vocabulary(heldout, vocab).trajectories()
 
 

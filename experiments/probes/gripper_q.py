@@ -174,7 +174,8 @@ def demos(metadata, which: str = "heldout") -> list:
   if DEMOS[which]:
     with config.unlocked():
       config.data.heldout_path = config.data[DEMOS[which]]
-  trajectories = selection.heldout_trajectories(config, TaskVocabulary.from_dict(metadata["vocab"]))
+  trajectories = selection.heldout_trajectories(config, TaskVocabulary.from_dict(metadata["vocab"]),
+                                                allow_training_episodes=which != "heldout")
   return trajectories[::60][:20] if which == "prior" else trajectories
 
 
