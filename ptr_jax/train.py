@@ -70,7 +70,8 @@ import ml_collections
 import tqdm
 from jax.sharding import Mesh
 
-from ptr_jax import checkpoints, dispatch, host_shares, metrics_writer, parallel, resume
+from ptr_jax import (checkpoints, dispatch, host_shares, metrics_writer, parallel, resume,
+                     workdir_lock)
 from ptr_jax.agents.common import AgentState, stack_trees
 from ptr_jax.data.memory import InMemorySampler
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule
@@ -171,6 +172,7 @@ def _check_seed_runs(runs: Sequence[SeedRun], phase: str) -> None:
     raise ValueError("train_seeds: several seeds run on one device; set config.mesh.num_devices=1")
 
 
+@workdir_lock.holding(lambda runs, **_: [run.workdir for run in runs])
 def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                 progress: bool = True) -> list[TrainResult]:
   """`train` for several runs that differ only in config.seed (and so in parameters and data
@@ -188,17 +190,10 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   vmapped = len(runs) > 1
   if vmapped:
     _check_seed_runs(runs, phase)
+  for run in runs:  # bad step counts and sizes, an unfinished pre-training: before any work
+    resume.preflight(run.config, run.workdir, phase, run.init_workdir)
   config = runs[0].config
   phase_config = config[phase]
-  for key in ("log_every", "checkpoint_every", "batch_size"):
-    if phase_config[key] < 1:
-      raise ValueError(f"config.{phase}.{key} must be >= 1, got {phase_config[key]}")
-  per_dispatch = phase_config.get("updates_per_dispatch", 1)
-  for key in ("log_every", "checkpoint_every"):
-    if per_dispatch < 1 or phase_config[key] % per_dispatch:
-      raise ValueError(f"config.{phase}.updates_per_dispatch={per_dispatch} must be >= 1 and "
-                       f"divide config.{phase}.{key}={phase_config[key]} (log and checkpoint "
-                       "steps end a dispatch)")
   mesh = parallel.mesh_from_config(config.get("mesh"))
   if mesh is not None and phase_config.batch_size % mesh.size:
     raise ValueError(f"config.{phase}.batch_size={phase_config.batch_size} is not divisible by "
@@ -246,6 +241,7 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
         mixer.prior.dataset if mixer.prior is not None else None,
         mixer.target.dataset if mixer.target is not None else None, mesh)
   first_bad_step = dispatch.first_bad_record(names, mesh)
+  per_dispatch = phase_config.get("updates_per_dispatch", 1)  # checked by resume.preflight
   max_to_keep = phase_config.max_to_keep or None
   saver = _Saver(asynchronous=jax.process_count() == 1)
   last_metrics: list[dict[str, float]] = [{} for _ in runs]
@@ -367,6 +363,8 @@ def run(config, workdir: str, phase: str, *, writer: MetricsWriter | None = None
   return run_seeds([config], [workdir], phase, writers=[writer], progress=progress)[0]
 
 
+@workdir_lock.holding(lambda configs, workdirs, phase, **_: [phase_workdir(workdir, phase)
+                                                            for workdir in workdirs])
 def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
               writers: Sequence[MetricsWriter | None] | None = None,
               progress: bool = True) -> list[TrainResult]:
@@ -384,11 +382,12 @@ def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
       if needed and not config.data[f"{role}_path"]:
         raise ValueError(f"config.data.{role}_path is required: phase {phase!r} draws {role} "
                          f"data (tau={tau}); set it with --config.data.{role}_path=...")
-    data, _ = experiment_data(config, phase, loaded=loaded)
     run_dir = phase_workdir(workdir, phase)
     init_workdir = None
     if phase == "finetune":
       init_workdir = config.finetune.get("init_workdir") or phase_workdir(workdir, "pretrain")
+    resume.preflight(config, run_dir, phase, init_workdir)  # before the data are read
+    data, _ = experiment_data(config, phase, loaded=loaded)
     frozen_agent = None
     if config.agent.kind == "bc" and config.agent.awbc.enabled:
       frozen_agent = frozen_awbc_agent(config, data)
