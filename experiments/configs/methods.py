@@ -157,7 +157,7 @@ def uses_prior_data(method: str) -> bool:
 
 
 def data_labels(num_placeholders: int) -> dict:
-  """The data config fields every experiment shares: reward labelling (DESIGN section 2: the
+  """The data config fields every experiment shares: reward labelling (the paper, App. E: the
   last 3 steps of a demo are successes, r' = 11 * r - 1), the action bounds and the target task
   slots."""
   return dict(

@@ -30,7 +30,7 @@ data.action_low / data.action_high (default the WidowX bounds) instead. Episodes
 is_last step (truncated recordings) are kept with their last steps unrewarded and not
 terminal; data.prior_filter.drop_truncated=True leaves them out.
 
-Real-robot hyperparameters (DESIGN section 2): alpha = 10, gamma = 0.96 (30-40-step episodes),
+Real-robot hyperparameters (the paper, App. D-F): alpha = 10, gamma = 0.96 (30-40-step episodes),
 128x128 images, ResNet-34 with GroupNorm and learned spatial embeddings, batch 64, tau = 0.9.
 The prior is streamed by the tf.data pipeline (data.stream_prior; holding bridge in memory at
 128x128 would take ~2.2M x 48 KiB = 100 GiB); a resumed run reshuffles the prior stream (exact
