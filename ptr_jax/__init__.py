@@ -4,7 +4,7 @@
     policy = ptr_jax.load_policy("runs/quickstart/ptr/seed_0/finetune")  # latest checkpoint
     actions = policy(images, states, "put the spoon in the pot")           # raw robot actions
 
-`load_policy` and `Policy` are `ptr_jax.checkpoints.load_policy` / `.Policy`, imported on first
+`load_policy` and `Policy` are `ptr_jax.policy.load_policy` / `.Policy`, imported on first
 use (PEP 562): `import ptr_jax.data` must stay free of JAX, and every submodule import runs this
 file first, so nothing heavy may be imported here eagerly. Nothing here imports TensorFlow.
 """
@@ -12,7 +12,7 @@ file first, so nothing heavy may be imported here eagerly. Nothing here imports 
 import importlib
 
 # public name -> the module that defines it
-_LAZY_EXPORTS = {"load_policy": "ptr_jax.checkpoints", "Policy": "ptr_jax.checkpoints"}
+_LAZY_EXPORTS = {"load_policy": "ptr_jax.policy", "Policy": "ptr_jax.policy"}
 
 __all__ = sorted(_LAZY_EXPORTS)
 

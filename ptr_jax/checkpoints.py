@@ -19,39 +19,27 @@ template still raises ValueError naming the leaves, since that is a config or co
 
     checkpoints.save(workdir, state, step=100, metadata=meta, data_state=mixer.get_state())
     state, meta, data_state = checkpoints.restore(workdir)   # latest step, template from meta
-    checkpoints.check_compatible(meta, agent_config, vocab, image_size=64)  # ValueError if not
+    compatibility.check_compatible(meta, agent_config, vocab, image_size=64)  # ValueError if not
     policy = checkpoints.load_policy(workdir)                # a notebook's one call
     raw_actions = policy(images, states, "put the spoon in the pot")
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import errno
-import functools
-import gc
 import glob
-import json
-import logging
 import os
-import re
 import shutil
-import sys
-import time
-from typing import Any, Callable, Iterable, Iterator, Mapping
+from typing import Any, Mapping
 
 import jax
-import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-from ptr_jax.agents import configs, get_agent
+from ptr_jax import compatibility, orbax_errors
+from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState
-from ptr_jax.data.labels import resize_frames
-from ptr_jax.data.metadata import normalize_task
-from ptr_jax.data.vocab import TaskVocabulary
-from ptr_jax.types import ActionBounds, Batch
+from ptr_jax.types import Batch
 
 FORMAT_VERSION = 1
 CHECKPOINT_SUBDIR = "checkpoints"
@@ -72,7 +60,7 @@ class DamagedCheckpointError(Exception):
     self.workdir, self.step, self.cause = workdir, int(step), cause
     self.path = os.path.join(checkpoint_dir(workdir), str(int(step)))
     super().__init__(f"checkpoint {step} in {checkpoint_dir(workdir)} is damaged: its files "
-                     f"cannot be read ({_summary(cause)})" + (f". {hint}" if hint else ""))
+                     f"cannot be read ({orbax_errors.summary(cause)})" + (f". {hint}" if hint else ""))
 
 
 class CheckpointSpaceError(OSError):
@@ -84,12 +72,6 @@ class CheckpointSpaceError(OSError):
 
   def __str__(self) -> str:
     return self.message
-
-
-def _summary(error: BaseException) -> str:
-  """An orbax or tensorstore error in one line (their messages carry kilobytes of specs)."""
-  text = str(error).strip().split("\n")[0].split(" [tensorstore_spec")[0]
-  return f"{type(error).__name__}: {text[:300]}"
 
 
 def checkpoint_dir(workdir: str) -> str:
@@ -104,49 +86,6 @@ def _manager(workdir: str, *, max_to_keep: int | None = None,
   options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=not for_reading,
                                          enable_async_checkpointing=False)
   return ocp.CheckpointManager(checkpoint_dir(workdir), options=options)
-
-
-def config_to_json(config: ml_collections.ConfigDict) -> dict:
-  """A ConfigDict as a plain JSON-ready dict (tuples become lists)."""
-  return json.loads(config.to_json_best_effort(sort_keys=True))
-
-
-def config_from_json(data: Mapping) -> ml_collections.ConfigDict:
-  """The inverse of `config_to_json`; lists become tuples again (networks hash their fields)."""
-  def to_tuples(value):
-    if isinstance(value, Mapping):
-      return {key: to_tuples(item) for key, item in value.items()}
-    if isinstance(value, list):
-      return tuple(to_tuples(item) for item in value)
-    return value
-  return ml_collections.ConfigDict(to_tuples(dict(data)))
-
-
-def _with_defaults(stored: Mapping, defaults: Mapping) -> dict:
-  merged = dict(defaults)
-  for key, value in stored.items():
-    default = defaults.get(key)
-    merged[key] = (_with_defaults(value, default) if isinstance(value, Mapping)
-                   and isinstance(default, Mapping) else value)
-  return merged
-
-
-def stored_agent_json(metadata: Mapping) -> dict:
-  """A checkpoint's agent config (JSON) with every field that the library added after it was
-  written at its default, which is how that older code behaved; stored fields win."""
-  stored = metadata["agent_config"]
-  defaults = configs.get_config(stored["kind"], stored["encoder"]["architecture"])
-  return _with_defaults(stored, config_to_json(defaults))
-
-
-def stored_agent_config(metadata: Mapping) -> ml_collections.ConfigDict:
-  """`stored_agent_json` as a ConfigDict: the config to rebuild a checkpoint's agent with."""
-  return config_from_json(stored_agent_json(metadata))
-
-
-def action_bounds_to_json(bounds: ActionBounds) -> dict:
-  return {"low": [float(value) for value in bounds.low],
-          "high": [float(value) for value in bounds.high]}
 
 
 def latest_step(workdir: str) -> int | None:
@@ -186,14 +125,15 @@ def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, A
   if _free_bytes(checkpoint_dir(workdir)) < needed:
     raise _space_error(workdir, step, needed)
   try:
-    with _manager(workdir, max_to_keep=max_to_keep) as manager, _orbax_operation(_out_of_space):
+    with (_manager(workdir, max_to_keep=max_to_keep) as manager,
+          orbax_errors.operation(orbax_errors.out_of_space)):
       saved = manager.save(int(step), args=ocp.args.Composite(
           state=ocp.args.StandardSave(state),
           metadata=ocp.args.JsonSave(metadata),
           data_state=ocp.args.JsonSave({"data_state": data_state})))
       manager.wait_until_finished()
   except Exception as error:  # pylint: disable=broad-except
-    if not _out_of_space(error):
+    if not orbax_errors.out_of_space(error):
       raise
     for partial in glob.glob(os.path.join(checkpoint_dir(workdir), f"{int(step)}.orbax-*")):
       shutil.rmtree(partial, ignore_errors=True)  # the space it took is free again
@@ -241,101 +181,6 @@ def _space_error(workdir: str, step: int, needed: int) -> CheckpointSpaceError:
       f"{checkpoint_dir(workdir)}, where {_format_bytes(_free_bytes(checkpoint_dir(workdir)))} "
       f"are free. Free space there (or move the workdir elsewhere) and re-run the same command: "
       f"{resumes}")
-
-
-_NO_SPACE = re.compile(r"No space left on device|Disk quota exceeded|os_error_code='(28|122)'")
-
-
-def _out_of_space(error: BaseException | None) -> bool:
-  """Whether `error` or an error it was raised from is ENOSPC (or EDQUOT). Tensorstore reports
-  it as a ValueError whose text carries the OS error, so the text is read too."""
-  seen = set()
-  while error is not None and id(error) not in seen:
-    seen.add(id(error))
-    if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):
-      return True
-    if _NO_SPACE.search(str(error)):
-      return True
-    error = error.__cause__ or error.__context__
-  return False
-
-
-_LAST_ABORTED_CALLBACK = [0.0]  # time.monotonic() of the last aborted callback dropped
-
-
-def _from_orbax(error: BaseException | None) -> bool:
-  traceback = getattr(error, "__traceback__", None)
-  while traceback is not None:
-    if f"{os.sep}orbax{os.sep}" in traceback.tb_frame.f_code.co_filename:
-      return True
-    traceback = traceback.tb_next
-  return False
-
-
-def _silence_aborted_orbax_work() -> None:
-  """Drops the echoes of a failed orbax operation, from the first orbax operation on.
-
-  When one write or read fails, orbax closes its event loop while tensorstore still completes
-  the others: each completion prints an "Event loop is closed" traceback through
-  sys.unraisablehook, and each of orbax's other write tasks, when garbage-collected (at the
-  latest at interpreter shutdown), logs "Task exception was never retrieved" (or
-  "_GatheringFuture exception ...") with the same error. For a large state that is hundreds of tracebacks after the one error that matters (a
-  full disk on the GPU table ended in 92, the cause 1,500 lines up). They carry no information
-  the caller's error lacks, and the first ones arrive before orbax raises, so the hooks are
-  installed before the first operation and stay (late ones arrive until the process exits).
-  Nothing else is dropped: other unraisable errors and log records pass on.
-  """
-  previous = sys.unraisablehook
-  if getattr(previous, "drops_aborted_orbax_work", False):
-    return
-
-  def hook(unraisable):
-    if (isinstance(unraisable.exc_value, RuntimeError)
-        and str(unraisable.exc_value) == "Event loop is closed"):
-      _LAST_ABORTED_CALLBACK[0] = time.monotonic()
-      return
-    previous(unraisable)
-
-  def unretrieved_orbax_task(record: logging.LogRecord) -> bool:
-    return not ("exception was never retrieved" in record.getMessage()
-                and record.exc_info is not None and _from_orbax(record.exc_info[1]))
-
-  hook.drops_aborted_orbax_work = True
-  sys.unraisablehook = hook
-  logging.getLogger("asyncio").addFilter(unretrieved_orbax_task)
-
-
-@contextlib.contextmanager
-def _orbax_operation(reported: Callable[[BaseException], bool]) -> Iterator[None]:
-  """Holds back orbax's error log records during an orbax operation. If it fails, waits until
-  tensorstore's aborted reads and writes have drained (no callback for 0.5 s, at most 10 s), so
-  that nothing prints after the caller's error. The records are logged, except for a failure
-  that `reported(error)` says the caller reports itself (orbax's threads log it once each)."""
-  _silence_aborted_orbax_work()
-  held: list[logging.LogRecord] = []
-
-  def hold_errors(record: logging.LogRecord) -> bool:
-    if record.levelno >= logging.ERROR:
-      held.append(record)
-      return False
-    return True
-
-  logger = logging.getLogger("absl")  # orbax logs through absl
-  logger.addFilter(hold_errors)
-  try:
-    yield
-  except Exception as error:
-    _LAST_ABORTED_CALLBACK[0] = deadline = time.monotonic()
-    while time.monotonic() < min(deadline + 10.0, _LAST_ABORTED_CALLBACK[0] + 0.5):
-      time.sleep(0.05)
-    gc.collect()  # orbax's abandoned tasks: their "never retrieved" logs now, not at exit
-    if reported(error):
-      held.clear()
-    raise
-  finally:
-    logger.removeFilter(hold_errors)
-    for record in held:
-      logger.handle(record)
 
 
 def _resolve_step(workdir: str, step: int | None) -> int:
@@ -439,7 +284,7 @@ def restore(workdir: str, state_template=None, *, step: int | None = None,
   step = _resolve_step(workdir, step)
   metadata = restore_metadata(workdir, step)
   if state_template is None:
-    state_template = abstract_state(stored_agent_config(metadata),
+    state_template = abstract_state(compatibility.stored_agent_config(metadata),
                                     vocab_size=len(metadata["vocab"]["names"]),
                                     image_size=int(metadata["image_size"]))
   target = _restore_target(state_template, shardings)
@@ -449,7 +294,7 @@ def restore(workdir: str, state_template=None, *, step: int | None = None,
                      f"template (was it written by another agent config?): {len(differences)} "
                      f"array(s) differ: " + "; ".join(differences[:5]))
   # The stored structure fits the template (or cannot be read): whatever fails now is the files.
-  with _manager(workdir, for_reading=True) as manager, _orbax_operation(
+  with _manager(workdir, for_reading=True) as manager, orbax_errors.operation(
       lambda error: isinstance(error, DamagedCheckpointError)):
     try:
       restored = manager.restore(step, args=ocp.args.Composite(
@@ -500,144 +345,3 @@ def _state_differences(workdir: str, step: int, target) -> list[str]:
     elif stored[name] != wanted[name]:
       differences.append(f"{name}: shape {wanted[name]} here, {stored[name]} in the checkpoint")
   return differences
-
-
-def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
-  if isinstance(tree, Mapping):
-    flat = {}
-    for key, value in tree.items():
-      flat.update(_flatten(value, f"{prefix}{key}."))
-    return flat or {prefix.rstrip("."): {}}
-  return {prefix.rstrip("."): tree}
-
-
-def config_differences(here: Mapping, stored: Mapping, ignore: Iterable[str] = ()) -> list[str]:
-  """Dotted keys whose values differ between two JSON config dicts, formatted for a message.
-
-  ignore: dotted keys (or prefixes ending in ".") that may differ.
-  A key that only `here` has, set to None, matches: an optional field (a placeholder) added to
-  the configs after the checkpoint was written is unset there, as the older code behaved.
-  """
-  ignore = tuple(ignore)
-  flat_here, flat_stored = _flatten(here), _flatten(stored)
-  differences = []
-  for key in sorted(set(flat_here) | set(flat_stored)):
-    if any(key == skip or (skip.endswith(".") and key.startswith(skip)) for skip in ignore):
-      continue
-    missing = "<absent>"
-    mine, theirs = flat_here.get(key, missing), flat_stored.get(key, missing)
-    if mine != theirs and not (mine is None and theirs is missing):
-      differences.append(f"{key}: {mine!r} here, {theirs!r} in the checkpoint")
-  return differences
-
-
-def check_compatible(metadata: Mapping, config, vocab: TaskVocabulary, *,
-                     action_bounds: ActionBounds | None = None, image_size: int | None = None,
-                     dataset_fingerprint: Mapping[str, str] | None = None,
-                     exact_vocab: bool = False, experiment_config=None,
-                     experiment_ignore: Iterable[str] = ()) -> None:
-  """Raises ValueError naming the first mismatched field unless the checkpoint fits this run.
-
-  config: the agent config; it must equal the checkpoint's exactly (networks, losses and
-    optimisers all shape the saved state), a field added to the library since then counting as
-    its default (`stored_agent_json`).
-  vocab: must extend the checkpoint's vocabulary (same slots; only reserved placeholders may be
-    bound); with exact_vocab (resuming), it must be the same vocabulary, aliases included.
-  action_bounds, image_size: compared when given.
-  dataset_fingerprint: {"prior": ..., "target": ...}; each given entry must match (resuming).
-  experiment_config: the whole experiment config, compared except `experiment_ignore` keys.
-  """
-  where = f"checkpoint step {metadata.get('step', '?')}"
-  differences = config_differences(config_to_json(config), stored_agent_json(metadata))
-  if differences:
-    raise ValueError(f"agent config mismatch with {where} ({len(differences)} field(s)): "
-                     + "; ".join(f"agent.{difference}" for difference in differences))
-  stored_vocab = TaskVocabulary.from_dict(metadata["vocab"])
-  vocab.check_compatible(stored_vocab)
-  if exact_vocab and vocab != stored_vocab:
-    raise ValueError(f"task vocabulary mismatch with {where}: {vocab.to_dict()} here, "
-                     f"{stored_vocab.to_dict()} in the checkpoint")
-  bounds = None if action_bounds is None else action_bounds_to_json(action_bounds)
-  if bounds is not None and bounds != metadata["action_bounds"]:
-    raise ValueError(f"action_bounds mismatch with {where}: {bounds} here, "
-                     f"{metadata['action_bounds']} in the checkpoint")
-  if image_size is not None and int(image_size) != int(metadata["image_size"]):
-    raise ValueError(f"image_size mismatch with {where}: {image_size} here, "
-                     f"{metadata['image_size']} in the checkpoint")
-  stored_fingerprints = metadata.get("dataset_fingerprint") or {}
-  for role, fingerprint in (dataset_fingerprint or {}).items():
-    if fingerprint != stored_fingerprints.get(role):
-      raise ValueError(f"dataset_fingerprint mismatch with {where}: the {role} data is "
-                       f"{fingerprint} here, {stored_fingerprints.get(role)} in the checkpoint "
-                       "(a resumed run must read the same data)")
-  if experiment_config is not None:
-    differences = config_differences(config_to_json(experiment_config),
-                                     metadata.get("config", {}), experiment_ignore)
-    if differences:
-      raise ValueError(f"config mismatch with {where} ({len(differences)} field(s)): "
-                       + "; ".join(differences))
-
-
-@functools.lru_cache(maxsize=None)
-def _compiled_sample_actions(config_json: str, deterministic: bool):
-  config = config_from_json(json.loads(config_json))
-  return jax.jit(functools.partial(get_agent(config.kind).sample_actions, config=config,
-                                   deterministic=deterministic))
-
-
-@dataclasses.dataclass(frozen=True)
-class Policy:
-  """A restored policy: raw observations and task names in, raw robot actions out.
-
-  Call it with images (B, H, W, 3) uint8 (resized to `image_size` when H, W differ), states
-  (B, 7) float32 and tasks (one task name for the whole batch, or B names, aliases included);
-  it returns (B, A) float32 actions in robot units (`action_bounds`). deterministic=True gives
-  the mean action (tanh(mean) for PTR), as PTR evaluates; False samples and needs `rng`.
-  """
-
-  state: AgentState
-  agent_config: ml_collections.ConfigDict
-  vocab: TaskVocabulary
-  action_bounds: ActionBounds
-  image_size: int
-  step: int
-  metadata: dict
-
-  def __call__(self, images, states, tasks, *, rng=None, deterministic: bool = True) -> np.ndarray:
-    normalized = self.normalized_actions(images, states, tasks, rng=rng,
-                                         deterministic=deterministic)
-    return self.action_bounds.unnormalize(normalized)
-
-  def normalized_actions(self, images, states, tasks, *, rng=None,
-                         deterministic: bool = True) -> np.ndarray:
-    """The same actions in [-1, 1]^A, as the networks produce them (what `envs.evaluate` takes).
-    Task names are looked up as given, else normalised like dataset instructions."""
-    images = np.asarray(images)
-    if images.ndim != 4:
-      raise ValueError(f"Policy: expected (B, H, W, 3) uint8 images, got shape {images.shape}")
-    images = resize_frames(images, self.image_size)
-    batch_size = images.shape[0]
-    names = [tasks] * batch_size if isinstance(tasks, str) else list(tasks)
-    if len(names) != batch_size:
-      raise ValueError(f"Policy: {len(names)} task names for {batch_size} images")
-    one_hot = self.vocab.one_hot(self.vocab.ids(
-        name if name in self.vocab else normalize_task(name) for name in names))
-    if not deterministic and rng is None:
-      raise ValueError("Policy(deterministic=False) needs an rng key")
-    sample = _compiled_sample_actions(self.agent_config.to_json_best_effort(sort_keys=True),
-                                      deterministic)
-    extra = () if deterministic else (rng,)
-    actions = sample(self.state, images, np.asarray(states, np.float32), one_hot, *extra)
-    return np.asarray(jax.device_get(actions), np.float32)
-
-
-def load_policy(workdir: str, *, step: int | None = None) -> Policy:
-  """The policy of checkpoint `step` (default: the latest) of a phase workdir, e.g.
-  `load_policy("runs/ptr_s0/finetune", step=selection_record["selected_step"])`."""
-  state, metadata, _ = restore(workdir, step=step)
-  bounds = metadata["action_bounds"]
-  return Policy(state=state, agent_config=stored_agent_config(metadata),
-                vocab=TaskVocabulary.from_dict(metadata["vocab"]),
-                action_bounds=ActionBounds(tuple(bounds["low"]), tuple(bounds["high"])),
-                image_size=int(metadata["image_size"]), step=int(metadata["step"]),
-                metadata=metadata)

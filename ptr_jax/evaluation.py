@@ -18,6 +18,7 @@ import os
 import time
 
 from ptr_jax import checkpoints, selection, selection_measures, workdirs
+from ptr_jax.policy import load_policy
 
 EVAL_FILE = "eval.json"
 
@@ -62,7 +63,7 @@ def evaluate_checkpoint(config, phase_dir: str, step: int, *, videos: bool,
   """{"tasks": [EvalResult.to_dict() per task], "success_rate": mean over tasks} of one
   checkpoint's deterministic policy."""
   import envs  # pylint: disable=import-outside-toplevel  (MuJoCo, only when evaluating)
-  policy = checkpoints.load_policy(phase_dir, step=step)
+  policy = load_policy(phase_dir, step=step)
   eval_config = config.eval
   suite = envs.suites.get_suite(config.suite)
   results = []

@@ -26,7 +26,7 @@ import os
 import jax
 from jax.sharding import Mesh
 
-from ptr_jax import checkpoints, host_shares, metrics_writer, parallel
+from ptr_jax import checkpoints, compatibility, host_shares, metrics_writer, parallel
 from ptr_jax.agents import configs as agent_configs
 from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState
@@ -41,7 +41,7 @@ RESUMABLE_KEYS = ("num_steps", "log_every", "checkpoint_every", "max_to_keep",
 def resume_ignore(config, phase: str) -> list[str]:
   """Experiment-config keys a resumed run may change: every top-level entry except seed and this
   phase, and this phase's loop lengths. (The agent is compared on its own, with the fields added
-  since the checkpoint at their defaults: `checkpoints.stored_agent_json`.)"""
+  since the checkpoint at their defaults: `compatibility.stored_agent_json`.)"""
   ignore = []
   for key in config.keys():
     if key not in ("seed", phase):
@@ -63,11 +63,11 @@ def checkpoint_metadata(config, phase: str, data: TrainData, init: dict | None) 
   fingerprint and the run fine-tuning started from (`init`)."""
   transitions = data.transitions
   return {
-      "agent_config": checkpoints.config_to_json(config.agent),
-      "config": checkpoints.config_to_json(config),
+      "agent_config": compatibility.config_to_json(config.agent),
+      "config": compatibility.config_to_json(config),
       "phase": phase,
       "vocab": data.vocab.to_dict(),
-      "action_bounds": checkpoints.action_bounds_to_json(transitions.action_bounds),
+      "action_bounds": compatibility.action_bounds_to_json(transitions.action_bounds),
       "image_size": transitions.image_size,
       "transitions": {"camera": transitions.camera, "reward_steps": transitions.reward_steps,
                       "reward_scale": transitions.reward_scale,
@@ -246,7 +246,7 @@ def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_facto
     if metadata.get("phase") != phase:
       raise ValueError(f"{workdir} holds a {metadata.get('phase')!r} run; this is a {phase!r} run "
                        "(use a separate workdir per phase)")
-    checkpoints.check_compatible(
+    compatibility.check_compatible(
         metadata, agent_config, data.vocab, action_bounds=data.transitions.action_bounds,
         image_size=data.transitions.image_size, dataset_fingerprint=data.fingerprint,
         exact_vocab=True, experiment_config=config,
@@ -270,7 +270,7 @@ def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_facto
     init_step = finetune_start(config, init_workdir)
     try:
       metadata = stored_metadata(init_workdir, init_step)
-      checkpoints.check_compatible(metadata, agent_config, data.vocab,
+      compatibility.check_compatible(metadata, agent_config, data.vocab,
                                    action_bounds=data.transitions.action_bounds,
                                    image_size=data.transitions.image_size)
       state, metadata, _ = restore(init_workdir, init_step)

@@ -49,7 +49,7 @@ from typing import Sequence
 import numpy as np
 import tqdm
 
-from ptr_jax import checkpoints
+from ptr_jax import checkpoints, compatibility
 from ptr_jax.data.vocab import TaskVocabulary
 from ptr_jax.selection_measures import (CRITIC_SHARES, Q_MEASURES, CheckpointScore, Heldout,
                                         critic_shares, selection_score, squared_errors)
@@ -85,7 +85,7 @@ def score_checkpoints(workdir: str, trajectories: Sequence[Batch], *,
   if not steps:
     raise FileNotFoundError(f"no checkpoint to score in {checkpoints.checkpoint_dir(workdir)}")
   metadata = checkpoints.restore_metadata(workdir, steps[0])
-  agent_config = checkpoints.stored_agent_config(metadata)
+  agent_config = compatibility.stored_agent_config(metadata)
   vocab_size = len(metadata["vocab"]["names"])
   if trajectories and trajectories[0].tasks.shape[-1] != vocab_size:
     raise ValueError(f"held-out trajectories have {trajectories[0].tasks.shape[-1]}-way one-hot "

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from ptr_jax import agents, checkpoints
+from ptr_jax import agents, compatibility
 from ptr_jax.agents import cql
 from ptr_jax.agents.common import AgentState
 from ptr_jax.types import Batch
@@ -131,7 +131,7 @@ def _compiled_measures(config_json: str, measures: tuple[str, ...]):
   "q_flipped", that of Q at the demonstrated action with its gripper flipped, (B,); "q_grad",
   the gradient of the ensemble minimum of Q with respect to the action at the policy's action,
   (B, A). "q_actor" and "q_flipped" bring "q" with them, "q_grad" both "q" and "q_actor"."""
-  config = checkpoints.config_from_json(json.loads(config_json))
+  config = compatibility.config_from_json(json.loads(config_json))
   sample_actions = agents.get_agent(config.kind).sample_actions
 
   def fn(state, images, states, tasks, actions):

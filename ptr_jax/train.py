@@ -21,7 +21,7 @@
 
 Phases. "pretrain" starts from fresh parameters (seeded by config.seed). "finetune" continues
 the very same AgentState (parameters, targets, optimiser moments, rng, step counter) from the
-latest checkpoint of `init_workdir`, after `checkpoints.check_compatible` accepted the agent
+latest checkpoint of `init_workdir`, after `compatibility.check_compatible` accepted the agent
 config, task vocabulary, action bounds and image size. Joint training (COG, BC joint) and
 target-only training are "pretrain" with tau < 1.
 
@@ -70,8 +70,8 @@ import ml_collections
 import tqdm
 from jax.sharding import Mesh
 
-from ptr_jax import (checkpoints, dispatch, host_shares, metrics_writer, parallel, resume,
-                     workdir_lock)
+from ptr_jax import (checkpoints, compatibility, dispatch, host_shares, metrics_writer, parallel,
+                     resume, workdir_lock)
 from ptr_jax.agents.common import AgentState, stack_trees
 from ptr_jax.data.memory import InMemorySampler
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule
@@ -394,7 +394,7 @@ def run_seeds(configs: Sequence, workdirs: Sequence[str], phase: str, *,
     if writer is None:
       writer = metrics_writer.make_writer(run_dir, wandb_project=config.log.wandb_project,
                                           wandb_name=config.log.get("wandb_name") or None,
-                                          wandb_config=checkpoints.config_to_json(config))
+                                          wandb_config=compatibility.config_to_json(config))
       own_writers.append(writer)
     runs.append(SeedRun(config, run_dir, data, writer, init_workdir, frozen_agent))
   try:

@@ -23,7 +23,7 @@ from typing import Iterable, Mapping
 import jax
 import numpy as np
 
-from ptr_jax import checkpoints, host_shares
+from ptr_jax import checkpoints, compatibility, host_shares
 from ptr_jax.agents import configs as agent_configs
 from ptr_jax.agents.common import AgentState
 from ptr_jax.data import npz as data_npz
@@ -316,7 +316,7 @@ def frozen_awbc_agent(config, data: TrainData) -> AgentState:
   frozen_agent, metadata, _ = checkpoints.restore(frozen_workdir)
   metadata = {**metadata,
               "agent_config": agent_configs.without_removed_options(metadata["agent_config"])}
-  checkpoints.check_compatible(metadata, config.agent.awbc.agent, data.vocab,
+  compatibility.check_compatible(metadata, config.agent.awbc.agent, data.vocab,
                                action_bounds=data.transitions.action_bounds,
                                image_size=data.transitions.image_size)
   return frozen_agent

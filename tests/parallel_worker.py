@@ -29,7 +29,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.configs import ptr_sim  # noqa: E402
-from ptr_jax import checkpoints, device_data, host_shares, parallel, train  # noqa: E402
+from ptr_jax import (checkpoints, compatibility, device_data, host_shares, parallel,  # noqa: E402
+                     train)
 from ptr_jax.agents import cql  # noqa: E402
 from ptr_jax.agents.augment import augment  # noqa: E402
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig  # noqa: E402
@@ -65,9 +66,9 @@ def batch(step: int):
 
 def checkpoint_metadata(config) -> dict:
   """The metadata `checkpoints.save` requires, for the tiny test agent."""
-  return dict(agent_config=checkpoints.config_to_json(config),
+  return dict(agent_config=compatibility.config_to_json(config),
               vocab=TaskVocabulary(tuple(f"task {i}" for i in range(conftest.NUM_TASKS))).to_dict(),
-              action_bounds=checkpoints.action_bounds_to_json(ActionBounds()),
+              action_bounds=compatibility.action_bounds_to_json(ActionBounds()),
               image_size=conftest.IMAGE_SIZE)
 
 

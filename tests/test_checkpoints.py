@@ -11,7 +11,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from ptr_jax import checkpoints, resume
+from ptr_jax import checkpoints, compatibility, resume
+from ptr_jax.policy import load_policy
 from ptr_jax.agents import configs as agent_configs
 from ptr_jax.agents import cql
 from ptr_jax.data import TaskVocabulary, resize_frames
@@ -48,8 +49,8 @@ def state(config):
 
 @pytest.fixture(scope="module")
 def metadata(config):
-  return {"agent_config": checkpoints.config_to_json(config), "vocab": VOCAB.to_dict(),
-          "action_bounds": checkpoints.action_bounds_to_json(ActionBounds()),
+  return {"agent_config": compatibility.config_to_json(config), "vocab": VOCAB.to_dict(),
+          "action_bounds": compatibility.action_bounds_to_json(ActionBounds()),
           "image_size": IMAGE_SIZE, "dataset_fingerprint": {"prior": "abc"}}
 
 
@@ -103,66 +104,66 @@ def test_retention_and_argument_errors(tmp_path, state, metadata):
 def test_check_compatible_names_the_mismatch(config, metadata):
   stored = {**metadata, "step": 10}
   bound = VOCAB.bind_placeholder("sort the bins")  # binding a reserved slot is allowed
-  checkpoints.check_compatible(stored, config, bound, action_bounds=ActionBounds(),
+  compatibility.check_compatible(stored, config, bound, action_bounds=ActionBounds(),
                                image_size=IMAGE_SIZE, dataset_fingerprint={"prior": "abc"})
 
   wider = tiny_cql_config(**{"critic.hidden_dims": (32, 64)})
   with pytest.raises(ValueError, match=r"agent\.critic\.hidden_dims: \[32, 64\] here, \[32, 32\]"):
-    checkpoints.check_compatible(stored, wider, VOCAB)
+    compatibility.check_compatible(stored, wider, VOCAB)
   with pytest.raises(ValueError, match=r"agent\.cql\.alpha"):
-    checkpoints.check_compatible(stored, tiny_cql_config(**{"cql.alpha": 1.0}), VOCAB)
+    compatibility.check_compatible(stored, tiny_cql_config(**{"cql.alpha": 1.0}), VOCAB)
 
   renamed = TaskVocabulary.build(["close the drawer", "put the spoon in the pot"],
                                  num_placeholders=1)
   with pytest.raises(ValueError, match="task vocabulary mismatch at id 0: 'close the drawer'"):
-    checkpoints.check_compatible(stored, config, renamed)
+    compatibility.check_compatible(stored, config, renamed)
   with pytest.raises(ValueError, match="task vocabulary mismatch: 2 slots here, 3"):
-    checkpoints.check_compatible(stored, config, TaskVocabulary.build(["a", "b"]))
+    compatibility.check_compatible(stored, config, TaskVocabulary.build(["a", "b"]))
   with pytest.raises(ValueError, match="task vocabulary mismatch with checkpoint step 10"):
-    checkpoints.check_compatible(stored, config, bound, exact_vocab=True)
+    compatibility.check_compatible(stored, config, bound, exact_vocab=True)
 
   with pytest.raises(ValueError, match="image_size mismatch .*: 64 here, 16"):
-    checkpoints.check_compatible(stored, config, VOCAB, image_size=64)
+    compatibility.check_compatible(stored, config, VOCAB, image_size=64)
   narrow = ActionBounds(low=(-0.02,) * 3 + (-0.25,) * 3 + (0.0,), high=(0.02,) * 3 + (0.25,) * 3
                         + (1.0,))
   with pytest.raises(ValueError, match="action_bounds mismatch"):
-    checkpoints.check_compatible(stored, config, VOCAB, action_bounds=narrow)
+    compatibility.check_compatible(stored, config, VOCAB, action_bounds=narrow)
   with pytest.raises(ValueError, match="dataset_fingerprint mismatch .*prior data is xyz here"):
-    checkpoints.check_compatible(stored, config, VOCAB, dataset_fingerprint={"prior": "xyz"})
+    compatibility.check_compatible(stored, config, VOCAB, dataset_fingerprint={"prior": "xyz"})
 
 
 def test_a_checkpoint_from_before_a_config_field_existed_reads_it_at_its_default(
     tmp_path, config, state, metadata):
   """A field the library added later (here cql.actor_bc_weight) is absent from older
   checkpoints: they count as its default, and restore and load_policy fill it in."""
-  older = {**metadata, "agent_config": checkpoints.config_to_json(config)}
+  older = {**metadata, "agent_config": compatibility.config_to_json(config)}
   del older["agent_config"]["cql"]["actor_bc_weight"]
-  checkpoints.check_compatible(older, config, VOCAB)
+  compatibility.check_compatible(older, config, VOCAB)
   with pytest.raises(ValueError, match=r"agent\.cql\.actor_bc_weight: 1\.0 here, 0\.0"):
-    checkpoints.check_compatible(older, tiny_cql_config(**{"cql.actor_bc_weight": 1.0}), VOCAB)
+    compatibility.check_compatible(older, tiny_cql_config(**{"cql.actor_bc_weight": 1.0}), VOCAB)
   checkpoints.save(tmp_path, state, step=1, metadata=older, data_state=None)
-  assert checkpoints.load_policy(str(tmp_path)).agent_config.cql.actor_bc_weight == 0.0
+  assert load_policy(str(tmp_path)).agent_config.cql.actor_bc_weight == 0.0
   assert leaves_equal(checkpoints.restore(tmp_path)[0], state)
   # Stored values win over the defaults, at every depth.
-  assert checkpoints.stored_agent_config(older).critic.hidden_dims == (32, 32)
+  assert compatibility.stored_agent_config(older).critic.hidden_dims == (32, 32)
   # Resuming such a run: the experiment config's copy of the agent lacks the field too.
   experiment = ml_collections.ConfigDict(dict(seed=0, agent=config, pretrain=dict(num_steps=4)))
-  run = {**older, "config": checkpoints.config_to_json(experiment)}
+  run = {**older, "config": compatibility.config_to_json(experiment)}
   del run["config"]["agent"]["cql"]["actor_bc_weight"]
-  checkpoints.check_compatible(run, config, VOCAB, experiment_config=experiment,
+  compatibility.check_compatible(run, config, VOCAB, experiment_config=experiment,
                                experiment_ignore=resume.resume_ignore(experiment, "pretrain"))
 
 
 def test_a_checkpoint_from_before_an_option_was_removed_resumes_if_it_was_off(config, metadata):
   """Checkpoints store the removed learner options at their off values: dropped, they fit the
   current config; one trained with such an option on is refused by name."""
-  stored = checkpoints.config_to_json(config)
+  stored = compatibility.config_to_json(config)
   stored["cql"].update(uniform_gripper_samples=False, gripper_choice_weight=0.0,
                        actor_on_critic_embedding=False)
   with pytest.raises(ValueError, match="gripper_choice_weight"):
-    checkpoints.check_compatible({**metadata, "agent_config": stored}, config, VOCAB)
+    compatibility.check_compatible({**metadata, "agent_config": stored}, config, VOCAB)
   current = agent_configs.without_removed_options(stored)
-  checkpoints.check_compatible({**metadata, "agent_config": current}, config, VOCAB)
+  compatibility.check_compatible({**metadata, "agent_config": current}, config, VOCAB)
   assert "gripper_choice_weight" in stored["cql"]  # the stored record is left as it was
   bc = {"kind": "bc", "awbc": {"agent": stored}}
   assert agent_configs.without_removed_options(bc)["awbc"]["agent"] == current
@@ -172,16 +173,16 @@ def test_a_checkpoint_from_before_an_option_was_removed_resumes_if_it_was_off(co
 
 
 def test_config_json_round_trip_keeps_tuples(config):
-  restored = checkpoints.config_from_json(checkpoints.config_to_json(config))
+  restored = compatibility.config_from_json(compatibility.config_to_json(config))
   assert restored.critic.hidden_dims == (32, 32)
   assert isinstance(restored.encoder.stage_strides, tuple)
-  assert checkpoints.config_differences(checkpoints.config_to_json(restored),
-                                        checkpoints.config_to_json(config)) == []
+  assert compatibility.config_differences(compatibility.config_to_json(restored),
+                                        compatibility.config_to_json(config)) == []
 
 
 def test_load_policy_maps_raw_observations_to_raw_actions(tmp_path, config, state, metadata):
   checkpoints.save(tmp_path, state, step=1, metadata=metadata, data_state=None)
-  policy = checkpoints.load_policy(str(tmp_path))
+  policy = load_policy(str(tmp_path))
   assert policy.step == 1 and policy.vocab == VOCAB and policy.image_size == IMAGE_SIZE
   images = np.random.default_rng(0).integers(0, 256, (2, 2 * IMAGE_SIZE, 2 * IMAGE_SIZE, 3),
                                               dtype=np.uint8)  # resized to the trained size

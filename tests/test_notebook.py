@@ -89,16 +89,16 @@ def test_notebook_is_stored_without_outputs():
 
 def test_load_policy_is_exported_lazily():
   import ptr_jax
-  from ptr_jax import checkpoints
+  from ptr_jax.policy import Policy, load_policy
   assert "load_policy" in ptr_jax.__all__ and "load_policy" in dir(ptr_jax)
-  assert ptr_jax.load_policy is checkpoints.load_policy and ptr_jax.Policy is checkpoints.Policy
+  assert ptr_jax.load_policy is load_policy and ptr_jax.Policy is Policy
   with pytest.raises(AttributeError, match="no attribute 'no_such_name'"):
     ptr_jax.no_such_name  # pylint: disable=pointless-statement
 
 
 def test_notebook_restores_plots_q_and_rolls_out(tmp_path, monkeypatch):
   import envs
-  from ptr_jax import checkpoints
+  from ptr_jax.policy import Policy
   workdir, record = train_tiny_ptr_run(tmp_path)
   finetune_dir = os.path.join(workdir, "finetune")
   out_dir = str(tmp_path / "notebook")
@@ -115,7 +115,7 @@ def test_notebook_restores_plots_q_and_rolls_out(tmp_path, monkeypatch):
 
   # 1. The checkpoint that selection.json chose, restored through ptr_jax.load_policy.
   policy = namespace["policy"]
-  assert isinstance(policy, checkpoints.Policy)
+  assert isinstance(policy, Policy)
   assert policy.step == record["selected_step"] and policy.metadata["phase"] == "finetune"
   # 2. Q over the held-out trajectories: finite, one value per step, and the very curves that
   # checkpoint selection scored.

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ptr_jax import checkpoints, selection, selection_measures, training_data
+from ptr_jax import checkpoints, compatibility, selection, selection_measures, training_data
 from ptr_jax.agents import bc, cql
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
 from ptr_jax.types import ActionBounds
@@ -90,8 +90,8 @@ def _heldout_and_checkpoints(tmp_path, agent, config, subtree: str, scales):
   state = agent.create(config, jax.random.key(0),
                        checkpoints.example_batch(config, vocab_size=vocab.size,
                                                  image_size=IMAGE_SIZE))
-  metadata = {"agent_config": checkpoints.config_to_json(config), "vocab": vocab.to_dict(),
-              "action_bounds": checkpoints.action_bounds_to_json(ActionBounds()),
+  metadata = {"agent_config": compatibility.config_to_json(config), "vocab": vocab.to_dict(),
+              "action_bounds": compatibility.action_bounds_to_json(ActionBounds()),
               "image_size": IMAGE_SIZE}
   states = {}
   for step, scale in scales:
@@ -340,7 +340,7 @@ def test_gripper_q_reads_the_held_out_target_or_prior_demos_a_checkpoint_names(t
 
   config, _ = sim_experiment_config(tmp_path)
   data, _ = training_data.experiment_data(config)
-  metadata = {"config": checkpoints.config_to_json(config), "vocab": data.vocab.to_dict()}
+  metadata = {"config": compatibility.config_to_json(config), "vocab": data.vocab.to_dict()}
   lengths = {which: [len(t.actions) for t in gripper_q.demos(metadata, which)]
              for which in gripper_q.DEMOS}
   _, target, heldout = training_data.load_datasets(config.data)

@@ -17,6 +17,7 @@ import pytest
 
 from ptr_jax import (checkpoints, dispatch, metrics_writer, report, report_plots, train,
                      training_data, workdirs)
+from ptr_jax.policy import load_policy
 from ptr_jax.training_data import TrainData, dataset_tasks, joint_vocabulary
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule
@@ -410,7 +411,7 @@ def test_action_bounds_come_from_the_data_config_and_reach_the_checkpoint(tmp_pa
   config.pretrain.num_steps = 2
   workdir = str(tmp_path / "wide")
   train.run(config, workdir, "pretrain", progress=False)
-  policy = checkpoints.load_policy(workdirs.phase_workdir(workdir, "pretrain"))
+  policy = load_policy(workdirs.phase_workdir(workdir, "pretrain"))
   assert (policy.action_bounds.low, policy.action_bounds.high) == wide
 
 

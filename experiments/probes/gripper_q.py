@@ -172,10 +172,10 @@ DEMOS = {"heldout": None, "target": "target_path", "prior": "prior_path"}
 
 def demos(metadata, which: str = "heldout") -> list:
   """The trajectories of `which` DEMOS a checkpoint's config names, one-hot in its vocabulary."""
-  from ptr_jax import checkpoints, selection
+  from ptr_jax import compatibility, selection
   from ptr_jax.data.vocab import TaskVocabulary
 
-  config = checkpoints.config_from_json(metadata["config"])
+  config = compatibility.config_from_json(metadata["config"])
   if DEMOS[which]:
     with config.unlocked():
       config.data.heldout_path = config.data[DEMOS[which]]
@@ -185,7 +185,7 @@ def demos(metadata, which: str = "heldout") -> list:
 
 
 def main(phase_dirs, points: int = 9, which: str = "heldout", at_step: int | None = None):
-  from ptr_jax import checkpoints, evaluation
+  from ptr_jax import checkpoints, compatibility, evaluation
 
   grid, weights = np.linspace(-1.0, 1.0, points), np.linspace(0.0, 1.0, points)
   print("g:", " ".join(f"{g:+.2f}" for g in grid), "| l:", " ".join(f"{w:.3f}" for w in weights),
@@ -194,7 +194,7 @@ def main(phase_dirs, points: int = 9, which: str = "heldout", at_step: int | Non
     step = evaluation.selected_step(phase_dir)[0] if at_step is None else at_step
     state, metadata, _ = checkpoints.restore(phase_dir, step=step)
     trajectories = demos(metadata, which)
-    agent_config = checkpoints.stored_agent_config(metadata)
+    agent_config = compatibility.stored_agent_config(metadata)
     actors = actor_actions(state, agent_config, trajectories)  # once, for every sweep below
     for base in ("actor", "demo"):
       q = gripper_sweep(state, agent_config, trajectories, grid, base=base, actors=actors)

@@ -9,6 +9,7 @@ import numpy as np
 
 from experiments.configs import ptr_bridge
 from ptr_jax import checkpoints, train, training_data
+from ptr_jax.policy import load_policy
 from ptr_jax.data import RldsTransitionSource, load_index, write_rlds_dataset
 from ptr_jax.data import plan as plan_lib
 from tests import conftest
@@ -62,7 +63,7 @@ def test_v1_and_v2_bridge_data_train_stream_and_load_policy(tmp_path):
   assert result.step == 10 and checkpoints.all_steps(workdir) == [10]
   assert result.metrics and all(np.isfinite(value) for value in result.metrics.values())
 
-  policy = checkpoints.load_policy(workdir)
+  policy = load_policy(workdir)
   assert policy.step == 10 and policy.action_bounds == bounds
   # The kept prior tasks (empty instructions named by their task folders), then the target task
   # in the first reserved slot.
