@@ -19,9 +19,9 @@ template still raises ValueError naming the leaves, since that is a config or co
 
     checkpoints.save(workdir, state, step=100, metadata=meta, data_state=mixer.get_state())
     state, meta, data_state = checkpoints.restore(workdir)   # latest step, template from meta
-    compatibility.check_compatible(meta, agent_config, vocab, image_size=64)  # ValueError if not
-    policy = checkpoints.load_policy(workdir)                # a notebook's one call
-    raw_actions = policy(images, states, "put the spoon in the pot")
+
+Whether a run fits a checkpoint's metadata: `compatibility`; the policy a notebook restores:
+`policy.load_policy`; orbax's errors read for what they mean: `orbax_errors`.
 """
 
 from __future__ import annotations
