@@ -22,7 +22,7 @@ to the host on log steps only.
 from __future__ import annotations
 
 import functools
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -108,6 +108,24 @@ def gather(data: DeviceRows, rows: jax.Array, num_tasks: int) -> Batch:
                rewards=data.rewards[rows], masks=data.masks[rows],
                next_images=data.images[next_rows], next_states=data.states[next_rows],
                tasks=jax.nn.one_hot(data.task_ids[rows], num_tasks, dtype=jnp.float32))
+
+
+def choose_placement(data_config, mixers: Sequence[BatchMixer],
+                     fingerprints: Sequence[Mapping[str, str]], mesh: Mesh | None) -> str:
+  """Where the runs' rows are gathered: data_config.placement, by default "device" for in-memory
+  data on one host and "host" otherwise (a streamed prior has no other place). An explicit
+  "device" that cannot work is refused (`check_placement`), never replaced by "host"; the runs
+  (seeds) must share their data, which the device holds once."""
+  placement = (data_config or {}).get("placement") or None
+  if placement is None:
+    in_memory = all(isinstance(source, InMemorySampler) for mixer in mixers
+                    for source in (mixer.prior, mixer.target) if source is not None)
+    placement = "device" if in_memory and jax.process_count() == 1 else "host"
+  check_placement(placement, mixers, mesh)
+  if placement == "device" and len({tuple(sorted(f.items())) for f in fingerprints}) > 1:
+    raise ValueError("data.placement='device' shares one copy of the data between the seeds, but "
+                     f"their datasets differ (fingerprints {[dict(f) for f in fingerprints]})")
+  return placement
 
 
 def check_placement(placement: str, mixers: Sequence[BatchMixer], mesh: Mesh | None) -> None:

@@ -68,12 +68,10 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import tqdm
-from jax.sharding import Mesh
 
 from ptr_jax import (checkpoints, compatibility, dispatch, host_shares, metrics_writer, parallel,
                      resume, workdir_lock)
 from ptr_jax.agents.common import AgentState, stack_trees
-from ptr_jax.data.memory import InMemorySampler
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule
 from ptr_jax.metrics_writer import MetricsWriter
 from ptr_jax.training_data import TrainData, experiment_data, frozen_awbc_agent
@@ -223,7 +221,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                      "resume them one by one with train() first")
   start_step = start_steps.pop()
   end_step = (inits[0]["step"] if inits[0] else 0) + phase_config.num_steps
-  placement = _placement(config, runs, mixers, mesh)
+  placement = dispatch.choose_placement(config.get("data"), mixers,
+                                         [run.data.fingerprint for run in runs], mesh)
   metadata = [resume.checkpoint_metadata(run.config, phase, run.data, init)
               for run, init in zip(runs, inits)]
   vocab_size = runs[0].data.vocab.size
@@ -306,25 +305,6 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                       step=max(start_step, end_step), metrics=last_metrics[index],
                       workdir=run.workdir, train_seconds=train_seconds(index))
           for index, run in enumerate(runs)]
-
-
-def _placement(config, runs: Sequence[SeedRun], mixers, mesh: Mesh | None) -> str:
-  """Where the batches' rows are gathered (`ptr_jax.dispatch`): config.data.placement, by default
-  "device" for in-memory data and "host" for a streamed prior (which has no other place). An
-  explicit "device" that cannot work is refused, never replaced by "host"."""
-  data_config = config.get("data") or {}
-  placement = data_config.get("placement") or None
-  if placement is None:
-    in_memory = all(isinstance(source, InMemorySampler) for mixer in mixers
-                    for source in (mixer.prior, mixer.target) if source is not None)
-    placement = "device" if in_memory and jax.process_count() == 1 else "host"
-  dispatch.check_placement(placement, mixers, mesh)
-  if placement == "device" and len({tuple(sorted(run.data.fingerprint.items()))
-                                    for run in runs}) > 1:
-    raise ValueError("train_seeds: data.placement='device' shares one copy of the data between "
-                     "the seeds, but their datasets differ (fingerprints "
-                     f"{[dict(run.data.fingerprint) for run in runs]})")
-  return placement
 
 
 class _Saver:
