@@ -98,8 +98,15 @@ def start(argv, config) -> None:
   hide_gpus_from_tensorflow()
 
 
-def run_phase(argv, config, workdir: str, phase: str) -> None:
-  """`launch.pretrain` / `launch.finetune`: one training phase of one experiment."""
-  start(argv, config)
-  result = train.run(config, workdir, phase)
-  print(json.dumps({"phase": phase, "step": result.step, "workdir": result.workdir}))
+def run_phase(phase: str) -> None:
+  """The whole of `launch.pretrain` / `launch.finetune`: --config and --workdir, then one
+  training phase of one experiment (`train.run`), its last step printed as JSON."""
+  config, workdir = experiment_flags(
+      "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
+      "Experiment directory (one per method and seed).")
+
+  def main(argv):
+    start(argv, config.value)
+    result = train.run(config.value, workdir.value, phase)
+    print(json.dumps({"phase": phase, "step": result.step, "workdir": result.workdir}))
+  run(main)

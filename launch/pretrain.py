@@ -13,14 +13,5 @@ multiples of the device count). Several hosts: the same command on every host wi
 
 from launch import common
 
-_CONFIG, _WORKDIR = common.experiment_flags(
-    "Experiment config file, e.g. experiments/configs/ptr_sim.py:ptr",
-    "Experiment directory (one per method and seed).")
-
-
-def main(argv):
-  common.run_phase(argv, _CONFIG.value, _WORKDIR.value, "pretrain")
-
-
 if __name__ == "__main__":
-  common.run(main)
+  common.run_phase("pretrain")
