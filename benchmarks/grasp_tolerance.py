@@ -1,16 +1,18 @@
-r"""How precise must a grasp be? The scripted demonstrator with a fixed error on every grasp.
+r"""How precise must a grasp be? The scripted demonstrator with a fixed error on every grasp, for
+every task object.
 
-  python -m benchmarks.grasp_tolerance                     # the red cube into the left bin
-  python -m benchmarks.grasp_tolerance --task="put the blue capsule in the right bin" --up=0,0.02
+  python -m benchmarks.grasp_tolerance                        # every object, the default grid
+  python -m benchmarks.grasp_tolerance --objects="red cube" --across=0.02,0.03 --episodes=20
 
-A probe of the simulator, not of a method: the demonstrator (envs.demonstrator) ends each
-descent onto the object at its usual grasp point plus DemoConfig.grasp_error, one axis at a time
-(along the fingers' closing axis, across it, or up), and closes there. For each error the
-table gives how often the object is lifted (EvalResult.lifted) and the task solved, on the
-task's evaluation initial states (C back end, no rendering). The demonstrator retries a grasp
-that lifted nothing with the same error, so "lifted" counts any attempt. Set against the first
-close offset and height of a policy (the table report, benchmarks/state_bc.py), it says which
-of a policy's misses a grasp would survive.
+A probe of the simulator, not of a method: the demonstrator (envs.demonstrator), without its
+action noise, closes at its usual grasp point plus DemoConfig.grasp_error, one axis at a time
+(along the fingers' closing axis, across it, or up). For each object and error the table gives
+how often the object is lifted (EvalResult.lifted) and its pick-and-place into the left bin
+solved, on that task's evaluation initial states (C back end, no rendering). The demonstrator
+retries a grasp that lifted nothing with the same error, so "lifted" counts any attempt. The
+last table gives, per object and axis, the largest error at which at least --forgives of the
+episodes still succeed: what issue 45 asks of scene version 2 is 2.5 cm across, 2 cm along and
+1.5 cm up for every object.
 """
 
 from __future__ import annotations
@@ -20,21 +22,21 @@ import time
 from absl import app, flags
 
 FLAGS = flags.FLAGS
+AXES = ("along", "across", "up")
 
 
 def _define_flags():
   """Defined when run as a program only: tests import `error_grid` beside benchmarks.state_bc,
-  whose --suite, --task, --episodes and --json_rows would otherwise clash with these."""
-  flags.DEFINE_string("suite", "bin_sort", "Simulation suite.")
-  flags.DEFINE_string("task", "put the red cube in the left bin", "A task of the suite; a "
-                      "pre-training task is evaluated in its first setup's domain.")
-  flags.DEFINE_list("along", ["0.005", "0.01", "0.02", "0.03"],
+  whose --episodes and --json_rows would otherwise clash with these."""
+  flags.DEFINE_list("objects", [], "Task objects (default: every object of envs.scene.OBJECTS).")
+  flags.DEFINE_list("along", ["0.01", "0.02", "0.025"],
                     "Errors [m] along the fingers' closing axis.")
-  flags.DEFINE_list("across", ["0.005", "0.01", "0.02", "0.03"],
+  flags.DEFINE_list("across", ["0.01", "0.02", "0.025", "0.03"],
                     "Errors [m] across the closing axis.")
-  flags.DEFINE_list("up", ["0.01", "0.02", "0.03", "0.04", "0.05"], "Errors [m] upwards.")
-  flags.DEFINE_integer("episodes", 50, "Evaluation episodes per error.")
-  flags.DEFINE_integer("seed", 0, "Seed of the initial states and the demonstrator's noise.")
+  flags.DEFINE_list("up", ["0.01", "0.015", "0.02", "0.03"], "Errors [m] upwards.")
+  flags.DEFINE_integer("episodes", 20, "Evaluation episodes per object and error.")
+  flags.DEFINE_float("forgives", 0.9, "The success rate an error must keep to count as forgiven.")
+  flags.DEFINE_integer("seed", 0, "Seed of the initial states.")
   flags.DEFINE_string("json_rows", "", "If set, write the rows as JSON here.")
 
 
@@ -47,27 +49,64 @@ def error_grid(along, across, up) -> list[tuple[float, float, float]]:
   return grid
 
 
+def forgiven(rows, threshold: float) -> dict[str, dict[str, float]]:
+  """{object: {axis: the largest error [m] of that axis such that it and every smaller error
+  tested keep a success rate >= threshold}} (0 when the smallest does not)."""
+  result = {}
+  for row in rows:
+    axis_errors = [(axis, e) for axis, e in zip(AXES, row["grasp_error_m"]) if e > 0]
+    entry = result.setdefault(row["object"], {axis: [] for axis in AXES})
+    for axis, error in axis_errors:
+      entry[axis].append((error, row["success_rate"]))
+  tolerances = {}
+  for obj, axes in result.items():
+    tolerances[obj] = {}
+    for axis, points in axes.items():
+      largest = 0.0
+      for error, rate in sorted(points):
+        if rate < threshold:
+          break
+        largest = error
+      tolerances[obj][axis] = largest
+  return tolerances
+
+
 def main(argv):
   del argv
   from benchmarks.common import markdown_table, write_json
-  from envs import demonstrator, evaluation
+  from envs import demonstrator, evaluation, scene, suites
 
+  objects = FLAGS.objects or list(scene.OBJECTS)
+  for obj in objects:
+    scene.check_object(obj)
+  suite = suites.get_suite("bin_sort")
   rows = []
-  for error in error_grid(FLAGS.along, FLAGS.across, FLAGS.up):
-    start = time.perf_counter()
-    result = evaluation.evaluate_demonstrator(
-        suite=FLAGS.suite, task=FLAGS.task, num_episodes=FLAGS.episodes, seed=FLAGS.seed,
-        progress=False, demo_config=demonstrator.DemoConfig(grasp_error=error))
-    rows.append({"task": FLAGS.task, "grasp_error_m": list(error),
-                 "lift_rate": result.lift_rate, "success_rate": result.success_rate,
-                 "episodes": result.num_episodes,
-                 "seconds": round(time.perf_counter() - start, 1)})
-    print(rows[-1], flush=True)
-  print(f"{FLAGS.task}: the demonstrator with a fixed grasp error, {FLAGS.episodes} episodes each")
+  for obj in objects:
+    task = f"put the {obj} in the left bin"
+    for error in error_grid(FLAGS.along, FLAGS.across, FLAGS.up):
+      start = time.perf_counter()
+      result = evaluation.evaluate_demonstrator(
+          suite=suite, task=task, num_episodes=FLAGS.episodes, seed=FLAGS.seed, progress=False,
+          demo_config=demonstrator.DemoConfig(noise=0.0, grasp_error=error))
+      rows.append({"object": obj, "task": task, "grasp_error_m": list(error),
+                   "lift_rate": result.lift_rate, "success_rate": result.success_rate,
+                   "episodes": result.num_episodes,
+                   "seconds": round(time.perf_counter() - start, 1)})
+      print(rows[-1], flush=True)
+  print(f"The noiseless demonstrator with a fixed grasp error, {FLAGS.episodes} episodes each; "
+        "lifted / success")
+  errors = error_grid(FLAGS.along, FLAGS.across, FLAGS.up)
+  by_key = {(r["object"], tuple(r["grasp_error_m"])): r for r in rows}
+  labels = ["none" if not any(e) else
+            ", ".join(f"{axis} {100 * v:g} cm" for axis, v in zip(AXES, e) if v) for e in errors]
   print(markdown_table(
-      ["along closing axis (cm)", "across (cm)", "up (cm)", "lifted", "success"],
-      [(*(f"{100 * e:g}" for e in r["grasp_error_m"]), f"{r['lift_rate']:.0%}",
-        f"{r['success_rate']:.0%}") for r in rows]))
+      ["grasp error", *objects],
+      [(label, *(f"{by_key[(o, e)]['lift_rate']:.0%} / {by_key[(o, e)]['success_rate']:.0%}"
+                 for o in objects)) for label, e in zip(labels, errors)]))
+  tolerances = forgiven(rows, FLAGS.forgives)
+  print(f"Largest error still succeeding in >= {FLAGS.forgives:.0%} of the episodes (cm):")
+  print(markdown_table(["object", *AXES],
+                       [(o, *(f"{100 * tolerances[o][a]:g}" for a in AXES)) for o in objects]))
   write_json(FLAGS.json_rows, rows)
 
 

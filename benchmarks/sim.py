@@ -1,4 +1,5 @@
-r"""Simulator throughput: environment steps/s with rendering, and the demonstrator parity check.
+r"""Simulator throughput: environment steps/s with rendering, the demonstrator's success and
+parity between the back ends, the task objects' pixel sizes and the domains' contact sheet.
 
   # CPU, C MuJoCo (threads over environments):
   MUJOCO_GL=egl python -m benchmarks.sim --backend=mujoco
@@ -6,8 +7,10 @@ r"""Simulator throughput: environment steps/s with rendering, and the demonstrat
   MUJOCO_GL=egl python -m benchmarks.sim --backend=mjx --batch_size=100
   # Parity of the scripted demonstrator's success between the back ends (same initial states):
   python -m benchmarks.sim --backend=mjx --parity_episodes=100
-  # The scripted demonstrator's pick-and-place success in every domain (C back end):
+  # The noisy scripted demonstrator's pick-and-place success and length in every domain:
   python -m benchmarks.sim --num_episodes=20 --demo_episodes_per_domain=60
+  # Every task object's smallest pixel size per domain (envs.camera), and the contact sheet:
+  python -m benchmarks.sim --num_episodes=20 --pixel_sizes --contact_sheet=docs/sim_domains.png
 
 Runs --num_episodes episodes of --steps steps of the bin-sort target task with random actions,
 --batch_size environments at a time, and prints one JSON line (steps/s with and without the
@@ -38,6 +41,12 @@ flags.DEFINE_integer("parity_episodes", 0,
 flags.DEFINE_integer("demo_episodes_per_domain", 0,
                      "If > 0, also measure the scripted demonstrator's single pick-and-place "
                      "success in every domain (objects and bins cycled) with this many episodes.")
+flags.DEFINE_float("demo_noise", 0.1, "The demonstrator's action noise for "
+                   "--demo_episodes_per_domain (the data's: 0.1).")
+flags.DEFINE_bool("pixel_sizes", False, "Also survey every task object's smallest pixel size "
+                  "per domain at --image_size (envs.camera.pixel_size_survey).")
+flags.DEFINE_string("contact_sheet", "", "If set, write the domains' contact sheet at "
+                    "--image_size here (a PNG).")
 flags.DEFINE_integer("seed", 0, "Seed of the initial states and actions.")
 
 
@@ -93,13 +102,15 @@ def parity() -> dict:
 
 
 def demonstrator_success_per_domain() -> dict:
-  """Single pick-and-place success of the recorded demonstrations (C back end), per domain."""
+  """Single pick-and-place success and length of the recorded demonstrations (C back end, the
+  data's action noise unless --demo_noise), per domain and over all of them."""
   import numpy as np
 
-  from envs import evaluation, generation, scene, suites, tasks, vector_env
+  from envs import demonstrator, evaluation, generation, scene, suites, tasks, vector_env
 
   objects = list(scene.OBJECTS)
-  rates = {}
+  config = demonstrator.DemoConfig(noise=FLAGS.demo_noise)
+  rates, everything, lengths = {}, [], []
   for domain in scene.DOMAINS:
     successes = []
     for k in range(FLAGS.demo_episodes_per_domain):
@@ -112,12 +123,19 @@ def demonstrator_success_per_domain() -> dict:
       env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
       rng = generation.demo_rng(FLAGS.seed, f"demo_success_{domain}", k)
       recording = generation.record(env, tasks.sample_initial_state(setup, rng), rng,
-                                    suites.PICK_PLACE_MAX_STEPS)
+                                    suites.PICK_PLACE_MAX_STEPS, config)
       env.close()
       successes.append(recording.success)
+      if recording.success:
+        lengths.append(len(recording.actions))
     low, high = evaluation.wilson_interval(sum(successes), len(successes))
     rates[domain] = {"success_rate": float(np.mean(successes)), "ci95": [round(low, 3),
                                                                          round(high, 3)]}
+    everything += successes
+  low, high = evaluation.wilson_interval(sum(everything), len(everything))
+  rates["all"] = {"success_rate": float(np.mean(everything)), "episodes": len(everything),
+                  "ci95": [round(low, 3), round(high, 3)],
+                  "median_length": float(np.median(lengths)), "max_length": int(max(lengths))}
   return rates
 
 
@@ -133,6 +151,15 @@ def main(argv):
     record["demonstrator_parity"] = parity()
   if FLAGS.demo_episodes_per_domain:
     record["demonstrator_success_per_domain"] = demonstrator_success_per_domain()
+  if FLAGS.pixel_sizes:
+    from envs import camera
+    survey = camera.pixel_size_survey(FLAGS.image_size)
+    record["smallest_pixel_size"] = {obj: {d: round(v, 1) for d, v in per_domain.items()}
+                                     for obj, per_domain in survey.items()}
+  if FLAGS.contact_sheet:
+    from envs import evaluation
+    record["contact_sheet"] = evaluation.domain_contact_sheet(FLAGS.contact_sheet,
+                                                              image_size=FLAGS.image_size)
   print(json.dumps(record))
 
 

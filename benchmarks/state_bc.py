@@ -1,9 +1,9 @@
 r"""Can the simulated demonstrations be imitated at all? BC, and PTR's CQL, from the true state.
 
   python -m benchmarks.state_bc --demos=5,25,100          # the bin-sort target task
-  python -m benchmarks.state_bc --task="put the red cube in the left bin" --demos=10,100
+  python -m benchmarks.state_bc --suite=pick_place --demos=10,100   # the single pick-and-place
   python -m benchmarks.state_bc --demos=100 --hold_vertical
-  python -m benchmarks.state_bc --demos=100 --demo_config=pause_probability=0
+  python -m benchmarks.state_bc --demos=100 --demo_config=noise=0.0
   python -m benchmarks.state_bc --demos=5 --features=slots --prior   # + the table's prior data
   python -m benchmarks.state_bc --learner=cql --demos=5 --features=slots --prior \
       --pretrain_steps=4000 --checkpoints=4                            # PTR, perception solved
@@ -34,15 +34,16 @@ and how often each object is placed). Rewards and terminals are the table's (the
 
 For each number of demos N and each seed: records N demonstrations of the task without rendering
 (the first are the table's own demos of it: the same dataset, setup and generation seed as
-launch.generate_data; 5 for the bin-sort target, 10 per domain for a pre-training task), trains
-the learner on them (normalised actions, as the table's learner sees them) and, at --checkpoints
-evenly spaced steps of the last phase, measures its action MSE and the table's selection score
-(CQL: the mean Spearman rho of Q against time; BC: minus the action MSE) on the held-out demos
-(generation seed + 1, as the table's selection) and evaluates its deterministic action on the
-task's evaluation initial states (the table's, C back end). Prints a markdown table, with more
-than one checkpoint also the checkpoint the score selects and the score's rank correlation with
-success over the checkpoints; --json_rows writes the rows (a CQL learner's with its held-out
-Q curves and the demos' returns, which `benchmarks/selection_rules.py` reads).
+launch.generate_data; 5 for the bin-sort target, 100 for pick_place, 42 per domain for a prior
+task), trains the learner on them (normalised actions, as the table's learner sees them) and, at
+--checkpoints evenly spaced steps of the last phase, measures its action MSE and the table's
+selection score (CQL: the mean Spearman rho of Q against time; BC: minus the action MSE) on
+the held-out demos (generation seed + 1, as the table's selection) and evaluates its
+deterministic action on the task's evaluation initial states (the table's, C back end). Prints
+a markdown table, with more than one checkpoint also the checkpoint the score selects and the
+score's rank correlation with success over the checkpoints; --json_rows writes the rows (a CQL
+learner's with its held-out Q curves and the demos' returns, which
+`benchmarks/selection_rules.py` reads).
 """
 
 from __future__ import annotations
@@ -94,9 +95,9 @@ flags.DEFINE_bool("hold_vertical", False,
                   "Replace the policy's roll and pitch commands by the demonstrator's rule (turn "
                   "back to vertical): what their drift costs.")
 flags.DEFINE_multi_string(
-    "demo_config", [], "An override NAME=VALUE of the scripted demonstrator's variation "
-    "(envs.demonstrator.DemoConfig; repeat the flag for more), e.g. pause_probability=0 or "
-    "speed=(1.0,1.0): which of it makes the demonstrations hard to imitate. Training and "
+    "demo_config", [], "An override NAME=VALUE of the scripted demonstrator's behaviour "
+    "(envs.demonstrator.DemoConfig; repeat the flag for more), e.g. noise=0.0 or "
+    "speed=(0.02,0.02): which of it makes the demonstrations hard to imitate. Training and "
     "held-out demos both use them (then they are no longer the table's).")
 flags.DEFINE_integer("heldout_demos", 20, "Held-out demonstrations for the action MSE.")
 flags.DEFINE_integer("train_steps", 5000, "Training steps per policy.")
@@ -222,8 +223,10 @@ def _record(jobs, seed: int, description: str):
   if path and os.path.exists(path):
     with open(path, "rb") as file:
       return pickle.load(file)
-  results = generation.record_jobs(jobs, seed=seed, image_size=None, workers=FLAGS.workers,
-                                   description=f"{description} seed {seed}", demo_config=config)
+  results = [(job, recordings[-1], attempts) for job, recordings, attempts in
+             generation.record_jobs(jobs, seed=seed, image_size=None, workers=FLAGS.workers,
+                                    description=f"{description} seed {seed}",
+                                    demo_config=config)]
   if path:
     os.makedirs(FLAGS.cache_dir, exist_ok=True)
     with open(path + ".tmp", "wb") as file:

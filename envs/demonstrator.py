@@ -1,10 +1,13 @@
-"""Scripted pick-and-place demonstrators with teleoperator-like variation.
+"""The scripted pick-and-place demonstrator, built like the paper's: a closed-loop proportional
+controller with Gaussian action noise.
 
-The demonstrator reads privileged object poses and the 7-D state and emits raw bridge actions.
-Variation per episode and per segment, drawn from its own generator: hover and carry heights,
-detours on the approach, per-segment speed, short pauses, per-step jitter with small corrections,
-where over the container it lets go, and now and then an imprecise grasp that misses; a missed or
-dropped object is noticed after the lift and the grasp is retried, as a teleoperator would.
+Per object -> bin move: funnel down onto the grasp point (the EEF's height above it shrinks with
+the horizontal distance, so it arrives from above and never sweeps through the other object),
+close once within CLOSE_DISTANCE of it, lift straight up, carry to a point above the bin, open.
+A grasp that lifted nothing is noticed after the lift, and the approach starts over. Every
+action gets N(0, noise) added in each dimension of the normalised [-1, 1] action (the paper's
+collection used 0.1), so demonstrations differ in their paths and some fail; generation keeps
+the successes unless asked to keep failures too.
 """
 
 from __future__ import annotations
@@ -13,41 +16,52 @@ import dataclasses
 
 import numpy as np
 
+from envs import robot
 from envs import scene as scene_lib
 from envs import tasks as tasks_lib
 
 MAX_STEP = 0.05      # bridge bound on |delta xyz| per step [m]
 MAX_TURN = 0.25      # bridge bound on |delta rpy| per step [rad]
-MIN_GRASP_HEIGHT = 0.018  # lowest EEF height for a grasp: fingertips clear the table [m]
-BLOCKED_STEPS = 4         # moving steps over which the EEF ...
-BLOCKED_DISTANCE = 0.006  # ... advanced less than this [m] counts as blocked
-
-
-LIFT_HEIGHT = 0.03   # [m] an object counts as lifted once this far above where it rests
+# Half ranges of the raw action dimensions: the normalised action's noise is scaled by these.
+ACTION_HALF_RANGE = np.array([MAX_STEP] * 3 + [MAX_TURN] * 3 + [0.5])
+MIN_GRASP_HEIGHT = robot.FINGERTIP_BELOW_EEF + 0.004  # lowest EEF height: fingertips clear [m]
+CLOSE_DISTANCE = 0.015   # [m] the gripper closes once the EEF is this close to the grasp point
+LIFT_HEIGHT = 0.03       # [m] an object counts as lifted once this far above where it rests
+OPEN, CLOSED = 1.0, 0.0  # raw gripper commands
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
-  """Ranges of the demonstrator's variation (uniform unless said otherwise)."""
+  """The demonstrator's behaviour.
 
-  speed: tuple[float, float] = (0.55, 1.0)     # fraction of MAX_STEP per segment
-  # The descent onto the object at its own speed range (None: `speed`, as every segment), so
-  # that the steps that centre the gripper on the object are demonstrated more densely.
-  descend_speed: tuple[float, float] | None = None
-  hover_height: tuple[float, float] = (0.06, 0.10)   # above the grasp point [m]
-  carry_height: tuple[float, float] = (0.12, 0.16)   # EEF height while carrying [m]
-  release_height: tuple[float, float] = (0.035, 0.06)  # above the container rim [m]
-  release_jitter: float = 0.025    # spread of the release point around the container centre [m]
-  detour_probability: float = 0.35  # approach through a random via point
-  pause_probability: float = 0.04   # per step: stop for 1-2 steps
-  jitter: float = 0.0025            # per-step action noise std [m]
-  miss_probability: float = 0.08    # first grasp attempt lands beside the object
-  miss_offset: tuple[float, float] = (0.035, 0.045)
-  close_steps: tuple[int, int] = (2, 3)
-  # A fixed error of every grasp [m]: along the fingers' closing axis, across it, and up. Off in
-  # the data; `benchmarks/grasp_tolerance.py` measures how much of it a grasp survives.
+  noise: std of the Gaussian noise added to every dimension of the normalised action (the
+    paper's data collection: 0.1; 0 for a noiseless demonstrator).
+  speed: (low, high) [m per step]: the largest commanded EEF step, drawn per episode (the arm
+    trails it by ~15%: 1.7-2 cm of motion per step, as the paper's simulator moves).
+  gain: the fraction of the remaining error commanded per step, below the speed limit.
+  hover_slope: height [m] kept above the grasp point per metre of horizontal distance to it.
+  hover_per_radian: height [m] kept above it per radian the gripper's yaw is still off, so that
+    a turning pad never sweeps into the object.
+  carry_height: (low, high) [m] EEF height while carrying, drawn per move.
+  lift_clearance: [m] straight up after the grasp before moving towards the bin.
+  release_jitter: [m] std of where over the bin it lets go.
+  close_steps: control steps spent closing (no motion) before lifting.
+  grasp_error: a fixed error of every grasp [m]: along the fingers' closing axis, across it,
+    and up. Zero in the data; `benchmarks/grasp_tolerance.py` measures how much a grasp forgives.
+  post_success_steps: (low, high) steps recorded after the task is done (bridge-like endings).
+  """
+
+  noise: float = 0.1
+  speed: tuple[float, float] = (0.02, 0.024)
+  gain: float = 1.0
+  hover_slope: float = 0.8
+  hover_per_radian: float = 0.3
+  carry_height: tuple[float, float] = (0.11, 0.13)
+  lift_clearance: float = 0.04
+  release_jitter: float = 0.012
+  close_steps: int = 2
   grasp_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
-  post_success_steps: tuple[int, int] = (2, 4)  # steps recorded after the task is done
+  post_success_steps: tuple[int, int] = (1, 2)
 
 
 def object_yaw(quaternion: np.ndarray) -> float:
@@ -61,10 +75,10 @@ def _wrap(angle: float) -> float:
 
 
 class PickPlaceDemonstrator:
-  """Solves a task (one or several object -> container moves, in order) for one environment.
+  """Solves a task (one or two object -> bin moves, in order) for one environment.
 
-  Call `act(state, object_poses, solved)` once per control step; `done` turns True a few steps after
-  the task first succeeds (`post_success_steps`), which is where a bridge-like episode ends.
+  Call `act(state, object_poses, solved)` once per control step; `done` turns True a few steps
+  after the task first succeeds (`post_success_steps`), which is where an episode ends.
   """
 
   def __init__(self, setup: tasks_lib.TaskSetup, rng: np.random.Generator,
@@ -73,119 +87,99 @@ class PickPlaceDemonstrator:
     self._scene = setup.scene
     self._rng = rng
     self._config = config
+    self._speed = rng.uniform(*config.speed)
     self._subtask = 0
     self._phase = "approach"
-    self._waypoints: list[tuple[np.ndarray, float, float]] = []  # (xyz, yaw, gripper)
-    self._speed = 1.0
-    self._pause = 0
     self._hold = 0
-    self._attempt = 0
+    self._lift_from = 0.0
+    self._carry_target = None
     self._post_steps = None
-    self._recent = []   # EEF positions of the last moving steps, to notice being blocked
     self.done = False
     self.retries = 0
 
-  # -- geometry helpers ---------------------------------------------------------------------------
-  def _object(self, object_poses, index):
-    name = self._setup.task.objects[index]
-    return scene_lib.OBJECTS[name], object_poses[index]
+  def _grasp_pose(self, object_poses, current_yaw) -> tuple[np.ndarray, float]:
+    """The EEF point and yaw [rad] to grasp the current object at, with config.grasp_error."""
+    spec = scene_lib.OBJECTS[self._setup.task.objects[self._subtask]]
+    pose = object_poses[self._subtask]
+    period = min(spec.yaw_period, np.pi)   # the two fingers are alike
+    yaw = object_yaw(pose[3:7]) + spec.grasp_yaw
+    yaw = current_yaw + _wrap((yaw - current_yaw) * (2 * np.pi / period)) * (period / (2 * np.pi))
+    closing = np.array([-np.sin(yaw), np.cos(yaw)])   # the fingers close along this axis
+    across = np.array([np.cos(yaw), np.sin(yaw)])
+    along_error, across_error, up_error = self._config.grasp_error
+    point = np.array([*(pose[:2] + along_error * closing + across_error * across),
+                      max(pose[2], MIN_GRASP_HEIGHT) + up_error])
+    return point, yaw
 
-  def _grasp_pose(self, object_poses, current_yaw):
-    spec, pose = self._object(object_poses, self._subtask)
-    yaw = object_yaw(pose[3:7])
-    offset = np.asarray(spec.grasp_offset)
-    rotation = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-    point = np.array([*(pose[:2] + rotation @ offset[:2]),
-                      max(pose[2] + offset[2], MIN_GRASP_HEIGHT)])
-    # The two fingers are alike, so a grasp repeats every pi (or the object's own period).
-    period = min(spec.yaw_period, np.pi)
-    grasp_yaw = yaw + spec.grasp_yaw
-    grasp_yaw = current_yaw + _wrap((grasp_yaw - current_yaw) * (2 * np.pi / period)) * (
-        period / (2 * np.pi))
-    return point, grasp_yaw
+  def _move(self, state, target, yaw=None) -> np.ndarray:
+    """A proportional step towards `target` (and `yaw`), at most the episode's speed."""
+    action = np.zeros(7)
+    step = self._config.gain * (target - state[:3])
+    norm = np.linalg.norm(step)
+    action[:3] = step * min(1.0, self._speed / norm) if norm > 0 else step
+    action[3:5] = np.clip(-state[3:5], -MAX_TURN, MAX_TURN)   # keep the gripper vertical
+    if yaw is not None:
+      action[5] = np.clip(_wrap(yaw - state[5]), -0.2, 0.2)
+    return action
 
-  def _new_segment(self, waypoints, speed: tuple[float, float] | None = None):
-    self._waypoints = waypoints
-    self._speed = self._rng.uniform(*(speed or self._config.speed))
+  def _lifted(self, object_poses) -> bool:
+    spec = scene_lib.OBJECTS[self._setup.task.objects[self._subtask]]
+    return object_poses[self._subtask][2] > spec.rest_height + LIFT_HEIGHT
 
-  # -- planning ------------------------------------------------------------------------------------
-  def _plan(self, state, object_poses):
+  def _plan(self, state, object_poses) -> tuple[np.ndarray, float]:
+    """This step's action before noise, and the gripper command."""
     cfg, rng = self._config, self._rng
-    position, yaw = state[:3], float(state[5])
+    position = state[:3]
     if self._phase == "approach":
-      point, grasp_yaw = self._grasp_pose(object_poses, yaw)
-      hover = point + (0, 0, rng.uniform(*cfg.hover_height))
-      path = []
-      if rng.uniform() < cfg.detour_probability:
-        via = (position + hover) / 2 + rng.normal(0, 0.03, 3) * (1, 1, 0.5)
-        via[2] = max(via[2], hover[2])
-        path.append((via, yaw + (grasp_yaw - yaw) / 2, 1.0))
-      path.append((hover, grasp_yaw, 1.0))
-      self._new_segment(path)
-    elif self._phase == "descend":
-      point, grasp_yaw = self._grasp_pose(object_poses, yaw)
-      # The fingers close along (-sin, cos) of the yaw.
-      closing_axis = np.array([-np.sin(grasp_yaw), np.cos(grasp_yaw)])
-      across_axis = np.array([np.cos(grasp_yaw), np.sin(grasp_yaw)])
-      if self._attempt == 0 and rng.uniform() < cfg.miss_probability:
-        # An imprecise grasp: off by a few centimetres across the fingers' width.
-        point[:2] += across_axis * rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.miss_offset)
-      along, across, up = cfg.grasp_error
-      point[:2] += along * closing_axis + across * across_axis
-      point[2] += up
-      point[:2] += rng.normal(0, 0.003, 2)
-      self._new_segment([(point, grasp_yaw, 1.0)], cfg.descend_speed)
-    elif self._phase == "lift":
-      lifted = position.copy()
-      lifted[2] = rng.uniform(*cfg.carry_height)
-      self._new_segment([(lifted, yaw, 0.0)])
-    elif self._phase == "transport":
-      container = self._setup.task.containers[self._subtask]
-      center = self._scene.container_center(container)
-      height = scene_lib.CONTAINERS[container].height
-      # Aim the object, not the gripper, at the centre: keep the grasp's offset from the object.
-      _, pose = self._object(object_poses, self._subtask)
-      held_offset = position[:2] - pose[:2]
-      target = np.array([*(center + held_offset + rng.normal(0, cfg.release_jitter / 2, 2)),
-                         max(position[2], height + 0.08)])
-      lowered = target.copy()
-      lowered[2] = height + rng.uniform(*cfg.release_height)
-      self._new_segment([(target, yaw, 0.0), (lowered, yaw, 0.0)])
-    elif self._phase == "retreat":
-      up = position + (0, 0, rng.uniform(0.03, 0.06))
-      self._new_segment([(up, yaw, 1.0)])
-
-  def _object_lifted(self, object_poses) -> bool:
-    spec, pose = self._object(object_poses, self._subtask)
-    return pose[2] > spec.rest_height + LIFT_HEIGHT
-
-  def _advance(self, state, object_poses):
-    """Moves to the next phase once the current waypoints are reached."""
-    order = {"approach": "descend", "descend": "close", "lift": "transport",
-             "transport": "release", "retreat": "approach"}
-    if self._phase == "lift" and not self._object_lifted(object_poses):
-      self._phase, self._attempt = "reopen", self._attempt + 1
-      self.retries += 1
-      self._hold = 2
-      return
-    if self._phase == "transport" and not self._object_lifted(object_poses):
-      self._phase, self._attempt = "approach", self._attempt + 1   # dropped on the way: start over
-      self.retries += 1
-      return
-    self._phase = order[self._phase]
+      point, yaw = self._grasp_pose(object_poses, float(state[5]))
+      horizontal = np.linalg.norm(point[:2] - position[:2])
+      if np.linalg.norm(point - position) < CLOSE_DISTANCE and abs(_wrap(yaw - state[5])) < 0.15:
+        self._phase, self._hold = "close", cfg.close_steps
+        return self._move(state, position), CLOSED
+      hover = point + (0.0, 0.0, cfg.hover_slope * max(horizontal - 0.005, 0.0)
+                       + cfg.hover_per_radian * abs(_wrap(yaw - state[5])))
+      return self._move(state, hover, yaw), OPEN
     if self._phase == "close":
-      self._hold = int(self._rng.integers(self._config.close_steps[0],
-                                          self._config.close_steps[1] + 1))
-    elif self._phase == "release":
-      self._hold = 2
-    elif self._phase == "approach":
-      self._subtask += 1
-      self._attempt = 0
+      self._hold -= 1
+      if self._hold <= 0:
+        self._phase, self._lift_from = "lift", float(position[2])
+      return self._move(state, position), CLOSED
+    if self._phase == "lift":
+      if position[2] < self._lift_from + cfg.lift_clearance:
+        return self._move(state, position + (0.0, 0.0, MAX_STEP)), CLOSED
+      if not self._lifted(object_poses):     # the grasp missed: open and approach again
+        self._phase = "approach"
+        self.retries += 1
+        return self._move(state, position), OPEN
+      center = self._scene.container_center(self._setup.task.containers[self._subtask])
+      # Aim the object, not the gripper, at the bin: keep the grasp's offset from the object.
+      held_offset = position[:2] - object_poses[self._subtask][:2]
+      self._carry_target = np.array([*(center + held_offset
+                                       + rng.normal(0.0, cfg.release_jitter, 2)),
+                                     rng.uniform(*cfg.carry_height)])
+      self._phase = "carry"
+    if self._phase == "carry":
+      if not self._lifted(object_poses):     # dropped on the way: start the move over
+        self._phase = "approach"
+        self.retries += 1
+        return self._move(state, position), OPEN
+      if np.linalg.norm(self._carry_target[:2] - position[:2]) < CLOSE_DISTANCE:
+        self._phase = "release"
+        return self._move(state, position), OPEN
+      return self._move(state, self._carry_target), CLOSED
+    if self._phase == "release":   # one step open above the bin, then the next move
+      if self._subtask + 1 < len(self._setup.task.objects):
+        self._subtask += 1
+        self._phase = "approach"
+      else:
+        self._phase = "wait"
+      return self._move(state, position + (0.0, 0.0, MAX_STEP)), OPEN
+    # "wait": everything released; rise slowly while the object settles in its bin.
+    return self._move(state, position + (0.0, 0.0, 0.01)), OPEN
 
-  # -- acting --------------------------------------------------------------------------------------
   def act(self, state: np.ndarray, object_poses: np.ndarray, solved: bool) -> np.ndarray:
     """state: (7,) bridge state; object_poses: (K, 7); solved: whether the task is done now.
-    Returns a raw action (7,) within the bridge bounds."""
+    Returns a raw action (7,) within the bridge bounds, noise included."""
     cfg, rng = self._config, self._rng
     if solved and self._post_steps is None:
       self._post_steps = int(rng.integers(cfg.post_success_steps[0],
@@ -193,61 +187,11 @@ class PickPlaceDemonstrator:
     if self._post_steps is not None:
       self._post_steps -= 1
       self.done = self._post_steps <= 0
-      action = np.zeros(7)
-      action[2] = rng.uniform(0.0, 0.02)  # drift up and away, gripper open, as teleoperators do
-      action[:3] += rng.normal(0, cfg.jitter, 3)
-      action[6] = 1.0
-      return self._bounded(action)
-
-    if self._phase in ("close", "release", "reopen"):
-      gripper = 0.0 if self._phase == "close" else 1.0
-      action = np.zeros(7)
-      action[:3] = rng.normal(0, cfg.jitter / 2, 3)
-      action[6] = gripper
-      self._hold -= 1
-      if self._hold <= 0:
-        self._phase = {"close": "lift", "release": "retreat", "reopen": "approach"}[self._phase]
-        if self._phase == "retreat" and self._subtask + 1 >= len(self._setup.task.objects):
-          self._phase = "wait"
-        self._waypoints = []
-      return self._bounded(action)
-
-    if self._phase == "wait":   # everything released; the object is still settling in the bin
-      action = np.zeros(7)
-      action[:3] = rng.normal(0, cfg.jitter, 3)
-      action[6] = 1.0
-      return self._bounded(action)
-
-    if not self._waypoints:
-      self._plan(state, object_poses)
-    if self._pause > 0 or rng.uniform() < cfg.pause_probability:
-      self._pause = self._pause - 1 if self._pause > 0 else int(rng.integers(0, 2))
-      action = np.zeros(7)
-      action[:3] = rng.normal(0, cfg.jitter / 2, 3)
-      action[6] = self._waypoints[0][2]
-      return self._bounded(action)
-
-    target, target_yaw, gripper = self._waypoints[0]
-    error = target - state[:3]
-    yaw_error = _wrap(target_yaw - state[5])
-    step_limit = MAX_STEP * self._speed
-    action = np.zeros(7)
-    action[:3] = np.clip(error, -step_limit, step_limit) + rng.normal(0, cfg.jitter, 3)
-    action[3:5] = np.clip(-state[3:5], -MAX_TURN, MAX_TURN)   # keep the gripper vertical
-    action[5] = np.clip(yaw_error, -MAX_TURN * self._speed, MAX_TURN * self._speed)
+      action, gripper = self._move(state, state[:3] + (0.0, 0.0, 0.01)), OPEN
+    else:
+      action, gripper = self._plan(state, object_poses)
     action[6] = gripper
-    tolerance = 0.006 if self._phase == "descend" else 0.012
-    self._recent = (self._recent + [state[:3].copy()])[-BLOCKED_STEPS:]
-    # Blocked (e.g. the fingers came down on the object after an imprecise approach): a
-    # teleoperator stops pushing and carries on; a failed grasp is then noticed after the lift.
-    blocked = (len(self._recent) == BLOCKED_STEPS and np.linalg.norm(error) > 2 * tolerance and
-               np.linalg.norm(self._recent[-1] - self._recent[0]) < BLOCKED_DISTANCE)
-    if blocked or (np.linalg.norm(error) < tolerance + step_limit * 0.2 and
-                   abs(yaw_error) < 0.08):
-      self._waypoints.pop(0)
-      self._recent = []
-      if not self._waypoints:
-        self._advance(state, object_poses)
+    action = action + rng.normal(0.0, cfg.noise, 7) * ACTION_HALF_RANGE
     return self._bounded(action)
 
   @staticmethod

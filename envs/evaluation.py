@@ -230,7 +230,8 @@ def _stem(task: str, backend: str) -> str:
 
 
 def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
-             num_episodes: int, seed: int, backend: str = "mujoco", image_size: int | None = 64,
+             num_episodes: int, seed: int, backend: str = "mujoco",
+             image_size: int | None = scene_lib.DEFAULT_IMAGE_SIZE,
              video_dir: str | None = None, num_videos: int = 4, batch_size: int | None = None,
              max_steps: int | None = None, action_bounds: ActionBounds = ActionBounds(),
              progress: bool = True, privileged: bool = False) -> EvalResult:
@@ -248,6 +249,8 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
   suite = suites_lib.get_suite(suite) if isinstance(suite, str) else suite
   if num_episodes < 1:
     raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+  if image_size is not None:
+    scene_lib.check_image_size(image_size)
   setup = suite.setup(task)
   initial_states = eval_initial_states(setup, num_episodes, seed)
 
@@ -264,7 +267,7 @@ def evaluate(policy_fn: PolicyFn, *, suite: str | suites_lib.Suite, task: str,
 
   episodes, videos = _rollouts(
       setup, initial_states, act, backend=backend,
-      image_size=image_size or (64 if video_dir else None),
+      image_size=image_size or (scene_lib.DEFAULT_IMAGE_SIZE if video_dir else None),
       max_steps=max_steps or suite.max_steps(task),
       batch_size=batch_size or DEFAULT_BATCH[backend],
       num_videos=num_videos if video_dir else 0, progress=progress)
@@ -300,36 +303,47 @@ def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episo
 
   episodes, videos = _rollouts(
       setup, initial_states, act, backend=backend,
-      image_size=image_size or (64 if video_dir else None),
+      image_size=image_size or (scene_lib.DEFAULT_IMAGE_SIZE if video_dir else None),
       max_steps=suite.max_steps(task), batch_size=batch_size or DEFAULT_BATCH[backend],
       num_videos=num_videos if video_dir else 0, on_reset=on_reset, progress=progress)
   paths = _save_videos(videos, video_dir, _stem(task, backend) + "_demo") if video_dir else []
   return EvalResult(suite.name, task, backend, **episodes, video_paths=paths)
 
 
-def domain_contact_sheet(path: str, *, image_size: int = 128, seed: int = 0,
-                         task: tasks_lib.Task = tasks_lib.bin_sort("red cube", "green ball"),
-                         distractors: tuple[str, ...] = ("purple dumbbell",)) -> str:
-  """A PNG with one labelled start frame per visual domain (held-out domains marked)."""
+def domain_contact_sheet(path: str, *, image_size: int = scene_lib.DEFAULT_IMAGE_SIZE,
+                         scale: int = 3, seed: int = 0,
+                         task: tasks_lib.Task = tasks_lib.bin_sort(*suites_lib.TARGET_PAIR),
+                         distractors: tuple[str, ...] = ()) -> str:
+  """A PNG with one labelled start frame per visual domain (held-out domains marked), rendered at
+  `image_size` (the policy's resolution) and shown `scale` times larger pixel for pixel, each
+  labelled with its objects' pixel sizes (`envs.camera`)."""
+  from envs import camera  # pylint: disable=import-outside-toplevel
+
+  scene_lib.check_image_size(image_size)
+  side, header = image_size * scale, 28
   tiles = []
   for domain in scene_lib.DOMAINS:
     setup = tasks_lib.TaskSetup(task, domain, distractors)
+    state = tasks_lib.sample_initial_state(setup, np.random.default_rng(seed))
     env = vector_env.VectorEnv(setup, 1, image_size=image_size)
     try:
-      state = tasks_lib.sample_initial_state(setup, np.random.default_rng(seed))
-      tile = Image.fromarray(env.reset([state]).images[0])
+      tile = Image.fromarray(env.reset([state]).images[0]).resize((side, side), Image.NEAREST)
     finally:
       env.close()
+    sizes = camera.pixel_sizes(setup, state, image_size)
     label = domain + (" (held out)" if domain in scene_lib.HELD_OUT_DOMAINS else "")
-    canvas = Image.new("RGB", (image_size, image_size + 14), "white")
-    canvas.paste(tile, (0, 14))
-    ImageDraw.Draw(canvas).text((2, 1), label, fill="black")
+    detail = ", ".join(f"{name.split()[-1]} {size:.1f}px" for name, size in sizes.items())
+    canvas = Image.new("RGB", (side, side + header), "white")
+    canvas.paste(tile, (0, header))
+    draw = ImageDraw.Draw(canvas)
+    draw.text((2, 1), label, fill="black")
+    draw.text((2, 14), detail, fill="black")
     tiles.append(canvas)
   columns = min(4, len(tiles))
   rows = math.ceil(len(tiles) / columns)
-  sheet = Image.new("RGB", (columns * image_size, rows * (image_size + 14)), "white")
+  sheet = Image.new("RGB", (columns * side, rows * (side + header)), "white")
   for i, tile in enumerate(tiles):
-    sheet.paste(tile, ((i % columns) * image_size, (i // columns) * (image_size + 14)))
+    sheet.paste(tile, ((i % columns) * side, (i // columns) * (side + header)))
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   sheet.save(path)
   return path

@@ -5,7 +5,8 @@ leading batch axes, so the C MuJoCo back end calls it once with numpy for all it
 the MJX back end calls it under jit(vmap): both run the very same controller arithmetic.
 
 Frames: the robot base sits at the world origin on the table top (z = 0) and faces +x. The
-end-effector ("EEF") frame sits between the fingers, 0.025 m along them; it is rotated so that the
+end-effector ("EEF") frame sits between the fingers, 0.03 m along them (their tips reach 0.02 m
+below it); it is rotated so that the
 gripper pointing straight down with its fingers closing along world y has roll = pitch = yaw = 0.
 Orientations are extrinsic x-y-z Euler angles (R = Rz(yaw) Ry(pitch) Rx(roll)), as in bridge's
 state vector.
@@ -40,20 +41,28 @@ JOINT_OFFSETS = np.array([
     (0.065, 0.0, 0.0),      # wrist to the gripper link (wrist-rotate joint)
 ])
 GRIPPER_TO_FINGER_BASE = 0.066
-FINGER_LENGTH = 0.04
-EEF_ALONG_FINGERS = 0.025      # the EEF point sits this far along the fingers from their base
+FINGER_LENGTH = 0.05
+EEF_ALONG_FINGERS = 0.03       # the EEF point sits this far along the fingers from their base
+FINGERTIP_BELOW_EEF = FINGER_LENGTH - EEF_ALONG_FINGERS
 EEF_OFFSET = np.array([GRIPPER_TO_FINGER_BASE + EEF_ALONG_FINGERS, 0.0, 0.0])
 # Gripper link -> EEF frame: a -90 degree turn about y makes "pointing down" the identity.
 EEF_ROTATION = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
 EEF_QUAT = (0.7071067811865476, 0.0, -0.7071067811865476, 0.0)  # same rotation, MuJoCo wxyz
 
-# Fingers: each slides 0.015..0.037 m from the gripper centre (opening 0.030..0.074 m).
-FINGER_RANGE = (0.015, 0.037)
+# Fingers: each pad's inner face slides 0.010..0.048 m from the gripper centre (opening
+# 0.02..0.096 m): 2.3-2.7 cm of room on each side of the 4.2-5 cm task objects along the closing
+# axis, a little more than the 2 cm of grasp error along it that the scene must forgive.
+FINGER_RANGE = (0.010, 0.048)
+# The gripper command (1 = open) is read as a switch, as the real WidowX's is: below
+# GRIPPER_CLOSE_BELOW the fingers close, above GRIPPER_OPEN_ABOVE they open, and in between they
+# keep their last command (-0.5 and 0.5 of the normalised [-1, 1] action).
+GRIPPER_CLOSE_BELOW = 0.25
+GRIPPER_OPEN_ABOVE = 0.75
 
 # Control: 5 Hz, bridge action bounds, and where the controller may put the EEF.
 CONTROL_HZ = 5.0
-WORKSPACE_LOW = np.array([0.12, -0.32, 0.012])
-WORKSPACE_HIGH = np.array([0.50, 0.32, 0.32])
+WORKSPACE_LOW = np.array([0.10, -0.30, 0.02])
+WORKSPACE_HIGH = np.array([0.48, 0.30, 0.30])
 TILT_LIMIT = 0.6   # |roll|, |pitch| limit of the commanded orientation [rad]
 YAW_LIMIT = 2.4    # |yaw| limit of the commanded orientation [rad]
 
@@ -191,10 +200,12 @@ def command_pose(eef_pos, eef_rpy, raw_action, xp=np):
   return target_pos, euler_to_matrix(target_rpy, xp)
 
 
-def finger_target(gripper_command, xp=np):
-  """Gripper command in [0, 1] (1 = open) -> finger slide target [m] from the centre."""
-  command = xp.clip(gripper_command, 0.0, 1.0)
-  return FINGER_RANGE[0] + command * (FINGER_RANGE[1] - FINGER_RANGE[0])
+def finger_target(gripper_command, previous_target, xp=np):
+  """Gripper command (..., 1 = open) and the last finger target (...) [m] -> the finger slide
+  target (...) [m]: closed below GRIPPER_CLOSE_BELOW, open above GRIPPER_OPEN_ABOVE, else kept."""
+  closed, opened = FINGER_RANGE
+  return xp.where(gripper_command < GRIPPER_CLOSE_BELOW, closed,
+                  xp.where(gripper_command > GRIPPER_OPEN_ABOVE, opened, previous_target))
 
 
 def gripper_opening(finger_position):
@@ -202,10 +213,13 @@ def gripper_opening(finger_position):
   return (finger_position - FINGER_RANGE[0]) / (FINGER_RANGE[1] - FINGER_RANGE[0])
 
 
-def controller_targets(joints, raw_action, ik_config: IKConfig = IKConfig(), xp=np):
-  """One 5 Hz control step: measured arm joints (..., 6) and raw bridge actions (..., 7) ->
-  actuator targets (..., 7) = six arm joint angles [rad] and the finger slide target [m]."""
+def controller_targets(joints, raw_action, finger_previous, ik_config: IKConfig = IKConfig(),
+                       xp=np):
+  """One 5 Hz control step: measured arm joints (..., 6), raw bridge actions (..., 7) and the
+  last finger target (...) [m] -> actuator targets (..., 7) = six arm joint angles [rad] and the
+  finger slide target [m]."""
   pos, rpy = eef_pose(joints, xp)
   target_pos, target_rot = command_pose(pos, rpy, raw_action, xp)
   arm = solve_ik(joints, target_pos, target_rot, ik_config, xp)
-  return xp.concatenate([arm, finger_target(raw_action[..., 6], xp)[..., None]], axis=-1)
+  fingers = finger_target(raw_action[..., 6], finger_previous, xp)
+  return xp.concatenate([arm, fingers[..., None]], axis=-1)

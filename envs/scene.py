@@ -1,12 +1,21 @@
-"""The WidowX 250 tabletop scene, generated as MJCF from primitives (no meshes, no downloads).
+"""The WidowX 250 tabletop scene (version 2), generated as MJCF from primitives (no meshes, no
+downloads).
 
 A scene is a visual domain (table, lighting, camera, decor, bin colour and placement) plus the
-graspable objects and the containers one task needs. Collision geometry is boxes, capsules, spheres
-and one plane only, so MJX can simulate every pair; the friction cone is pyramidal and MJX contact
-counts are capped through the `max_contact_points` / `max_geom_pairs` numerics.
+graspable objects one task needs and two bins. The layout follows the paper's PyBullet WidowX
+simulator rather than a real kitchen: a compact workspace (two bins beside each other near the
+arm's base, the objects on the table in front of them) seen by a camera 0.4-0.5 m away that
+faces the robot, so that the bins and 4-5 cm objects fill most of a 64x64 frame. Collision
+geometry is boxes (objects, bins, finger pads) and one plane only, so MJX can simulate every pair;
+the friction cone is pyramidal and MJX contact counts are capped through the
+`max_contact_points` / `max_geom_pairs` numerics. The arm's links are visual only.
 
-Coordinates: the robot base is the world origin on the table top (z = 0), facing +x; the camera
-looks along +x from behind the robot's shoulder, so image-left is +y (the "left" bin).
+Coordinates: the robot base is the world origin on the table top (z = 0), facing +x. The camera
+stands beyond the objects and looks back at the robot (along -x), so image-left is -y: the "left
+bin" is the one on the image's left, at y < 0.
+
+SCENE_VERSION is recorded in every dataset (`envs.generation`); whatever changes what a policy
+sees or how the physics responds to an action must raise it.
 """
 
 from __future__ import annotations
@@ -19,11 +28,13 @@ import numpy as np
 
 from envs import robot
 
+SCENE_VERSION = 2
+
 # Physics: 5 Hz control = SUBSTEPS x TIMESTEP seconds, split into CONTROL_RAMP pieces. The actuator
 # targets move linearly from the old to the new targets over the period (RAMP_FRACTIONS of the
-# way after each piece), so the arm moves smoothly; it trails its commanded delta by ~15% per
-# step, like a real position-controlled arm. (Reaching the target earlier in the period made
-# the hand jerkier and grasps of flat objects less reliable.)
+# way after each piece), so the arm moves smoothly and a gripper toggle closes the fingers over
+# the whole period; the arm trails its commanded delta by ~15% per step, like a real
+# position-controlled arm.
 TIMESTEP = 0.004
 SUBSTEPS = 50
 CONTROL_RAMP = 5
@@ -31,7 +42,24 @@ RAMP_FRACTIONS = np.arange(1, CONTROL_RAMP + 1) / CONTROL_RAMP
 MAX_CONTACT_POINTS = 12  # MJX: contacts kept per collision-function group
 MAX_GEOM_PAIRS = 12      # MJX: nearest geom pairs kept per collision-function group
 
-OBJECT_DENSITY = 400     # kg/m^3 (hollow plastic toys): objects of 18-76 g
+# Objects are light (hollow plastic toys, 35-65 g) and grippy, so that a closing finger pushes an
+# object it meets off-centre towards the other finger instead of pinning it.
+OBJECT_DENSITY = 400     # kg/m^3
+OBJECT_FRICTION = "1.2 0.01 0.0002"
+# Finger pads: 5 cm long and 6 cm wide (the real WidowX's are narrower): the pad width is
+# what lets a grasp land 2.5 cm beside an object's centre, across the closing axis, and still
+# hold it (`benchmarks/grasp_tolerance.py`).
+PAD_HALF_WIDTH = 0.03
+PAD_HALF_THICKNESS = 0.004
+PAD_FRICTION = "1.5 0.02 0.0005"
+# Contacts of objects and pads are as stiff as the time step allows (a time constant of two
+# steps; MuJoCo's default is 0.02 s): softer ones let two closing pads sink millimetres into a
+# light object and squeeze it out sideways, like a bar of soap.
+CONTACT_SOLREF = f"{2 * TIMESTEP:g} 1"
+CONTACT_SOLIMP = "0.95 0.99 0.001"
+# The gripper squeezes with at most this force [N]: 10x what two pads need to hold the heaviest
+# object (65 g at a friction of 1.5) and little enough that pads barely sink into it.
+GRIP_FORCE = 12
 
 # Collision bits: (contype, conaffinity). Objects touch everything; the table plane touches
 # objects and fingers; bin walls touch objects only; fingers touch objects and the table.
@@ -40,19 +68,29 @@ WALL_BITS = (4, 0)
 OBJECT_BITS = (2, 15)
 FINGER_BITS = (8, 1)
 
+# Image sizes the camera serves (square): powers of two up to the offscreen buffer. 64 is the
+# policy's (every task object spans >= 6 pixels there: `envs.camera`); the small ones are for
+# tests.
+IMAGE_SIZES = (16, 32, 64, 128, 256)
+DEFAULT_IMAGE_SIZE = 64
+
+
+def check_image_size(image_size: int) -> int:
+  """image_size if the camera serves it, else a ValueError naming the allowed sizes."""
+  if image_size not in IMAGE_SIZES:
+    raise ValueError(f"image size {image_size!r} is not served by the camera; allowed: "
+                     f"{list(IMAGE_SIZES)}")
+  return int(image_size)
+
 
 @dataclasses.dataclass(frozen=True)
 class Part:
-  """One collision primitive of an object, in the object's frame.
+  """One collision box of an object, in the object's frame: half extents (3,) [m], centre
+  pos (3,) [m], turned by `euler` (3,) [rad] (MuJoCo's default x-y-z Euler angles)."""
 
-  kind: "box" (size = half extents), "sphere" (size = (radius,)), "capsule" (size = (radius,
-  half length), axis along `axis`). pos: (3,) [m].
-  """
-
-  kind: str
-  size: tuple[float, ...]
+  size: tuple[float, float, float]
   pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
-  axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+  euler: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,82 +99,66 @@ class ObjectSpec:
 
   name: colour + shape, as used in instructions ("red cube").
   rgba: colour. parts: collision/visual primitives. rest_height: height [m] of the object frame
-  above the table when it rests upright. grasp_offset: (x, y, z) [m] of the grasp point in the
-  object frame (near the centre of mass: mass and inertia come from the parts at a density of
-  OBJECT_DENSITY). grasp_yaw: yaw [rad] of the fingers' closing axis relative to the object's y
-  axis.
-  yaw_period: the grasp is symmetric under yaw turns of this many radians. radius: footprint
-  radius [m] around the object frame (its farthest extent), used to keep objects apart and off
-  the container walls when placing them.
+  above the table when it rests upright (the grasp point is the object frame's origin, its
+  centre of mass). grasp_yaw: yaw [rad] of the fingers' closing axis relative to the object's y
+  axis. yaw_period: the grasp is symmetric under yaw turns of this many radians. radius:
+  footprint radius [m] around the object frame (its farthest extent), used to keep objects apart
+  and off the bin walls when placing them.
   """
 
   name: str
   rgba: tuple[float, float, float, float]
   parts: tuple[Part, ...]
   rest_height: float
-  grasp_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
   grasp_yaw: float = 0.0
   yaw_period: float = np.pi
-  radius: float = 0.04
+  radius: float = 0.035
 
 
+def _prism(apothem: float, half_length: float, sides: int, lying: bool) -> tuple[Part, ...]:
+  """A regular prism with `sides` (6 or 8) faces round its axis (z, or x when lying), as the
+  union of boxes turned about that axis: the look of a nut or a cylinder from boxes alone."""
+  boxes = sides // 2
+  half_side = apothem * np.tan(np.pi / sides)
+  if lying:   # axis x; a face down, so that the faces the fingers meet are vertical
+    return tuple(Part((half_length, apothem, half_side), euler=(np.pi * k / boxes, 0, 0))
+                 for k in range(boxes))
+  return tuple(Part((apothem, half_side, half_length), euler=(0, 0, np.pi * k / boxes))
+               for k in range(boxes))
+
+
+# Every object is 4-5 cm across its grasp (the fingers open to 9.6 cm), at least 4 cm in its
+# smallest dimension, and meets the fingers with faces parallel to the pads wherever a grasp
+# lands within issue 45's margins: a round or slanted face that a pad meets off its middle
+# pushes a light object out of the grasp (spheres, capsules and upright cylinders did), so
+# each one spans >= 6 pixels at 64x64 from every domain's camera and forgives those margins.
 OBJECTS: dict[str, ObjectSpec] = {spec.name: spec for spec in (
-    ObjectSpec("red cube", (0.85, 0.1, 0.1, 1), (Part("box", (0.02, 0.02, 0.02)),), 0.02,
-               yaw_period=np.pi / 2, radius=0.03),
-    ObjectSpec("green ball", (0.1, 0.7, 0.2, 1), (Part("sphere", (0.022,)),), 0.022,
-               yaw_period=np.pi / 2, radius=0.03),
-    ObjectSpec("blue capsule", (0.1, 0.25, 0.85, 1),
-               (Part("capsule", (0.017, 0.028), axis=(1, 0, 0)),), 0.017, radius=0.05),
-    ObjectSpec("yellow block", (0.95, 0.85, 0.1, 1), (Part("box", (0.017, 0.017, 0.03)),), 0.03,
-               yaw_period=np.pi / 2, radius=0.03),
-    ObjectSpec("purple dumbbell", (0.55, 0.15, 0.7, 1),
-               (Part("capsule", (0.017, 0.03), axis=(1, 0, 0)),
-                Part("sphere", (0.024,), pos=(-0.045, 0, 0.007)),
-                Part("sphere", (0.024,), pos=(0.045, 0, 0.007))), 0.017, radius=0.07),
-    # A stepped tower, grasped by its narrow top block (an off-centre grasp of a flat cross
-    # dropped it too often).
-    ObjectSpec("orange tower", (1.0, 0.5, 0.05, 1),
-               (Part("box", (0.03, 0.03, 0.01)),
-                Part("box", (0.017, 0.017, 0.02), pos=(0, 0, 0.03))),
-               0.01, grasp_offset=(0.0, 0.0, 0.032), yaw_period=np.pi / 2, radius=0.045),
-    # Flat-sided body under a round cap: flat fingers hold boxes reliably, round sides roll out.
-    ObjectSpec("cyan bottle", (0.1, 0.8, 0.85, 1),
-               (Part("box", (0.018, 0.018, 0.03)), Part("sphere", (0.013,), pos=(0, 0, 0.036))),
-               0.03, yaw_period=np.pi / 2, radius=0.03),
-    ObjectSpec("white brick", (0.92, 0.92, 0.9, 1), (Part("box", (0.042, 0.018, 0.018)),), 0.018,
-               radius=0.05),
-    ObjectSpec("pink l-block", (1.0, 0.45, 0.7, 1),
-               (Part("box", (0.035, 0.017, 0.017), pos=(0.018, 0, 0)),
-                Part("box", (0.017, 0.03, 0.017), pos=(0, 0.047, 0))), 0.017,
-               grasp_offset=(0.03, 0.0, 0.0), yaw_period=2 * np.pi, radius=0.08),
-    ObjectSpec("brown t-block", (0.5, 0.3, 0.12, 1),
-               (Part("box", (0.017, 0.05, 0.017)),
-                Part("box", (0.03, 0.017, 0.017), pos=(-0.047, 0, 0))), 0.017,
-               grasp_offset=(-0.037, 0.0, 0.0), yaw_period=2 * np.pi, radius=0.08),
+    ObjectSpec("red cube", (0.85, 0.1, 0.1, 1), (Part((0.022, 0.022, 0.022)),), 0.022,
+               yaw_period=np.pi / 2, radius=0.032),
+    # An octagonal prism standing on end (the paper's target pair is a cylinder and a teapot).
+    ObjectSpec("blue cylinder", (0.1, 0.3, 0.9, 1), _prism(0.022, 0.026, 8, lying=False), 0.026,
+               yaw_period=np.pi / 4, radius=0.025),
+    ObjectSpec("green nut", (0.1, 0.7, 0.2, 1), _prism(0.025, 0.02, 6, lying=False), 0.02,
+               yaw_period=np.pi / 3, radius=0.029),
+    ObjectSpec("yellow block", (0.95, 0.8, 0.1, 1), (Part((0.02, 0.02, 0.025)),), 0.025,
+               yaw_period=np.pi / 2, radius=0.029),
+    ObjectSpec("white brick", (0.92, 0.92, 0.9, 1), (Part((0.038, 0.02, 0.02)),), 0.02,
+               radius=0.043),
 )}
 
 
 @dataclasses.dataclass(frozen=True)
-class ContainerSpec:
-  """A container built from wall boxes around a centre.
+class BinSpec:
+  """A square bin of four wall boxes around a centre: inner_half [m] half width of the inside,
+  height [m] of the walls, thickness [m] their half thickness."""
 
-  walls: number of wall boxes on a regular polygon (4 = square bin). inner_half: half width [m]
-  of the inside (apothem of the polygon). height: wall height [m]. thickness: wall half thickness.
-  """
-
-  name: str
-  walls: int
-  inner_half: float
-  height: float
+  inner_half: float = 0.065
+  height: float = 0.035
   thickness: float = 0.006
 
 
-CONTAINERS: dict[str, ContainerSpec] = {spec.name: spec for spec in (
-    ContainerSpec("left bin", 4, 0.075, 0.05),
-    ContainerSpec("right bin", 4, 0.075, 0.05),
-    ContainerSpec("pot", 8, 0.065, 0.07),
-    ContainerSpec("basket", 6, 0.07, 0.04),
-)}
+BINS = ("left bin", "right bin")
+BIN = BinSpec()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,9 +168,9 @@ class Domain:
   table_rgba / table_checker: table colour, and an optional second colour for a checker texture.
   light_dir: (3,) direction of the key light; light_diffuse / ambient: intensities.
   camera_pos / camera_target: (3,) [m] camera position and the point it looks at; fovy [deg].
-  container_rgba: colour of both containers. slot_pos: ((x, y) of the left slot, (x, y) of the
-  right slot) [m]; a scene's two containers stand there.
-  decor: visual-only distractors as (kind, size, pos, rgba); they never collide.
+  bin_rgba: colour of both bins. bin_pos: ((x, y) of the left bin, (x, y) of the right bin) [m].
+  decor: visual-only distractors as (kind, size, pos, rgba), outside the workspace; they never
+  collide.
   """
 
   name: str
@@ -160,130 +182,136 @@ class Domain:
   camera_pos: tuple[float, float, float]
   camera_target: tuple[float, float, float]
   fovy: float
-  container_rgba: tuple[float, float, float, float]
-  slot_pos: tuple[tuple[float, float], tuple[float, float]]
+  bin_rgba: tuple[float, float, float, float]
+  bin_pos: tuple[tuple[float, float], tuple[float, float]]
   decor: tuple[tuple[str, tuple[float, ...], tuple[float, float, float],
                      tuple[float, float, float, float]], ...] = ()
 
 
-_CAM = (-0.12, 0.28, 0.76)
-_LOOK = (0.32, -0.04, 0.0)
+_CAM = (0.68, 0.0, 0.36)
+_LOOK = (0.29, 0.0, 0.0)
+_BINS = ((0.19, -0.085), (0.19, 0.085))
 DOMAINS: dict[str, Domain] = {d.name: d for d in (
     Domain("simkitchen1", (0.62, 0.48, 0.32, 1), None, (0.3, -0.2, -1), 0.7, 0.35,
-           _CAM, _LOOK, 45, (0.25, 0.25, 0.28, 1), ((0.31, 0.20), (0.31, -0.20))),
+           _CAM, _LOOK, 42, (0.25, 0.25, 0.28, 1), _BINS),
     Domain("simkitchen2", (0.85, 0.85, 0.82, 1), (0.7, 0.7, 0.68), (-0.2, 0.3, -1), 0.6, 0.45,
-           (-0.10, 0.30, 0.74), _LOOK, 44, (0.1, 0.35, 0.6, 1), ((0.30, 0.21), (0.32, -0.19)),
-           (("box", (0.05, 0.04, 0.06), (0.55, 0.3, 0.06), (0.8, 0.1, 0.1, 1)),)),
+           (0.67, 0.03, 0.37), (0.27, 0.005, 0.0), 41, (0.1, 0.35, 0.6, 1),
+           ((0.19, -0.087), (0.195, 0.083)),
+           (("box", (0.04, 0.03, 0.05), (0.17, -0.27, 0.05), (0.8, 0.1, 0.1, 1)),)),
     Domain("simkitchen3", (0.3, 0.32, 0.36, 1), None, (0.0, 0.0, -1), 0.9, 0.25,
-           (-0.15, 0.25, 0.78), (0.33, -0.02, 0.0), 47, (0.75, 0.55, 0.2, 1),
-           ((0.32, 0.19), (0.30, -0.21)),
-           (("cylinder", (0.05, 0.005), (0.52, -0.05, 0.005), (0.9, 0.9, 0.95, 1)),)),
+           (0.69, -0.03, 0.35), (0.27, -0.005, 0.0), 43, (0.75, 0.55, 0.2, 1),
+           ((0.195, -0.083), (0.19, 0.087)),
+           (("cylinder", (0.04, 0.004), (0.13, 0.25, 0.004), (0.9, 0.9, 0.95, 1)),)),
     Domain("simkitchen4", (0.45, 0.6, 0.45, 1), (0.35, 0.5, 0.35), (0.5, 0.4, -1), 0.55, 0.5,
-           (-0.11, 0.26, 0.79), (0.31, -0.06, 0.0), 43, (0.6, 0.2, 0.2, 1),
-           ((0.30, 0.20), (0.31, -0.20)),
-           (("box", (0.08, 0.05, 0.002), (0.15, -0.3, 0.002), (0.2, 0.3, 0.8, 1)),)),
+           (0.66, 0.02, 0.38), (0.275, 0.0, 0.0), 40, (0.6, 0.2, 0.2, 1),
+           ((0.185, -0.085), (0.19, 0.085)),
+           (("box", (0.06, 0.04, 0.002), (0.12, -0.26, 0.002), (0.2, 0.3, 0.8, 1)),)),
     Domain("simkitchen5", (0.7, 0.35, 0.25, 1), None, (-0.4, -0.3, -1), 0.8, 0.3,
-           (-0.14, 0.31, 0.73), _LOOK, 45, (0.85, 0.85, 0.85, 1), ((0.33, 0.20), (0.31, -0.19)),
-           (("cylinder", (0.03, 0.05), (0.56, 0.15, 0.05), (0.2, 0.6, 0.3, 1)),
-            ("box", (0.04, 0.04, 0.03), (0.5, -0.3, 0.03), (0.9, 0.8, 0.2, 1)))),
+           (0.70, -0.02, 0.35), _LOOK, 42, (0.85, 0.85, 0.85, 1),
+           ((0.19, -0.086), (0.19, 0.086)),
+           (("cylinder", (0.025, 0.04), (0.16, 0.27, 0.04), (0.2, 0.6, 0.3, 1)),
+            ("box", (0.03, 0.03, 0.025), (0.12, -0.25, 0.025), (0.9, 0.8, 0.2, 1)))),
     Domain("simkitchen6", (0.9, 0.75, 0.55, 1), (0.75, 0.55, 0.35), (0.2, 0.5, -1), 0.65, 0.4,
-           (-0.13, 0.27, 0.77), (0.32, -0.03, 0.0), 46, (0.3, 0.5, 0.3, 1),
-           ((0.31, 0.21), (0.32, -0.20)),
-           (("sphere", (0.04,), (0.55, -0.22, 0.04), (0.6, 0.2, 0.6, 1)),)),
+           (0.68, 0.01, 0.37), (0.27, 0.01, 0.0), 41, (0.3, 0.5, 0.3, 1),
+           ((0.19, -0.084), (0.195, 0.086)),
+           (("sphere", (0.03,), (0.15, -0.27, 0.03), (0.6, 0.2, 0.6, 1)),)),
     # Held out of every pre-training set: blue-grey checker table, warm side light, shifted
-    # camera, teal containers moved back, two unfamiliar decor items.
+    # camera, teal bins moved, two unfamiliar decor items.
     Domain("simkitchen7", (0.35, 0.45, 0.6, 1), (0.55, 0.6, 0.7), (-0.6, 0.2, -0.8), 0.85, 0.3,
-           (-0.06, 0.34, 0.72), (0.34, -0.05, 0.0), 48, (0.1, 0.55, 0.5, 1),
-           ((0.34, 0.19), (0.33, -0.19)),
-           (("box", (0.06, 0.02, 0.08), (0.58, 0.05, 0.08), (0.95, 0.95, 0.3, 1)),
-            ("cylinder", (0.025, 0.06), (0.18, 0.3, 0.06), (0.9, 0.3, 0.1, 1)))),
+           (0.67, -0.04, 0.38), (0.28, -0.01, 0.0), 43, (0.1, 0.55, 0.5, 1),
+           ((0.2, -0.083), (0.185, 0.085)),
+           (("box", (0.04, 0.015, 0.06), (0.12, 0.27, 0.06), (0.95, 0.95, 0.3, 1)),
+            ("cylinder", (0.02, 0.05), (0.16, -0.27, 0.05), (0.9, 0.3, 0.1, 1)))),
 )}
 TRAIN_DOMAINS = ("simkitchen1", "simkitchen2", "simkitchen3", "simkitchen4", "simkitchen5",
                  "simkitchen6")
 HELD_OUT_DOMAINS = ("simkitchen7",)
 
-# Home pose of the EEF at reset: above the middle of the table, pointing down.
-HOME_EEF_POS = np.array([0.2, 0.0, 0.2])
+# Home pose of the EEF at reset: above the middle of the workspace, pointing down.
+HOME_EEF_POS = np.array([0.28, 0.0, 0.14])
 CAMERA_NAME = "image_0"
+
+
+def check_domain(domain: str) -> str:
+  if domain not in DOMAINS:
+    raise ValueError(f"unknown domain {domain!r}; allowed: {sorted(DOMAINS)}")
+  return domain
+
+
+def check_object(name: str) -> str:
+  if name not in OBJECTS:
+    raise ValueError(f"unknown object {name!r}; allowed: {sorted(OBJECTS)}")
+  return name
+
+
+def check_bin(name: str) -> str:
+  if name not in BINS:
+    raise ValueError(f"unknown container {name!r}; allowed: {list(BINS)}")
+  return name
 
 
 @dataclasses.dataclass(frozen=True)
 class SceneSpec:
-  """What one model contains: a domain, objects (task objects first) and a container per slot."""
+  """What one model contains: a domain, objects (task objects first) and the two bins."""
 
   domain: str
   objects: tuple[str, ...]
-  containers: tuple[str, str] = ("left bin", "right bin")
 
   def __post_init__(self):
-    if self.domain not in DOMAINS:
-      raise ValueError(f"unknown domain {self.domain!r}; known: {sorted(DOMAINS)}")
+    check_domain(self.domain)
     for name in self.objects:
-      if name not in OBJECTS:
-        raise ValueError(f"unknown object {name!r}; known: {sorted(OBJECTS)}")
+      check_object(name)
     if len(set(self.objects)) != len(self.objects) or not self.objects:
       raise ValueError(f"objects must be distinct and non-empty, got {self.objects}")
-    if len(self.containers) != 2 or any(c not in CONTAINERS for c in self.containers):
-      raise ValueError(f"containers must name two of {sorted(CONTAINERS)}, got {self.containers}")
 
   def container_center(self, name: str) -> np.ndarray:
-    """(x, y) [m] of a container of this scene."""
-    if name not in self.containers:
-      raise ValueError(f"container {name!r} is not in scene {self}")
-    return np.asarray(DOMAINS[self.domain].slot_pos[self.containers.index(name)], float)
+    """(x, y) [m] of a bin of this scene."""
+    return np.asarray(DOMAINS[self.domain].bin_pos[BINS.index(check_bin(name))], float)
 
 
 def _fmt(values) -> str:
   return " ".join(f"{float(v):.5g}" for v in values)
 
 
-def _look_at_axes(pos, target) -> str:
+def look_at_axes(pos, target) -> np.ndarray:
+  """(2, 3) the camera's right and up axes [world] for a camera at `pos` looking at `target`."""
   forward = np.asarray(target, float) - np.asarray(pos, float)
   forward /= np.linalg.norm(forward)
   right = np.cross(forward, (0.0, 0.0, 1.0))
   right /= np.linalg.norm(right)
-  up = np.cross(right, forward)
-  return _fmt(np.concatenate([right, up]))
+  return np.stack([right, np.cross(right, forward)])
 
 
 def _part_xml(part: Part, rgba, bits) -> str:
   contype, conaffinity = bits
-  common = (f'rgba="{_fmt(rgba)}" contype="{contype}" conaffinity="{conaffinity}" '
-            f'condim="3" friction="1.2 0.01 0.0002" density="{OBJECT_DENSITY}"')
-  if part.kind == "box":
-    return f'<geom type="box" size="{_fmt(part.size)}" pos="{_fmt(part.pos)}" {common}/>'
-  if part.kind == "sphere":
-    return f'<geom type="sphere" size="{_fmt(part.size)}" pos="{_fmt(part.pos)}" {common}/>'
-  if part.kind == "capsule":
-    radius, half = part.size
-    axis = np.asarray(part.axis, float) * half
-    start, end = np.asarray(part.pos) - axis, np.asarray(part.pos) + axis
-    return f'<geom type="capsule" size="{radius:.5g}" fromto="{_fmt(start)} {_fmt(end)}" {common}/>'
-  raise ValueError(f"unknown part kind {part.kind!r}")
+  return (f'<geom type="box" size="{_fmt(part.size)}" pos="{_fmt(part.pos)}" '
+          f'euler="{_fmt(part.euler)}" rgba="{_fmt(rgba)}" contype="{contype}" '
+          f'conaffinity="{conaffinity}" condim="3" friction="{OBJECT_FRICTION}" '
+          f'solref="{CONTACT_SOLREF}" solimp="{CONTACT_SOLIMP}" '
+          f'density="{OBJECT_DENSITY}"/>')
 
 
-def _container_xml(spec: ContainerSpec, center, rgba) -> str:
-  walls = []
-  # Regular polygon of wall boxes; the apothem is the inner half width plus the wall thickness.
+def _bin_xml(name: str, center, rgba) -> str:
+  spec = BIN
   apothem = spec.inner_half + spec.thickness
-  half_length = apothem * np.tan(np.pi / spec.walls) + spec.thickness
-  for i in range(spec.walls):
-    angle = 2 * np.pi * i / spec.walls
+  half_length = apothem + spec.thickness
+  walls = []
+  for i in range(4):
+    angle = np.pi / 2 * i
     pos = (np.cos(angle) * apothem, np.sin(angle) * apothem, spec.height / 2)
     walls.append(
         f'<geom type="box" size="{spec.thickness:.4g} {half_length:.4g} {spec.height / 2:.4g}" '
         f'pos="{_fmt(pos)}" euler="0 0 {angle:.5g}" rgba="{_fmt(rgba)}" '
         f'contype="{WALL_BITS[0]}" conaffinity="{WALL_BITS[1]}" condim="3"/>')
-  floor_half = apothem + spec.thickness
-  name = spec.name.replace(" ", "_")
-  return (f'<body name="{name}" pos="{center[0]:.4g} {center[1]:.4g} 0">'
-          f'<geom type="box" size="{floor_half:.4g} {floor_half:.4g} 0.001" pos="0 0 0.001" '
+  body = name.replace(" ", "_")
+  return (f'<body name="{body}" pos="{center[0]:.4g} {center[1]:.4g} 0">'
+          f'<geom type="box" size="{half_length:.4g} {half_length:.4g} 0.001" pos="0 0 0.001" '
           f'rgba="{_fmt(np.asarray(rgba) * (0.8, 0.8, 0.8, 1))}" contype="0" conaffinity="0"/>'
           + "".join(walls) + "</body>")
 
 
 def _arm_xml() -> str:
-  """The WidowX 250 6-DoF arm; visual link geoms do not collide, the gripper fingers do."""
+  """The WidowX 250 6-DoF arm; visual link geoms do not collide, the finger pads do."""
   link = 'rgba="0.12 0.12 0.13 1" contype="0" conaffinity="0"'
   off = robot.JOINT_OFFSETS
   names = robot.ARM_JOINTS
@@ -298,16 +326,21 @@ def _arm_xml() -> str:
     return (f'<geom type="capsule" size="{radius}" fromto="0 0 0 {end[0]:.5g} 0 {end[2]:.5g}" '
             f'{link} mass="{mass}"/>')
 
+  # In the gripper link's frame x runs along the fingers, y is the closing axis and z the pad's
+  # width; each pad's inner face sits at the finger's slide position.
+  pad = (f'type="box" size="{robot.FINGER_LENGTH / 2:.4g} {PAD_HALF_THICKNESS} {PAD_HALF_WIDTH}" '
+         f'rgba="0.2 0.2 0.22 1" contype="{FINGER_BITS[0]}" conaffinity="{FINGER_BITS[1]}" '
+         f'condim="3" friction="{PAD_FRICTION}" solref="{CONTACT_SOLREF}" '
+         f'solimp="{CONTACT_SOLIMP}" mass="0.02"')
+
   def finger(name, side):
     low, high = robot.FINGER_RANGE
     return (f'<body name="{name}" pos="{robot.GRIPPER_TO_FINGER_BASE:.5g} 0 0" gravcomp="1">'
             f'<joint name="{name}" type="slide" axis="0 {side} 0" range="{low} {high}" '
             f'damping="5" armature="0.01"/>'
-            f'<geom {pad} pos="{robot.FINGER_LENGTH / 2:.4g} {side * 0.005} 0"/></body>')
+            f'<geom {pad} pos="{robot.FINGER_LENGTH / 2:.4g} {side * PAD_HALF_THICKNESS} 0"/>'
+            f'</body>')
 
-  pad = (f'type="box" size="{robot.FINGER_LENGTH / 2:.4g} 0.005 0.01" rgba="0.2 0.2 0.22 1" '
-         f'contype="{FINGER_BITS[0]}" conaffinity="{FINGER_BITS[1]}" condim="3" '
-         f'friction="1.5 0.02 0.0005" mass="0.02"')
   return f"""
   <body name="base" pos="0 0 0">
     <geom type="box" size="0.06 0.06 0.036" pos="0 0 0.036" {link}/>
@@ -328,7 +361,7 @@ def _arm_xml() -> str:
               {capsule(0.015, off[5], 0.1)}
               <body name="gripper_link" pos="{_fmt(off[5])}" gravcomp="1">
                 {joint(5)}
-                <geom type="box" size="0.02 0.035 0.015" pos="0.045 0 0" {link} mass="0.1"/>
+                <geom type="box" size="0.02 0.05 0.015" pos="0.045 0 0" {link} mass="0.1"/>
                 <site name="eef" pos="{_fmt(robot.EEF_OFFSET)}" quat="{_fmt(robot.EEF_QUAT)}"
                       size="0.005"/>
                 {finger("left_finger", 1)}
@@ -351,14 +384,12 @@ def scene_xml(spec: SceneSpec) -> str:
   else:
     texture = (f'<texture name="table" type="2d" builtin="checker" width="64" height="64" '
                f'rgb1="{_fmt(domain.table_rgba[:3])}" rgb2="{_fmt(domain.table_checker)}"/>')
-    table_material = '<material name="table" texture="table" texrepeat="6 6" specular="0.1"/>'
+    table_material = '<material name="table" texture="table" texrepeat="8 8" specular="0.1"/>'
   decor = []
   for kind, size, pos, rgba in domain.decor:
     decor.append(f'<geom type="{kind}" size="{_fmt(size)}" pos="{_fmt(pos)}" rgba="{_fmt(rgba)}" '
                  f'contype="0" conaffinity="0"/>')
-  containers = [
-      _container_xml(CONTAINERS[name], domain.slot_pos[i], domain.container_rgba)
-      for i, name in enumerate(spec.containers)]
+  bins = [_bin_xml(name, domain.bin_pos[i], domain.bin_rgba) for i, name in enumerate(BINS)]
   objects = []
   for name in spec.objects:
     obj = OBJECTS[name]
@@ -373,9 +404,10 @@ def scene_xml(spec: SceneSpec) -> str:
       for j, r, kp, kv in zip(robot.ARM_JOINTS, robot.ARM_JOINT_RANGES,
                               (400, 600, 500, 150, 150, 100), (20, 30, 25, 6, 6, 4)))
   finger_low, finger_high = robot.FINGER_RANGE
-  return f"""<mujoco model="widowx250_{spec.domain}">
+  camera_axes = look_at_axes(domain.camera_pos, domain.camera_target).ravel()
+  return f"""<mujoco model="widowx250_v{SCENE_VERSION}_{spec.domain}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" impratio="5"
+  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" impratio="1"
           iterations="8" ls_iterations="8"/>
   <size memory="4M"/>
   <custom>
@@ -386,7 +418,7 @@ def scene_xml(spec: SceneSpec) -> str:
     <quality shadowsize="0" offsamples="0"/>
     <headlight ambient="{domain.ambient:.3g} {domain.ambient:.3g} {domain.ambient:.3g}"
                diffuse="0.25 0.25 0.25" specular="0 0 0"/>
-    <global offwidth="256" offheight="256"/>
+    <global offwidth="{max(IMAGE_SIZES)}" offheight="{max(IMAGE_SIZES)}"/>
   </visual>
   <asset>{texture}{table_material}</asset>
   <worldbody>
@@ -394,15 +426,15 @@ def scene_xml(spec: SceneSpec) -> str:
            diffuse="{_fmt([domain.light_diffuse] * 3)}"/>
     <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 -0.75" rgba="0.35 0.33 0.3 1"
           contype="0" conaffinity="0"/>
-    <geom name="table_top" type="plane" size="0.45 0.5 0.05" pos="0.3 0 0" material="table"
+    <geom name="table_top" type="plane" size="0.4 0.45 0.05" pos="0.25 0 0" material="table"
           contype="{TABLE_BITS[0]}" conaffinity="{TABLE_BITS[1]}" condim="3"/>
-    <geom name="table_body" type="box" size="0.45 0.5 0.37" pos="0.3 0 -0.375" material="table"
+    <geom name="table_body" type="box" size="0.4 0.45 0.37" pos="0.25 0 -0.375" material="table"
           contype="0" conaffinity="0"/>
-    <camera name="{CAMERA_NAME}" pos="{_fmt(domain.camera_pos)}"
-            xyaxes="{_look_at_axes(domain.camera_pos, domain.camera_target)}" fovy="{domain.fovy}"/>
+    <camera name="{CAMERA_NAME}" pos="{_fmt(domain.camera_pos)}" xyaxes="{_fmt(camera_axes)}"
+            fovy="{domain.fovy}"/>
     {"".join(decor)}
     {_arm_xml()}
-    {"".join(containers)}
+    {"".join(bins)}
     {"".join(objects)}
   </worldbody>
   <equality>
@@ -411,7 +443,7 @@ def scene_xml(spec: SceneSpec) -> str:
   <actuator>
     {actuators}
     <position name="gripper" joint="left_finger" kp="4000" kv="60"
-              ctrlrange="{finger_low} {finger_high}" forcerange="-12 12"/>
+              ctrlrange="{finger_low} {finger_high}" forcerange="-{GRIP_FORCE} {GRIP_FORCE}"/>
   </actuator>
 </mujoco>"""
 
@@ -422,7 +454,8 @@ class SceneModel:
 
   model: the MjModel. arm_qpos: (6,) qpos indices of the arm joints. finger_qpos: (2,) indices
   of the finger slides. object_qpos: (K,) start index of each object's free joint (7 values:
-  xyz, quaternion wxyz). eef_site: site id. home_qpos: (nq,) arm at home, objects at the origin.
+  xyz, quaternion wxyz). object_bodies: (K,) body ids of the objects. eef_site: site id.
+  home_qpos: (nq,) arm at home, objects at the origin.
   """
 
   spec: SceneSpec
@@ -430,6 +463,7 @@ class SceneModel:
   arm_qpos: np.ndarray
   finger_qpos: np.ndarray
   object_qpos: np.ndarray
+  object_bodies: np.ndarray
   eef_site: int
   home_qpos: np.ndarray
 
@@ -450,8 +484,9 @@ def load_scene(spec: SceneSpec) -> SceneModel:
                           for j in ("left_finger", "right_finger")])
   object_qpos = np.array([model.jnt_qposadr[model.joint(n.replace(" ", "_")).id]
                           for n in spec.objects])
+  object_bodies = np.array([model.body(n.replace(" ", "_")).id for n in spec.objects])
   home = model.qpos0.copy()
   home[arm_qpos] = home_joints()
   home[finger_qpos] = robot.FINGER_RANGE[1]
-  return SceneModel(spec, model, arm_qpos, finger_qpos, object_qpos,
+  return SceneModel(spec, model, arm_qpos, finger_qpos, object_qpos, object_bodies,
                     model.site("eef").id, home)

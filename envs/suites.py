@@ -1,18 +1,19 @@
-"""The four PTR simulation suites: a pre-training ("prior") and a target dataset each, never
-overlapping, and the tasks evaluated.
+"""The PTR simulation suites of scene version 2: one pre-training ("prior") dataset, shared, and a
+target dataset per suite, never overlapping.
 
-  bin_sort                     the paper's simulated experiment (App. A.2): pre-train on single
-                               pick-and-place of every object into either bin in six domains, the
-                               two target objects never in one scene; target = 5 bin-sort demos.
-  bin_sort_100                 bin_sort with 100 target demos (its own target dataset, the same
-                               prior): with these data BC on the true state completes the
-                               target in 2 of 150 episodes (50 target demos: 1; 5 or 25: none;
-                               BENCHMARKS.md).
-  retarget                     a known object into a container (the pot) never seen in
-                               pre-training; 20 demos.
-  heldout_domain_known_task    a pre-training task in the held-out domain; 15 demos.
-  heldout_domain_new_tasks     4 tasks on two objects absent from pre-training, in the held-out
-                               domain; 10 demos each.
+  bin_sort       the paper's simulated experiment (App. A.2): two objects, one into each bin in
+                 one episode; 5 target demos of "put the red cube in the left bin and the blue
+                 cylinder in the right bin" in simkitchen1.
+  bin_sort_100   the same target task with 100 demos (its own dataset): the reference above the
+                 paper's regime, for calibrating the benchmark.
+  pick_place     a single pick-and-place ("put the red cube in the left bin") in the held-out
+                 domain simkitchen7, 100 demos: the learnability check of the scene (BC from the
+                 first 10 and from all 100 demos).
+
+The prior, as the paper's: 13 tasks in the six training domains, 252 demonstrations each (42 per
+domain): every object into either bin (10 single-object sorts, each scene holding one distractor
+besides the task's object) and three two-object sorts. No prior scene ever holds the target pair
+(tested), so the target's compound behaviour is never demonstrated; each of its objects is.
 
 Task names are instruction strings ("put the red cube in the left bin"). Datasets with the same
 name are identical (the demonstrations' seeds derive from the dataset name), so suites that share
@@ -29,9 +30,18 @@ from envs import scene as scene_lib
 from envs import tasks as tasks_lib
 
 SIZES = ("smoke", "full")
-PICK_PLACE_MAX_STEPS = 60          # demonstrations longer than this are dropped; eval limit too
-BIN_SORT_MAX_STEPS = 80            # "sorted into their bins in one 80-step episode"
-BINS = ("left bin", "right bin")
+# Demonstrations longer than these are dropped, and they are the evaluation limits too.
+PICK_PLACE_MAX_STEPS = 40
+BIN_SORT_MAX_STEPS = 100
+BINS = scene_lib.BINS
+
+TARGET_PAIR = ("red cube", "blue cylinder")            # left bin, right bin
+PRIOR_SORTS = (("green nut", "yellow block"), ("red cube", "white brick"),
+               ("white brick", "blue cylinder"))
+PRIOR_DEMOS_PER_SETUP = 42      # x 6 training domains = 252 per task
+TARGET_DOMAIN = "simkitchen1"
+PICK_PLACE_TASK = tasks_lib.pick_place("red cube", "left bin")
+PICK_PLACE_DOMAIN = scene_lib.HELD_OUT_DOMAINS[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +58,7 @@ class DatasetSpec:
   def sized_setups(self, size: str) -> list[tuple[tasks_lib.TaskSetup, int]]:
     """[(setup, number of episodes)] for size "smoke" or "full"."""
     if size not in SIZES:
-      raise ValueError(f"size must be one of {SIZES}, got {size!r}")
+      raise ValueError(f"unknown dataset size {size!r}; allowed: {list(SIZES)}")
     if size == "full":
       return [(setup, self.episodes_per_setup) for setup in self.setups]
     count = min(self.smoke_setups, len(self.setups))
@@ -99,85 +109,61 @@ class Suite:
     for setup in self.target.setups + self.prior.setups:
       if setup.task.instruction == task:
         return setup
-    raise ValueError(f"task {task!r} is not in suite {self.name!r}; target tasks: "
-                     f"{list(self.target_tasks)}")
+    raise ValueError(f"unknown task {task!r} for suite {self.name!r}; allowed: "
+                     f"{list(self.target_tasks + self.prior_tasks)}")
 
   def max_steps(self, task: str) -> int:
-    """Evaluation step limit: about 1.5x a pick-and-place demonstration (30-40 steps), and the
-    paper's 80 steps for bin-sort."""
+    """Evaluation step limit: the demonstrations' own limit for the task's kind."""
     return BIN_SORT_MAX_STEPS if self.setup(task).task.kind == "bin_sort" else PICK_PLACE_MAX_STEPS
 
 
-def _distractor(task: tasks_lib.Task, domain: str, salt: str,
-                excluded: frozenset[str] = frozenset()) -> tuple[str, ...]:
-  """One graspable distractor, fixed per (task, domain): never a task object or an excluded one."""
-  allowed = sorted(set(scene_lib.OBJECTS) - set(task.objects) - excluded)
+def _distractor(task: tasks_lib.Task, domain: str, salt: str) -> tuple[str, ...]:
+  """One graspable distractor, fixed per (task, domain): never a task object, and never the
+  partner that would put the target pair in one scene."""
+  excluded = set(task.objects)
+  for a, b in (TARGET_PAIR, TARGET_PAIR[::-1]):
+    if a in task.objects:
+      excluded.add(b)
+  allowed = sorted(set(scene_lib.OBJECTS) - excluded)
   return (allowed[tasks_lib.stable_seed(salt, task.instruction, domain) % len(allowed)],)
 
 
-def _single_pick_place_prior(name: str, objects, excluded_pairs=(), excluded_objects=()):
-  """Every object into either bin in every training domain, one distractor per setup; the
-  distractor never completes an excluded pair and is never an excluded object."""
+def prior_tasks() -> list[tasks_lib.Task]:
+  """The 13 pre-training tasks: every object into either bin, then the PRIOR_SORTS."""
+  singles = [tasks_lib.pick_place(obj, container)
+             for obj in scene_lib.OBJECTS for container in BINS]
+  return singles + [tasks_lib.bin_sort(*pair) for pair in PRIOR_SORTS]
+
+
+def _prior(name: str) -> DatasetSpec:
   setups = []
-  for domain in scene_lib.TRAIN_DOMAINS:
-    for obj in objects:
-      for container in BINS:
-        task = tasks_lib.pick_place(obj, container)
-        excluded = set(excluded_objects)
-        for a, b in excluded_pairs:
-          if obj == a:
-            excluded.add(b)
-          elif obj == b:
-            excluded.add(a)
-        setups.append(tasks_lib.TaskSetup(task, domain,
-                                          _distractor(task, domain, name, frozenset(excluded))))
-  return DatasetSpec(name, tuple(setups), episodes_per_setup=10, max_steps=PICK_PLACE_MAX_STEPS)
+  for task in prior_tasks():
+    for domain in scene_lib.TRAIN_DOMAINS:
+      distractors = _distractor(task, domain, name) if task.kind == "pick_place" else ()
+      setups.append(tasks_lib.TaskSetup(task, domain, distractors))
+  return DatasetSpec(name, tuple(setups), episodes_per_setup=PRIOR_DEMOS_PER_SETUP,
+                     max_steps=BIN_SORT_MAX_STEPS, smoke_setups=4)
 
 
-BIN_SORT_OBJECTS = ("red cube", "blue capsule")
-BIN_SORT_100_DEMOS = 100
-RETARGET_TASK = tasks_lib.pick_place("green ball", "pot")
-KNOWN_TASK = tasks_lib.pick_place("white brick", "left bin")
-NEW_OBJECTS = ("pink l-block", "brown t-block")
-TARGET_DOMAIN = "simkitchen1"
-HELD_OUT_DOMAIN = scene_lib.HELD_OUT_DOMAINS[0]
+def _target(name: str, task: tasks_lib.Task, domain: str, demos: int) -> DatasetSpec:
+  distractors = _distractor(task, domain, "target") if task.kind == "pick_place" else ()
+  max_steps = BIN_SORT_MAX_STEPS if task.kind == "bin_sort" else PICK_PLACE_MAX_STEPS
+  return DatasetSpec(name, (tasks_lib.TaskSetup(task, domain, distractors),),
+                     episodes_per_setup=demos, max_steps=max_steps, smoke_setups=1)
 
 
 def _build_suites() -> dict[str, Suite]:
-  all_objects = tuple(scene_lib.OBJECTS)
-  prior_all = _single_pick_place_prior("ptr_sim_prior_all", all_objects)
-  prior_bin_sort = _single_pick_place_prior("ptr_sim_prior_bin_sort", all_objects,
-                                            excluded_pairs=(BIN_SORT_OBJECTS,))
-  known_objects = tuple(o for o in all_objects if o not in NEW_OBJECTS)
-  prior_known = _single_pick_place_prior("ptr_sim_prior_known_objects", known_objects,
-                                         excluded_objects=NEW_OBJECTS)
-  def target(name, tasks, domain, demos, max_steps=PICK_PLACE_MAX_STEPS, smoke_setups=1,
-             excluded=frozenset()):
-    """The target set: `demos` demonstrations of each task in `domain`, one distractor each."""
-    setups = tuple(tasks_lib.TaskSetup(task, domain, _distractor(task, domain, "target", excluded))
-                   for task in tasks)
-    return DatasetSpec(name, setups, episodes_per_setup=demos, max_steps=max_steps,
-                       smoke_setups=smoke_setups)
-
-  new_tasks = [tasks_lib.pick_place(obj, container) for obj in NEW_OBJECTS for container in BINS]
+  prior = _prior(f"ptr_sim_v{scene_lib.SCENE_VERSION}_prior")
+  target_task = tasks_lib.bin_sort(*TARGET_PAIR)
+  version = f"ptr_sim_v{scene_lib.SCENE_VERSION}"
   suites = [
       Suite("bin_sort", "two objects never seen together, one into each bin in one episode",
-            prior_bin_sort,
-            target("ptr_sim_bin_sort_target", [tasks_lib.bin_sort(*BIN_SORT_OBJECTS)],
-                   TARGET_DOMAIN, 5, max_steps=BIN_SORT_MAX_STEPS)),
-      Suite("bin_sort_100", "bin_sort with 100 target demos instead of the paper's 5",
-            prior_bin_sort,
-            target("ptr_sim_bin_sort_100_target", [tasks_lib.bin_sort(*BIN_SORT_OBJECTS)],
-                   TARGET_DOMAIN, BIN_SORT_100_DEMOS, max_steps=BIN_SORT_MAX_STEPS)),
-      Suite("retarget", "a known object into a container never seen in pre-training",
-            prior_all, target("ptr_sim_retarget_target", [RETARGET_TASK], TARGET_DOMAIN, 20)),
-      Suite("heldout_domain_known_task", "a pre-training task in the held-out domain",
-            prior_all,
-            target("ptr_sim_heldout_known_target", [KNOWN_TASK], HELD_OUT_DOMAIN, 15)),
-      Suite("heldout_domain_new_tasks", "four tasks on unseen objects in the held-out domain",
-            prior_known,
-            target("ptr_sim_heldout_new_target", new_tasks, HELD_OUT_DOMAIN, 10, smoke_setups=2,
-                   excluded=frozenset(NEW_OBJECTS))),
+            prior, _target(f"{version}_bin_sort_target", target_task, TARGET_DOMAIN, 5)),
+      Suite("bin_sort_100", "bin_sort with 100 target demos instead of the paper's 5", prior,
+            _target(f"{version}_bin_sort_100_target", target_task, TARGET_DOMAIN, 100)),
+      Suite("pick_place", "a pre-training pick-and-place in the held-out domain, 100 demos",
+            prior, _target(f"{version}_pick_place_target", PICK_PLACE_TASK, PICK_PLACE_DOMAIN,
+                           100)),
   ]
   return {suite.name: suite for suite in suites}
 
@@ -188,5 +174,5 @@ SUITES: dict[str, Suite] = _build_suites()
 def get_suite(name: str) -> Suite:
   """The suite called `name` (one of SUITES)."""
   if name not in SUITES:
-    raise ValueError(f"unknown suite {name!r}; known: {sorted(SUITES)}")
+    raise ValueError(f"unknown suite {name!r}; allowed: {sorted(SUITES)}")
   return SUITES[name]

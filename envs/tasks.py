@@ -15,11 +15,13 @@ import numpy as np
 from envs import robot
 from envs import scene as scene_lib
 
-# Where objects start: a band of the table between the arm base and the far edge, clear of the
-# two container slots (the outer faces of their walls are at |y| >= 0.103 m in every domain).
-SPAWN_X = (0.16, 0.46)
-SPAWN_Y_EDGE = 0.10
-SPAWN_GAP = 0.015            # free space kept between two objects' footprints [m]
+# Where objects start: a patch of table in front of the bins (whose front walls end before
+# x = 0.28 m in every domain); these bound each object's footprint, not just its centre.
+SPAWN_X = (0.285, 0.435)
+SPAWN_Y = (-0.14, 0.14)
+# Free space kept between two objects' footprints [m]: an open finger (4.5 cm from the grasp
+# centre plus its pad) never lands on the other object.
+SPAWN_GAP = 0.03
 EEF_START_JITTER = 0.03      # the arm starts within this many metres of the home pose (per axis)
 INSIDE_MARGIN = 0.004        # an object's centre must be this far inside the walls [m]
 RIM_CLEARANCE = 0.02         # ... and at most this far above the rim [m]
@@ -38,11 +40,11 @@ class Task:
       raise ValueError(f"Task needs one container per object, got {self.objects} / "
                        f"{self.containers}")
     for name in self.objects:
-      if name not in scene_lib.OBJECTS:
-        raise ValueError(f"unknown object {name!r}; known: {sorted(scene_lib.OBJECTS)}")
+      scene_lib.check_object(name)
     for name in self.containers:
-      if name not in scene_lib.CONTAINERS:
-        raise ValueError(f"unknown container {name!r}; known: {sorted(scene_lib.CONTAINERS)}")
+      scene_lib.check_bin(name)
+    if len(set(self.objects)) != len(self.objects):
+      raise ValueError(f"Task objects must be distinct, got {self.objects}")
 
   @property
   def instruction(self) -> str:
@@ -96,16 +98,7 @@ class TaskSetup:
 
   @property
   def scene(self) -> scene_lib.SceneSpec:
-    extra = [c for c in self.task.containers if c not in ("left bin", "right bin")]
-    if len(extra) > 1:
-      raise ValueError(f"at most one non-bin container per task, got {extra}")
-    containers = ["left bin", "right bin"]
-    if extra:
-      # A new container takes the slot of the bin the task does not use.
-      slot = 0 if "right bin" in self.task.containers else 1
-      containers[slot] = extra[0]
-    return scene_lib.SceneSpec(self.domain, self.task.objects + self.distractors,
-                               tuple(containers))
+    return scene_lib.SceneSpec(self.domain, self.task.objects + self.distractors)
 
 
 def stable_seed(*parts) -> int:
@@ -124,15 +117,15 @@ class InitialState:
 
 
 def sample_initial_state(setup: TaskSetup, rng: np.random.Generator) -> InitialState:
-  """Objects placed without overlap in the spawn band, random yaw, jittered arm start."""
+  """Objects placed without overlap in the spawn patch, random yaw, jittered arm start."""
   names = setup.scene.objects
   poses = np.zeros((len(names), 3))
-  for attempt in range(1000):
+  for _ in range(1000):
     for i, name in enumerate(names):
       radius = scene_lib.OBJECTS[name].radius
-      y_edge = SPAWN_Y_EDGE - radius
-      poses[i] = (rng.uniform(SPAWN_X[0] + radius * 0.5, SPAWN_X[1] - radius * 0.5),
-                  rng.uniform(-y_edge, y_edge), rng.uniform(-np.pi, np.pi))
+      poses[i] = (rng.uniform(SPAWN_X[0] + radius, SPAWN_X[1] - radius),
+                  rng.uniform(SPAWN_Y[0] + radius, SPAWN_Y[1] - radius),
+                  rng.uniform(-np.pi, np.pi))
     if _separated(names, poses):
       break
   else:
@@ -167,15 +160,11 @@ def initial_qpos(scene_model: scene_lib.SceneModel, state: InitialState) -> np.n
 
 def inside_container(position: np.ndarray, setup_scene: scene_lib.SceneSpec,
                      container: str) -> np.ndarray:
-  """Whether object centres (..., 3) [m] lie inside a container of the scene (below its rim)."""
-  spec = scene_lib.CONTAINERS[container]
+  """Whether object centres (..., 3) [m] lie inside a bin of the scene (below its rim)."""
+  spec = scene_lib.BIN
   center = setup_scene.container_center(container)
   delta = np.asarray(position)[..., :2] - center
-  limit = spec.inner_half - INSIDE_MARGIN
-  if spec.walls == 4:
-    within = np.all(np.abs(delta) < limit, axis=-1)
-  else:
-    within = np.hypot(delta[..., 0], delta[..., 1]) < limit
+  within = np.all(np.abs(delta) < spec.inner_half - INSIDE_MARGIN, axis=-1)
   height = np.asarray(position)[..., 2]
   return within & (height < spec.height + RIM_CLEARANCE) & (height > -0.01)
 

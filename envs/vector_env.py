@@ -69,8 +69,7 @@ class Renderer:
   """
 
   def __init__(self, scene_model: scene_lib.SceneModel, image_size: int):
-    if image_size < 8:
-      raise ValueError(f"image_size must be >= 8, got {image_size}")
+    scene_lib.check_image_size(image_size)
     self._model = scene_model.model
     self._data = mujoco.MjData(self._model)
     self._renderer = mujoco.Renderer(self._model, image_size, image_size)
@@ -121,7 +120,8 @@ class MujocoPhysics:
   def step(self, raw_actions: np.ndarray):
     # The controller runs once, batched over all environments; then physics per environment.
     joints = np.stack([d.qpos[self._scene.arm_qpos] for d in self._datas])
-    targets = robot.controller_targets(joints, raw_actions)
+    fingers = np.array([d.ctrl[-1] for d in self._datas])
+    targets = robot.controller_targets(joints, raw_actions, fingers)
     if self._pool is None:
       for i, target in enumerate(targets):
         self._step_one(i, target)
@@ -159,7 +159,7 @@ def _mjx_functions(spec: scene_lib.SceneSpec):
     return mjx.make_data(model).replace(qpos=qpos, ctrl=ctrl)
 
   def step_one(data, raw_action):
-    targets = robot.controller_targets(data.qpos[arm_qpos], raw_action, xp=jnp)
+    targets = robot.controller_targets(data.qpos[arm_qpos], raw_action, data.ctrl[-1], xp=jnp)
     start = data.ctrl
 
     def piece(data, fraction):

@@ -118,12 +118,12 @@ def test_state_bc_features_and_demonstrator_overrides():
   np.testing.assert_allclose(slots[0, 40:], [*(bin_xy - states[0, :2]), 1, 0, 0, 0], atol=1e-6)
   # A bin-sort setup fills both task slots and both container slots in the same layout.
   sort_setup = suites.get_suite("bin_sort").setup(
-      "put the red cube in the left bin and the blue capsule in the right bin")
+      "put the red cube in the left bin and the blue cylinder in the right bin")
   sort_poses = np.concatenate([poses, poses[:, :1]], axis=1)
   sort = state_bc.scene_features(sort_setup, states, sort_poses, "slots")
   assert sort.shape == slots.shape and sort[0, 28] == 1 and sort[0, -1] == 1
-  config = state_bc.demo_config(["pause_probability=0", "speed=(1.0, 1.0)"])
-  assert (config.pause_probability, config.speed, config.jitter) == (0, (1.0, 1.0), 0.0025)
+  config = state_bc.demo_config(["noise=0", "speed=(0.02, 0.02)"])
+  assert (config.noise, config.speed, config.gain) == (0, (0.02, 0.02), 1.0)
   with pytest.raises(ValueError, match="no field 'sped'"):
     state_bc.demo_config(["sped=(1.0, 1.0)"])
 
@@ -180,7 +180,7 @@ def test_state_probe_reads_recordings_from_its_cache_until_an_input_changes(tmp_
   monkeypatch.setattr(generation, "record_jobs",
                       lambda *args, **kwargs: calls.append(kwargs["seed"]) or record_jobs(
                           *args, **kwargs))
-  jobs = generation.dataset_jobs(suites.get_suite("retarget").target, "full")[:1]
+  jobs = generation.dataset_jobs(suites.get_suite("pick_place").target, "full")[:1]
   with flagsaver.flagsaver(cache_dir=str(tmp_path), workers=1):
     first = state_bc._record(jobs, 0, "test")
     again = state_bc._record(jobs, 0, "test")
@@ -188,7 +188,7 @@ def test_state_probe_reads_recordings_from_its_cache_until_an_input_changes(tmp_
     np.testing.assert_array_equal(again[0][1].actions, first[0][1].actions)
     np.testing.assert_array_equal(again[0][1].states, first[0][1].states)
     state_bc._record(jobs, 1, "test")  # another seed
-    with flagsaver.flagsaver(demo_config=["pause_probability=0"]):
+    with flagsaver.flagsaver(demo_config=["noise=0"]):
       state_bc._record(jobs, 0, "test")  # another demonstrator
     assert calls == [0, 1, 0] and len(list(tmp_path.iterdir())) == 3
   with flagsaver.flagsaver(cache_dir="", workers=1):

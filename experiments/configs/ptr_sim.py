@@ -2,8 +2,12 @@ r"""PTR and its baselines on the simulated WidowX suites (paper Table 7: simulat
 
 Arg: "<method>[,<suite>][,smoke]" for one method, or "table[,<suite>][,smoke]" for the whole
 table (every method x `seeds`, for launch.reproduce). method: one of `methods.METHODS` (default
-ptr); suite: bin_sort (default), bin_sort_100 (100 target demos instead of 5), retarget,
-heldout_domain_known_task, heldout_domain_new_tasks.
+ptr); suite (`envs.suites`, scene version 2): bin_sort (default: the paper's two-object sort
+from 5 target demos), bin_sort_100 (100 target demos instead of 5), pick_place (a single
+pick-and-place from 100 demos in the held-out domain, the scene's learnability check).
+
+PTR and the CQL methods are not to be compared on scene version 2 until BC's calibration holds
+(issue 45; docs/simulator.md).
 
 Data (TF-free npz files; the held-out target demos for checkpoint selection use another seed):
 
@@ -33,7 +37,8 @@ launch.quickstart: "table,quickstart") uses the smoke data with small networks a
 steps.
 
 Simulation hyperparameters (DESIGN section 2): alpha = 1, gamma = 0.98 (60-80-step episodes),
-64x64 images, batch 64, tau = 0.9, rewards 11 * r - 1 on the last 3 steps.
+64x64 images (every task object spans >= 6 pixels there: docs/simulator.md), batch 64,
+tau = 0.9, rewards 11 * r - 1 on the last 3 steps.
 """
 
 from __future__ import annotations
@@ -43,15 +48,13 @@ import ml_collections
 from experiments.configs import methods
 from ptr_jax.agents import configs as agent_configs
 
-# suite -> (prior dataset, target dataset), as `envs.suites` names them.
+# suite -> (prior dataset, target dataset), as `envs.suites` names them (scene version 2).
 SUITE_DATASETS = {
-    "bin_sort": ("ptr_sim_prior_bin_sort", "ptr_sim_bin_sort_target"),
-    "bin_sort_100": ("ptr_sim_prior_bin_sort", "ptr_sim_bin_sort_100_target"),
-    "retarget": ("ptr_sim_prior_all", "ptr_sim_retarget_target"),
-    "heldout_domain_known_task": ("ptr_sim_prior_all", "ptr_sim_heldout_known_target"),
-    "heldout_domain_new_tasks": ("ptr_sim_prior_known_objects", "ptr_sim_heldout_new_target"),
+    "bin_sort": ("ptr_sim_v2_prior", "ptr_sim_v2_bin_sort_target"),
+    "bin_sort_100": ("ptr_sim_v2_prior", "ptr_sim_v2_bin_sort_100_target"),
+    "pick_place": ("ptr_sim_v2_prior", "ptr_sim_v2_pick_place_target"),
 }
-TARGET_TASKS_PER_SUITE = {"heldout_domain_new_tasks": 4}
+TARGET_TASKS_PER_SUITE = {}   # suite -> its number of target tasks, where more than one
 ARCHITECTURE = "resnet18"
 # Paper Table 7 (simulated bin-sort): success rate in %, 95% interval half-width.
 PAPER_BIN_SORT = {"bc_joint": (7.00, 0.00), "cql_joint": (8.00, 1.00),
@@ -152,7 +155,7 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
       seed=0,                 # initial states come from a stream no demonstration uses
       backend="mujoco",       # mujoco (CPU reference) | mjx (batched on the accelerator)
       num_videos=1 if smoke else 4,
-      max_steps=0,            # 0 = the suite's limit (80 for bin-sort)
+      max_steps=0,            # 0 = the suite's limit (100 for bin-sort, 40 for pick-and-place)
       every_checkpoint=False,  # also evaluate every scored checkpoint: selection vs success
   ))
   config.log = methods.log_config()

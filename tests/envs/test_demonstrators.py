@@ -1,8 +1,9 @@
-"""Scripted demonstrators: success rates on a small sample, bridge-like episode endings."""
+"""Scripted demonstrators: success with the paper's action noise, the horizons, bridge-like
+episode endings, and a grasp that forgives an error of issue 45's size."""
 
 import numpy as np
 
-from envs import demonstrator, generation, scene, suites, tasks, vector_env
+from envs import demonstrator, evaluation, generation, scene, suites, tasks, vector_env
 
 
 def _sample_setups(count):
@@ -11,28 +12,29 @@ def _sample_setups(count):
   setups = []
   for k in range(count):
     obj = objects[k % len(objects)]
-    distractor = objects[(k * 3 + 1) % len(objects)]
-    if distractor == obj:
-      distractor = objects[(k + 5) % len(objects)]
-    setups.append(tasks.TaskSetup(tasks.pick_place(obj, ("left bin", "right bin")[k % 2]),
+    distractor = objects[(k + 1 + k // len(objects)) % len(objects)]
+    setups.append(tasks.TaskSetup(tasks.pick_place(obj, scene.BINS[k % 2]),
                                   domains[k % len(domains)], (distractor,)))
   return setups
 
 
-def test_pick_place_demonstrator_success_rate():
-  successes, lengths, post_steps = [], [], []
-  for k, setup in enumerate(_sample_setups(14)):
+def test_noisy_pick_place_demonstrations_succeed_within_40_steps():
+  successes, lengths = [], []
+  for k, setup in enumerate(_sample_setups(10)):
     env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
     rng = np.random.default_rng(100 + k)
     recording = generation.record(env, tasks.sample_initial_state(setup, rng), rng,
-                                  suites.PICK_PLACE_MAX_STEPS)
+                                  suites.PICK_PLACE_MAX_STEPS)   # the default noise, 0.1
     env.close()
     successes.append(recording.success)
     if recording.success:
       lengths.append(len(recording.actions))
-  # 99/100 on a larger sample (see the report); a small sample must still be nearly perfect.
-  assert np.mean(successes) >= 13 / 14, successes
-  assert 28 <= np.median(lengths) <= 40, lengths
+  # 194/200 on a larger sample (docs/simulator.md); a small sample must still be nearly perfect.
+  assert np.mean(successes) >= 0.8, successes
+  assert 20 <= np.median(lengths) <= 34, lengths
+  # The EEF moves 1-2 cm per step at the demonstrator's actions.
+  speeds = np.linalg.norm(np.diff(recording.states[:, :3], axis=0), axis=1)
+  assert 0.012 < np.percentile(speeds, 75) < 0.022
 
 
 def test_demonstration_ends_a_few_steps_after_success():
@@ -42,7 +44,8 @@ def test_demonstration_ends_a_few_steps_after_success():
   state = tasks.sample_initial_state(setup, rng)
   recording = generation.record(env, state, rng, suites.PICK_PLACE_MAX_STEPS)
   assert recording.success
-  # Replay the actions: the task must first be solved 2-4 steps before the end.
+  # Replay the actions: the task must first be solved 1-2 steps before the end, and the
+  # recording's sparse reward says when.
   env.reset([state])
   solved_at = None
   for t, action in enumerate(recording.actions):
@@ -50,58 +53,56 @@ def test_demonstration_ends_a_few_steps_after_success():
     if success[0] and solved_at is None:
       solved_at = t + 1
   env.close()
-  assert solved_at is not None and 2 <= len(recording.actions) - solved_at + 1 <= 4
+  assert solved_at is not None and 1 <= len(recording.actions) - solved_at + 1 <= 2
+  assert recording.rewards[solved_at - 1] == 1.0 and not recording.rewards[:solved_at - 1].any()
 
 
-def test_bin_sort_demonstrator_fits_in_80_steps():
+def test_bin_sort_demonstrations_fit_in_100_steps():
   setup = suites.get_suite("bin_sort").target.setups[0]
   env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
-  done = 0
+  lengths = []
   for k in range(3):
     rng = np.random.default_rng(k)
     recording = generation.record(env, tasks.sample_initial_state(setup, rng), rng,
                                   suites.BIN_SORT_MAX_STEPS)
-    done += recording.success
+    if recording.success:
+      lengths.append(len(recording.actions))
   env.close()
-  assert done >= 2
+  assert len(lengths) >= 2 and max(lengths) <= 100
 
 
-def test_a_slower_descent_takes_more_steps_to_the_grasp():
+def test_the_action_noise_is_the_configured_gaussian():
   setup = _sample_setups(1)[0]
   env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
 
-  def steps_to_close(config):
+  def actions(noise):
     rng = np.random.default_rng(3)
-    recording = generation.record(env, tasks.sample_initial_state(setup, rng), rng,
-                                  suites.PICK_PLACE_MAX_STEPS, config)
-    assert recording.success
-    return int(np.argmax(recording.actions[:, 6] < 0.5)), recording.actions
+    state = tasks.sample_initial_state(setup, rng)
+    return generation.record(env, state, rng, suites.PICK_PLACE_MAX_STEPS,
+                             demonstrator.DemoConfig(noise=noise)).actions
 
-  default_close, default_actions = steps_to_close(demonstrator.DemoConfig())
-  slow_close, slow_actions = steps_to_close(demonstrator.DemoConfig(descend_speed=(0.2, 0.2)))
+  quiet, noisy = actions(0.0), actions(0.1)
   env.close()
-  # The same approach (the same random draws) up to the descent, which then takes longer.
-  assert slow_close > default_close + 1
-  approach = slice(0, default_close - 3)
-  np.testing.assert_array_equal(slow_actions[approach], default_actions[approach])
+  # Without noise the roll and pitch actions only correct the gripper's small tilt; the default
+  # adds N(0, 0.1) in normalised units to every dimension: 5 mm on xyz, 0.025 rad on rpy.
+  assert np.std(quiet[:, 3:5]) < 0.005
+  assert 0.015 < np.std(noisy[:, 3:5]) < 0.035
+  assert set(np.unique(quiet[:, 6])) == {0.0, 1.0}
 
 
-def test_a_grasp_error_moves_where_the_gripper_closes_and_a_high_one_lifts_nothing():
-  from envs import evaluation
-  task = "put the red cube in the left bin"
-
-  def first_grasp(error):
-    result = evaluation.evaluate_demonstrator(
-        suite="bin_sort", task=task, num_episodes=2, seed=0, progress=False,
-        demo_config=demonstrator.DemoConfig(grasp_error=error))
-    return result.first_close_offset, result.first_close_height, result.lift_rate
-
-  offset, height, lifted = first_grasp((0.0, 0.0, 0.0))
-  assert np.all(offset < 0.01) and np.all(np.abs(height) < 0.01) and lifted == 1.0
-  offset, height, lifted = first_grasp((0.0, 0.0, 0.06))   # closes 6 cm above the cube
-  assert np.all(offset < 0.01) and np.all(height > 0.05) and lifted == 0.0
-  offset, _, _ = first_grasp((0.0, 0.02, 0.0))             # 2 cm beside it, across the fingers
-  assert np.all((offset > 0.01) & (offset < 0.03))
+def test_the_grasp_forgives_2_5_cm_across_the_fingers():
+  # One point of benchmarks/grasp_tolerance.py: the noiseless demonstrator closes 2.5 cm beside
+  # the red cube's centre, across the closing axis, and still lifts and places it.
+  result = evaluation.evaluate_demonstrator(
+      suite="bin_sort", task="put the red cube in the left bin", num_episodes=2, seed=0,
+      progress=False, demo_config=demonstrator.DemoConfig(noise=0.0, grasp_error=(0, 0.025, 0)))
+  assert np.all((result.first_close_offset > 0.02) & (result.first_close_offset < 0.03))
+  assert result.lift_rate == 1.0 and result.success_rate == 1.0
+  # ... while 6 cm above it the fingers close on nothing.
+  high = evaluation.evaluate_demonstrator(
+      suite="bin_sort", task="put the red cube in the left bin", num_episodes=1, seed=0,
+      progress=False, demo_config=demonstrator.DemoConfig(noise=0.0, grasp_error=(0, 0, 0.06)))
+  assert high.first_close_height[0] > 0.05 and high.lift_rate == 0.0
 
 
 def test_the_grasp_tolerance_probe_varies_one_axis_at_a_time():
@@ -109,10 +110,12 @@ def test_the_grasp_tolerance_probe_varies_one_axis_at_a_time():
   from benchmarks import grasp_tolerance, state_bc  # pylint: disable=unused-import
   grid = grasp_tolerance.error_grid(["0.01"], ["0.02", "0.03"], ["0.04"])
   assert grid == [(0, 0, 0), (0.01, 0, 0), (0, 0.02, 0), (0, 0.03, 0), (0, 0, 0.04)]
+  rows = [{"object": "a", "grasp_error_m": list(e), "success_rate": rate}
+          for e, rate in zip(grid, [1.0, 1.0, 0.95, 0.5, 0.2])]
+  assert grasp_tolerance.forgiven(rows, 0.9) == {"a": {"along": 0.01, "across": 0.02, "up": 0.0}}
 
 
 def test_bin_sort_evaluation_counts_each_placed_object():
-  from envs import evaluation
   suite = suites.get_suite("bin_sort")
   result = evaluation.evaluate_demonstrator(suite=suite, task=suite.target_tasks[0],
                                             num_episodes=2, seed=0, progress=False)

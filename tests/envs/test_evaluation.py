@@ -10,7 +10,7 @@ import envs
 from envs.demonstrator import PickPlaceDemonstrator
 from ptr_jax.types import ActionBounds
 
-SUITE = "heldout_domain_known_task"
+SUITE = "pick_place"
 
 
 def test_evaluate_a_policy_and_write_videos(tmp_path):
@@ -55,8 +55,8 @@ def test_a_gripper_closed_at_the_start_closes_high_above_the_object():
 
   result = envs.evaluate(closing_policy, suite=SUITE, task=task, num_episodes=2, seed=0,
                          image_size=None, max_steps=2, progress=False)
-  # The arm starts about 0.2 m above the table, far from the objects, and lifts nothing.
-  assert np.all(result.first_close_height > 0.1) and np.all(result.first_close_offset > 0.02)
+  # The arm starts about 0.14 m above the table, away from the objects, and lifts nothing.
+  assert np.all(result.first_close_height > 0.08) and np.all(result.first_close_offset > 0.02)
   assert result.lift_rate == 0.0 and result.closed_fraction == 1.0
   assert result.median_first_close_height == pytest.approx(np.median(result.first_close_height))
   np.testing.assert_array_equal(result.first_close_step, 0)   # closed at its first action
@@ -91,10 +91,10 @@ def test_demonstrator_solves_the_evaluation_task():
   result = envs.evaluate_demonstrator(suite=SUITE, task=task, num_episodes=2, seed=0)
   np.testing.assert_array_equal(result.successes, True)
   assert np.all(result.returns > 0) and np.all(result.first_success_step > 10)
-  # It closes the gripper with its EEF within a centimetre of the object's centre, both ways,
-  # and lifts the object.
-  assert np.all(result.first_close_offset < 0.01)
-  assert np.all(np.abs(result.first_close_height) < 0.01)
+  # It closes the gripper with its EEF within CLOSE_DISTANCE (1.5 cm) of the grasp point (the
+  # object's centre, or just above a low one) despite its action noise, and lifts the object.
+  assert np.all(result.first_close_offset < 0.015)
+  assert np.all(np.abs(result.first_close_height) < 0.02)
   # ... after its approach: well into the episode, before the first success.
   assert np.all(result.first_close_step > 5)
   assert np.all(result.first_close_step < result.first_success_step)
@@ -118,7 +118,7 @@ def test_a_privileged_policy_reads_the_object_poses_without_rendering():
   result = envs.evaluate(scripted, suite=SUITE, task=task, num_episodes=2, seed=0,
                          image_size=None, privileged=True, progress=False)
   np.testing.assert_array_equal(result.successes, True)
-  assert np.all(result.first_close_offset < 0.01)
+  assert np.all(result.first_close_offset < 0.015)
 
 
 def test_bad_policies_and_tasks_raise():
@@ -129,12 +129,15 @@ def test_bad_policies_and_tasks_raise():
   with pytest.raises(ValueError, match="NaN"):
     envs.evaluate(lambda images, states: np.full((1, 7), np.nan), suite=SUITE, task=task,
                   num_episodes=1, seed=0, max_steps=1)
-  with pytest.raises(ValueError, match="not in suite"):
+  with pytest.raises(ValueError, match="unknown task 'put the red mug in the sink'"):
     envs.evaluate(lambda images, states: np.zeros((1, 7)), suite=SUITE,
                   task="put the red mug in the sink", num_episodes=1, seed=0)
+  with pytest.raises(ValueError, match=r"image size 48 is not served .* allowed: \[16, 32, 64"):
+    envs.evaluate(lambda images, states: np.zeros((1, 7)), suite=SUITE, task=task,
+                  num_episodes=1, seed=0, image_size=48)
 
 
 def test_domain_contact_sheet(tmp_path):
-  path = envs.domain_contact_sheet(str(tmp_path / "domains.png"), image_size=32)
+  path = envs.domain_contact_sheet(str(tmp_path / "domains.png"), image_size=16, scale=2)
   with Image.open(path) as sheet:
-    assert sheet.size == (4 * 32, 2 * (32 + 14))
+    assert sheet.size == (4 * 32, 2 * (32 + 28))

@@ -1,16 +1,19 @@
-"""Dataset generation: bridge-like episodes, determinism across worker counts, the npz round trip,
-the TF-free in-memory dataset, the bridge RLDS layout, and the launcher."""
+"""Dataset generation: bridge-like episodes, determinism across worker counts, the npz round trip
+and its scene version check, kept failures, the TF-free in-memory dataset, the bridge RLDS layout,
+and the launcher."""
 
 import json
 import os
+import pickle
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from envs import demonstrator, generation, suites
+from envs import demonstrator, generation, scene, suites
 from ptr_jax.data import InMemoryDataset, metadata
+from ptr_jax.data.episode import Episode
 from ptr_jax.types import ActionBounds
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -27,6 +30,7 @@ def episodes():
   generated, stats = generation.generate(_jobs(), seed=5, image_size=32, workers=1,
                                          progress=False)
   assert stats.episodes == 3 and stats.episodes_per_second_per_core > 0
+  assert stats.failures == 0 and all(outcome.success for outcome in stats.outcomes)
   return generated
 
 
@@ -43,6 +47,8 @@ def test_episodes_look_like_bridge(episodes):
     assert episode.episode_id == i
     source = metadata.parse_file_path(episode.file_path)
     assert source.scene_folder.startswith("simkitchen") and source.split == "train"
+    assert source.collection == f"ptr_sim_v{scene.SCENE_VERSION}"
+    assert generation.scene_version_of(episode.file_path) == scene.SCENE_VERSION
     assert episode.language_instruction.startswith("put the ")
     # The state's xyz follows the actions (a_t ~ s_t+1 - s_t) as in teleoperated bridge data.
     moved = np.diff(episode.states[:, :3], axis=0)
@@ -60,8 +66,8 @@ def test_generation_is_deterministic_across_worker_counts(episodes):
 
 
 def test_recording_without_rendering_gives_the_same_demos_and_their_object_poses(episodes):
-  (job, recording, _), = generation.record_jobs(_jobs()[:1], seed=5, image_size=None,
-                                                progress=False)
+  (job, (recording,), _), = generation.record_jobs(_jobs()[:1], seed=5, image_size=None,
+                                                   progress=False)
   assert recording.images is None and recording.success
   np.testing.assert_array_equal(recording.states, episodes[0].states)
   np.testing.assert_array_equal(recording.actions, episodes[0].actions)
@@ -71,10 +77,10 @@ def test_recording_without_rendering_gives_the_same_demos_and_their_object_poses
   path = recording.object_poses[:, 0, :3]
   assert path[:, 2].max() > path[0, 2] + 0.03
   assert np.linalg.norm(path[-1, :2] - path[0, :2]) > 0.05
-  # The demonstrator's variation is the caller's: without its jitter the same job moves otherwise.
-  (_, steady, _), = generation.record_jobs(
+  # The demonstrator's noise is the caller's: without it the same job moves otherwise.
+  (_, (steady,), _), = generation.record_jobs(
       _jobs()[:1], seed=5, image_size=None, progress=False,
-      demo_config=demonstrator.DemoConfig(jitter=0.0))
+      demo_config=demonstrator.DemoConfig(noise=0.0))
   assert not np.array_equal(steady.actions[:5], recording.actions[:5])
 
 
@@ -91,6 +97,52 @@ def test_npz_round_trip_and_in_memory_dataset(episodes, tmp_path):
   assert all(e.language_instruction in dataset.vocab for e in episodes)
 
 
+def test_datasets_of_another_scene_version_are_refused(episodes, tmp_path):
+  # A file of the first scene (collection "ptr_sim", no version stored) ...
+  old = [Episode(images=e.images, states=e.states, actions=e.actions,
+                 language_instruction=e.language_instruction,
+                 file_path=e.file_path.replace(generation.COLLECTION, "ptr_sim"),
+                 episode_id=e.episode_id) for e in episodes]
+  with pytest.raises(ValueError, match="scene version"):
+    generation.save_episodes(str(tmp_path / "old.npz"), old)
+  path = str(tmp_path / "old.npz")
+  np.savez(path, meta=np.frombuffer(pickle.dumps(
+      [(["image_0"], e.language_instruction, e.file_path, e.episode_id) for e in old]), np.uint8))
+  with pytest.raises(ValueError, match=r"no scene version .* this simulator is scene version 2"):
+    generation.load_episodes(path)
+  # ... and a mix of versions in one dataset: both refused, naming the versions found.
+  mixed = [episodes[0], old[1]]
+  assert [generation.scene_version_of(e.file_path) for e in mixed] == [2, 1]
+  with pytest.raises(ValueError, match=r"scene version\(s\) 1, 2; this simulator is scene"):
+    generation.check_scene_versions([e.file_path for e in mixed])
+  generation.check_scene_versions([e.file_path for e in episodes])   # this version passes
+
+
+def test_failed_attempts_are_kept_when_asked_and_labelled(tmp_path):
+  # Six steps never reach the bin: every attempt fails until the attempts run out ...
+  spec = suites.get_suite("bin_sort").prior
+  job = generation.EpisodeJob(spec.name, 0, spec.setups[0], 6)   # too short to succeed
+  with pytest.raises(RuntimeError, match="no successful demonstration"):
+    generation.record_jobs([job], seed=0, image_size=None, progress=False)
+  # ... so keep one that can succeed, with its failed attempts before it.
+  jobs = [generation.EpisodeJob(spec.name, i, spec.setups[0], 26) for i in range(3)]
+  kept, stats = generation.generate(jobs, seed=1, image_size=16, progress=False,
+                                    keep_failures=True)
+  assert stats.failures >= 1 and stats.episodes == 3 + stats.failures
+  path = str(tmp_path / "with_failures.npz")
+  generation.save_episodes(path, kept, stats.outcomes)
+  outcomes = generation.load_outcomes(path)
+  assert [o.success for o in outcomes] == [o.success for o in stats.outcomes]
+  for outcome, recorded, episode in zip(outcomes, stats.outcomes, kept):
+    np.testing.assert_array_equal(outcome.rewards, recorded.rewards)
+    assert outcome.rewards.shape == (len(episode),)
+    if outcome.success:      # a demonstration ends solved; a failure was cut off unfinished
+      assert outcome.rewards[-1] == 1.0
+  assert any(not o.success and not o.rewards.any() for o in outcomes)
+  assert len(generation.load_episodes(path)) == 3     # the successes only, by default
+  assert len(generation.load_episodes(path, include_failures=True)) == len(kept)
+
+
 def test_rlds_dataset_matches_the_bridge_layout(episodes, tmp_path):
   pytest.importorskip("tensorflow_datasets")
   from ptr_jax.data import index as index_lib
@@ -105,14 +157,18 @@ def test_rlds_dataset_matches_the_bridge_layout(episodes, tmp_path):
 
 
 def test_launcher_writes_a_smoke_suite(tmp_path):
-  command = [sys.executable, "-m", "launch.generate_data", "--suite=heldout_domain_new_tasks",
+  command = [sys.executable, "-m", "launch.generate_data", "--suite=pick_place",
              "--size=smoke", f"--out_dir={tmp_path}", "--format=npz", "--datasets=target",
              "--image_size=16"]
   output = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120,
                           env={**os.environ, "JAX_PLATFORMS": "cpu"})
   assert output.returncode == 0, output.stderr[-2000:]
   line = json.loads([l for l in output.stdout.splitlines() if l.startswith("{")][-1])
-  assert line["episodes"] == 2 and line["episodes_per_second_per_core"] > 0
+  assert line["episodes"] == 1 and line["episodes_per_second_per_core"] > 0
+  assert line["scene_version"] == scene.SCENE_VERSION and line["noise"] == 0.1
   episodes = generation.load_episodes(line["path"])
-  assert {e.language_instruction for e in episodes} <= set(
-      suites.get_suite("heldout_domain_new_tasks").target_tasks)
+  assert {e.language_instruction for e in episodes} == set(
+      suites.get_suite("pick_place").target_tasks)
+  bad = subprocess.run(command[:-1] + ["--image_size=100"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+  assert bad.returncode != 0 and "image size 100 is not served" in bad.stderr

@@ -13,7 +13,7 @@ SETUP = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1")
 
 def test_mjx_and_c_agree():
   states = evaluation.eval_initial_states(SETUP, 2, seed=0)
-  actions = np.array([[0.03, 0.01, -0.04, 0, 0, 0.1, 1.0], [-0.02, 0.03, -0.03, 0, 0, -0.1, 0.0]])
+  actions = np.array([[0.03, 0.01, -0.02, 0, 0, 0.1, 1.0], [-0.02, 0.03, -0.02, 0, 0, -0.1, 0.0]])
   observations = {}
   for backend in ("mujoco", "mjx"):
     env = vector_env.VectorEnv(SETUP, 2, backend=backend, image_size=16)

@@ -6,14 +6,14 @@ import pytest
 
 from envs import robot, scene, tasks, vector_env
 
-SPEC = scene.SceneSpec("simkitchen1", ("red cube", "purple dumbbell"))
+SPEC = scene.SceneSpec("simkitchen1", ("red cube", "green nut"))
 
-# wx250s numbers from the simulator issue.
+# wx250s numbers from the simulator issue; the fingers are scene version 2's (a 9.6 cm opening).
 EXPECTED_RANGES = {
     "waist": (-3.1416, 3.1416), "shoulder": (-1.885, 1.990), "elbow": (-2.147, 1.606),
     "forearm_roll": (-3.1416, 3.1416), "wrist_angle": (-1.745, 2.147),
-    "wrist_rotate": (-3.1416, 3.1416), "left_finger": (0.015, 0.037),
-    "right_finger": (0.015, 0.037)}
+    "wrist_rotate": (-3.1416, 3.1416), "left_finger": (0.010, 0.048),
+    "right_finger": (0.010, 0.048)}
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +40,7 @@ def test_joints_and_ranges_match_the_wx250s(scene_model):
 
 def test_collisions_are_mjx_friendly(scene_model):
   model = scene_model.model
-  allowed = {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE),
-             int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_PLANE)}
+  allowed = {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_PLANE)}
   colliding = [(model.geom_contype[g] | model.geom_conaffinity[g]) > 0 for g in range(model.ngeom)]
   assert sum(colliding) > 10
   for g in range(model.ngeom):
@@ -50,6 +49,7 @@ def test_collisions_are_mjx_friendly(scene_model):
   assert model.nmesh == 0
   assert model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
   assert model.numeric("max_contact_points").data[0] > 0
+  assert model.neq == 1 and model.eq_type[0] == mujoco.mjtEq.mjEQ_JOINT   # no weld, no connect
 
 
 def test_forward_kinematics_matches_mujoco(scene_model):
@@ -88,10 +88,10 @@ def test_ik_reaches_targets_across_the_workspace():
 def test_controller_tracks_delta_actions_in_physics():
   setup = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1")
   env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
-  state = tasks.InitialState(np.array([[0.35, 0.0, 0.0]]), np.zeros(3))
+  state = tasks.InitialState(np.array([[0.40, 0.12, 0.0]]), np.zeros(3))
   observation = env.reset([state])
   start = observation.states[0, :3].copy()
-  action = np.array([[0.03, -0.02, -0.04, 0.0, 0.0, 0.2, 1.0]])
+  action = np.array([[0.02, -0.02, -0.025, 0.0, 0.0, 0.2, 1.0]])
   for _ in range(3):
     observation, _, _ = env.step(action)
   # A 5 Hz position-controlled arm trails its commanded deltas a little (< 20%).
@@ -100,6 +100,25 @@ def test_controller_tracks_delta_actions_in_physics():
   assert np.all(np.abs(moved) > np.abs(2 * action[0, :3]))
   assert 0.45 < observation.states[0, 5] < 0.62
   env.close()
+
+
+def test_the_gripper_command_is_a_switch():
+  setup = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1")
+  env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)
+  env.reset([tasks.InitialState(np.array([[0.40, 0.12, 0.0]]), np.zeros(3))])
+
+  def opening_after(command):
+    observation, _, _ = env.step(np.array([[0, 0, 0, 0, 0, 0, command]], float))
+    return observation.states[0, 6]
+
+  assert opening_after(0.6) > 0.95        # between the thresholds: stays open
+  assert opening_after(0.2) < 0.05        # below 0.25 (-0.5 normalised): closes in one step
+  assert opening_after(0.7) < 0.05        # between: stays closed
+  assert opening_after(0.8) > 0.95        # above 0.75: opens
+  env.close()
+  np.testing.assert_allclose(
+      robot.finger_target(np.array([0.0, 0.5, 1.0]), np.array([0.03, 0.03, 0.03])),
+      [robot.FINGER_RANGE[0], 0.03, robot.FINGER_RANGE[1]])
 
 
 def test_render_shapes_and_domains_differ():
@@ -121,11 +140,15 @@ def test_render_shapes_and_domains_differ():
 
 
 def test_bad_inputs_raise():
-  with pytest.raises(ValueError, match="unknown domain"):
+  with pytest.raises(ValueError, match=r"unknown domain 'nowhere'; allowed: \['simkitchen1'"):
     scene.SceneSpec("nowhere", ("red cube",))
-  with pytest.raises(ValueError, match="unknown object"):
+  with pytest.raises(ValueError, match=r"unknown object 'red mug'; allowed: \['blue cylinder'"):
     scene.SceneSpec("simkitchen1", ("red mug",))
+  with pytest.raises(ValueError, match=r"unknown container 'pot'; allowed: \['left bin', 'right"):
+    tasks.pick_place("red cube", "pot")
   setup = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1")
+  with pytest.raises(ValueError, match=r"image size 100 is not served .* allowed: \[16, 32, 64"):
+    vector_env.VectorEnv(setup, 1, image_size=100)
   with pytest.raises(ValueError, match="backend"):
     vector_env.VectorEnv(setup, 1, backend="bullet")
   env = vector_env.VectorEnv(setup, 1, image_size=None, threads=1)

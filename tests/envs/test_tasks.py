@@ -1,12 +1,13 @@
-"""Success checks on hand-built states, task names, suites, initial states, Wilson intervals."""
+"""Success checks on hand-built states, task names, suites (no target pair in any prior scene),
+initial states, Wilson intervals."""
 
 import numpy as np
 import pytest
 
 from envs import evaluation, generation, scene, suites, tasks
 
-PICK = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1", ("green ball",))
-SORT = tasks.TaskSetup(tasks.bin_sort("red cube", "blue capsule"), "simkitchen1")
+PICK = tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1", ("green nut",))
+SORT = tasks.TaskSetup(tasks.bin_sort("red cube", "blue cylinder"), "simkitchen1")
 
 
 def positions(*xyz):
@@ -21,7 +22,7 @@ def test_pick_place_success_on_hand_built_states():
   assert not tasks.task_success(PICK, positions((*right, 0.02), far))     # wrong bin
   assert not tasks.task_success(PICK, positions(far, (*left, 0.02)))      # the distractor is in
   assert not tasks.task_success(PICK, positions((*left, 0.2), far))       # held above the rim
-  assert not tasks.task_success(PICK, positions((left[0] + 0.078, left[1], 0.02), far))  # on wall
+  assert not tasks.task_success(PICK, positions((left[0] + 0.07, left[1], 0.02), far))  # on wall
   batch = np.stack([positions((*left, 0.02), far), positions(far, far)])
   np.testing.assert_array_equal(tasks.task_success(PICK, batch), [True, False])
 
@@ -40,32 +41,22 @@ def test_bin_sort_needs_both_objects_sorted():
       [[True, False], [False, True], [False, False], [True, True]])
 
 
-def test_polygon_containers_take_the_free_slot():
-  setup = suites.get_suite("retarget").target.setups[0]
-  assert setup.scene.containers == ("left bin", "pot")
-  pot = setup.scene.container_center("pot")
-  assert tasks.task_success(setup, positions((*pot, 0.03), (0.3, 0, 0.02)))
-  assert not tasks.task_success(setup, positions((pot[0] + 0.07, pot[1], 0.03), (0.3, 0, 0.02)))
-  basket = tasks.TaskSetup(tasks.pick_place("red cube", "basket"), "simkitchen2")
-  assert basket.scene.containers == ("left bin", "basket")
-  center = basket.scene.container_center("basket")
-  assert tasks.task_success(basket, positions((*center, 0.02)))
-  assert not tasks.task_success(basket, positions((*basket.scene.container_center("left bin"),
-                                                   0.02)))
-
-
 def test_instruction_round_trip_and_errors():
   for suite in suites.SUITES.values():
     for task in suite.prior_tasks + suite.target_tasks:
       assert tasks.parse_task(task).instruction == task
-  assert SORT.task.instruction == ("put the red cube in the left bin and the blue capsule in the "
+  assert SORT.task.instruction == ("put the red cube in the left bin and the blue cylinder in the "
                                    "right bin")
-  with pytest.raises(ValueError, match="unknown object"):
+  with pytest.raises(ValueError, match="unknown object 'red mug'; allowed"):
     tasks.pick_place("red mug", "left bin")
   with pytest.raises(ValueError, match="also task objects"):
     tasks.TaskSetup(tasks.pick_place("red cube", "left bin"), "simkitchen1", ("red cube",))
-  with pytest.raises(ValueError, match="unknown suite"):
+  with pytest.raises(ValueError, match=r"unknown suite 'nope'; allowed: \['bin_sort'"):
     suites.get_suite("nope")
+  with pytest.raises(ValueError, match="unknown task 'put the red mug in the sink' for suite"):
+    suites.get_suite("bin_sort").setup("put the red mug in the sink")
+  with pytest.raises(ValueError, match=r"unknown dataset size 'huge'; allowed: \['smoke'"):
+    suites.get_suite("bin_sort").prior.sized_setups("huge")
 
 
 def test_suites_never_overlap_and_follow_the_paper():
@@ -73,27 +64,43 @@ def test_suites_never_overlap_and_follow_the_paper():
     prior_pairs = {(s.task.instruction, s.domain) for s in suite.prior.setups}
     target_pairs = {(s.task.instruction, s.domain) for s in suite.target.setups}
     assert not prior_pairs & target_pairs, suite.name
-    assert set(suite.prior_domains) <= set(scene.TRAIN_DOMAINS)
+    assert set(suite.prior_domains) == set(scene.TRAIN_DOMAINS)
     assert len(suite.prior_domains) >= 6
   bin_sort = suites.get_suite("bin_sort")
-  a, b = suites.BIN_SORT_OBJECTS
-  assert bin_sort.target_demos_per_task == 5 and bin_sort.max_steps(bin_sort.target_tasks[0]) == 80
-  for setup in bin_sort.prior.setups:   # the two objects are never seen together
-    assert not {a, b} <= set(setup.scene.objects)
+  # As the paper's prior: >= 13 tasks of >= 250 demonstrations, single and two-object sorts.
+  per_task = {}
+  for setup, count in bin_sort.prior.sized_setups("full"):
+    per_task[setup.task.instruction] = per_task.get(setup.task.instruction, 0) + count
+  assert len(per_task) >= 13 and min(per_task.values()) >= 250
+  kinds = {tasks.parse_task(task).kind for task in per_task}
+  assert kinds == {"pick_place", "bin_sort"}
+  assert bin_sort.target_demos_per_task == 5
+  assert bin_sort.max_steps(bin_sort.target_tasks[0]) == suites.BIN_SORT_MAX_STEPS <= 100
+  assert bin_sort.max_steps(bin_sort.prior_tasks[0]) == suites.PICK_PLACE_MAX_STEPS <= 40
   variant = suites.get_suite("bin_sort_100")  # bin-sort with more target demos: same prior, task
   assert variant.prior == bin_sort.prior and variant.target_tasks == bin_sort.target_tasks
   assert variant.target_demos_per_task == 100 and variant.target.name != bin_sort.target.name
-  retarget = suites.get_suite("retarget")
-  assert retarget.target_demos_per_task == 20
-  assert all("pot" not in s.scene.containers for s in retarget.prior.setups)
-  known = suites.get_suite("heldout_domain_known_task")
-  assert known.target_demos_per_task == 15
-  assert set(known.target_tasks) <= set(known.prior_tasks)
-  assert set(known.target_domains) <= set(scene.HELD_OUT_DOMAINS)
-  new = suites.get_suite("heldout_domain_new_tasks")
-  assert len(new.target_tasks) == 4 and new.target_demos_per_task == 10
-  assert not set(new.target_tasks) & set(new.prior_tasks)
-  assert all(not set(suites.NEW_OBJECTS) & set(s.scene.objects) for s in new.prior.setups)
+  pick_place = suites.get_suite("pick_place")
+  assert pick_place.target_demos_per_task == 100
+  assert set(pick_place.target_domains) <= set(scene.HELD_OUT_DOMAINS)
+  # Every dataset's name says which scene version it is of.
+  for suite in suites.SUITES.values():
+    for spec in (suite.prior, suite.target):
+      assert spec.name.startswith(f"ptr_sim_v{scene.SCENE_VERSION}_")
+
+
+def test_no_prior_scene_holds_the_target_pair():
+  target = set(suites.TARGET_PAIR)
+  (setup,) = suites.get_suite("bin_sort").target.setups
+  assert set(setup.task.objects) == target
+  for suite in suites.SUITES.values():
+    for setup in suite.prior.setups:
+      assert not target <= set(setup.scene.objects), setup
+  # ... while each of the pair's objects is demonstrated, alone and in a two-object sort.
+  prior_objects = [set(s.task.objects) for s in suites.get_suite("bin_sort").prior.setups]
+  for obj in target:
+    assert any(objects == {obj} for objects in prior_objects)
+    assert any(obj in objects and len(objects) == 2 for objects in prior_objects)
 
 
 def test_initial_states_are_fixed_separated_and_unused_by_demos():
@@ -107,7 +114,7 @@ def test_initial_states_are_fixed_separated_and_unused_by_demos():
   for state in first:
     assert min(np.abs(state.object_poses - d.object_poses).max() for d in demo_starts) > 1e-6
     gap = np.hypot(*(state.object_poses[0, :2] - state.object_poses[1, :2]))
-    assert gap > scene.OBJECTS["red cube"].radius + scene.OBJECTS["blue capsule"].radius
+    assert gap > scene.OBJECTS["red cube"].radius + scene.OBJECTS["blue cylinder"].radius
 
 
 def test_wilson_interval_known_values():
