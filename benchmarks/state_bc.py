@@ -107,6 +107,7 @@ flags.DEFINE_float("learning_rate", 1e-3, "Adam learning rate.")
 flags.DEFINE_list("train_seeds", ["0", "1", "2"],
                   "Training seeds (initialisation and batch order).")
 flags.DEFINE_integer("episodes", 50, "Evaluation episodes per seed.")
+flags.DEFINE_integer("max_steps", 0, "Evaluation step limit (0: the suite's for the task).")
 flags.DEFINE_integer("data_seed", 0, "Generation seed of the training demos (the table's: 0).")
 flags.DEFINE_integer("eval_seed", 0, "Seed of the evaluation initial states (the table's: 0).")
 flags.DEFINE_integer("workers", 2, "Processes recording demonstrations.")
@@ -582,6 +583,7 @@ def main(argv):
           functools.partial(act, learner, encode),
           suite=suite, task=task, num_episodes=FLAGS.episodes, seed=FLAGS.eval_seed,
           image_size=None, batch_size=FLAGS.episodes, privileged=True,
+          max_steps=FLAGS.max_steps or None,
           video_dir=os.path.join(FLAGS.video_dir, name) if FLAGS.video_dir else None,
           progress=False)
       low, high = result.interval

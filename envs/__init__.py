@@ -1,5 +1,6 @@
-"""The MuJoCo/MJX WidowX 250 simulator of ptr-jax: scene, controller, tasks, scripted
-demonstrators, the PTR suites, dataset generation and batched evaluation.
+"""The MuJoCo/MJX WidowX 250 simulator of ptr-jax (scene version 2): scene, controller, tasks,
+scripted demonstrators, the PTR suites, dataset generation, batched evaluation and the camera's
+pixel sizes of the objects (docs/simulator.md).
 
 Typical use:
   suite = envs.suites.get_suite("bin_sort")

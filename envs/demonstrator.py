@@ -43,7 +43,8 @@ class DemoConfig:
   hover_per_radian: height [m] kept above it per radian the gripper's yaw is still off, so that
     a turning pad never sweeps into the object.
   carry_height: (low, high) [m] EEF height while carrying, drawn per move.
-  lift_clearance: [m] straight up after the grasp before moving towards the bin.
+  lift_clearance: [m] straight up after the grasp before moving towards the bin (the object
+    then clears the bin walls on the way however near them it started).
   release_jitter: [m] std of where over the bin it lets go.
   close_steps: control steps spent closing (no motion) before lifting.
   grasp_error: a fixed error of every grasp [m]: along the fingers' closing axis, across it,
@@ -56,8 +57,8 @@ class DemoConfig:
   gain: float = 1.0
   hover_slope: float = 0.8
   hover_per_radian: float = 0.3
-  carry_height: tuple[float, float] = (0.11, 0.13)
-  lift_clearance: float = 0.04
+  carry_height: tuple[float, float] = (0.10, 0.12)
+  lift_clearance: float = 0.06
   release_jitter: float = 0.012
   close_steps: int = 2
   grasp_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -119,7 +120,7 @@ class PickPlaceDemonstrator:
     action[:3] = step * min(1.0, self._speed / norm) if norm > 0 else step
     action[3:5] = np.clip(-state[3:5], -MAX_TURN, MAX_TURN)   # keep the gripper vertical
     if yaw is not None:
-      action[5] = np.clip(_wrap(yaw - state[5]), -0.2, 0.2)
+      action[5] = np.clip(_wrap(yaw - state[5]), -MAX_TURN, MAX_TURN)
     return action
 
   def _lifted(self, object_poses) -> bool:

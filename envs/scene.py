@@ -42,8 +42,9 @@ RAMP_FRACTIONS = np.arange(1, CONTROL_RAMP + 1) / CONTROL_RAMP
 MAX_CONTACT_POINTS = 12  # MJX: contacts kept per collision-function group
 MAX_GEOM_PAIRS = 12      # MJX: nearest geom pairs kept per collision-function group
 
-# Objects are light (hollow plastic toys, 35-65 g) and grippy, so that a closing finger pushes an
-# object it meets off-centre towards the other finger instead of pinning it.
+# Objects are light (hollow plastic toys, 32-70 g: MuJoCo sums the volumes of a prism's
+# overlapping boxes) and grippy, so that a closing finger pushes an object it meets off-centre
+# towards the other finger instead of pinning it.
 OBJECT_DENSITY = 400     # kg/m^3
 OBJECT_FRICTION = "1.2 0.01 0.0002"
 # Finger pads: 5 cm long and 6 cm wide (the real WidowX's are narrower): the pad width is
@@ -228,7 +229,7 @@ TRAIN_DOMAINS = ("simkitchen1", "simkitchen2", "simkitchen3", "simkitchen4", "si
 HELD_OUT_DOMAINS = ("simkitchen7",)
 
 # Home pose of the EEF at reset: above the middle of the workspace, pointing down.
-HOME_EEF_POS = np.array([0.28, 0.0, 0.14])
+HOME_EEF_POS = np.array([0.28, 0.0, 0.12])
 CAMERA_NAME = "image_0"
 
 

@@ -17,8 +17,8 @@ from envs import scene as scene_lib
 
 # Where objects start: a patch of table in front of the bins (whose front walls end before
 # x = 0.28 m in every domain); these bound each object's footprint, not just its centre.
-SPAWN_X = (0.285, 0.435)
-SPAWN_Y = (-0.14, 0.14)
+SPAWN_X = (0.285, 0.415)
+SPAWN_Y = (-0.135, 0.135)
 # Free space kept between two objects' footprints [m]: an open finger (4.5 cm from the grasp
 # centre plus its pad) never lands on the other object.
 SPAWN_GAP = 0.03

@@ -29,7 +29,7 @@ def test_noisy_pick_place_demonstrations_succeed_within_40_steps():
     successes.append(recording.success)
     if recording.success:
       lengths.append(len(recording.actions))
-  # 194/200 on a larger sample (docs/simulator.md); a small sample must still be nearly perfect.
+  # 210 of 210 on a larger sample (docs/simulator.md); a small one must still nearly all succeed.
   assert np.mean(successes) >= 0.8, successes
   assert 20 <= np.median(lengths) <= 34, lengths
   # The EEF moves 1-2 cm per step at the demonstrator's actions.

@@ -55,8 +55,8 @@ def test_a_gripper_closed_at_the_start_closes_high_above_the_object():
 
   result = envs.evaluate(closing_policy, suite=SUITE, task=task, num_episodes=2, seed=0,
                          image_size=None, max_steps=2, progress=False)
-  # The arm starts about 0.14 m above the table, away from the objects, and lifts nothing.
-  assert np.all(result.first_close_height > 0.08) and np.all(result.first_close_offset > 0.02)
+  # The arm starts 0.09-0.15 m above the table, away from the objects, and lifts nothing.
+  assert np.all(result.first_close_height > 0.06) and np.all(result.first_close_offset > 0.02)
   assert result.lift_rate == 0.0 and result.closed_fraction == 1.0
   assert result.median_first_close_height == pytest.approx(np.median(result.first_close_height))
   np.testing.assert_array_equal(result.first_close_step, 0)   # closed at its first action
