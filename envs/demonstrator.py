@@ -103,7 +103,7 @@ class PickPlaceDemonstrator:
     spec = scene_lib.OBJECTS[self._setup.task.objects[self._subtask]]
     pose = object_poses[self._subtask]
     period = min(spec.yaw_period, np.pi)   # the two fingers are alike
-    yaw = object_yaw(pose[3:7]) + spec.grasp_yaw
+    yaw = object_yaw(pose[3:7])
     yaw = current_yaw + _wrap((yaw - current_yaw) * (2 * np.pi / period)) * (period / (2 * np.pi))
     closing = np.array([-np.sin(yaw), np.cos(yaw)])   # the fingers close along this axis
     across = np.array([np.cos(yaw), np.sin(yaw)])

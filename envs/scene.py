@@ -101,8 +101,8 @@ class ObjectSpec:
   name: colour + shape, as used in instructions ("red cube").
   rgba: colour. parts: collision/visual primitives. rest_height: height [m] of the object frame
   above the table when it rests upright (the grasp point is the object frame's origin, its
-  centre of mass). grasp_yaw: yaw [rad] of the fingers' closing axis relative to the object's y
-  axis. yaw_period: the grasp is symmetric under yaw turns of this many radians. radius:
+  centre of mass); the fingers close along the object's y axis. yaw_period: the grasp is
+  symmetric under yaw turns of this many radians. radius:
   footprint radius [m] around the object frame (its farthest extent), used to keep objects apart
   and off the bin walls when placing them.
   """
@@ -111,7 +111,6 @@ class ObjectSpec:
   rgba: tuple[float, float, float, float]
   parts: tuple[Part, ...]
   rest_height: float
-  grasp_yaw: float = 0.0
   yaw_period: float = np.pi
   radius: float = 0.035
 

@@ -7,8 +7,9 @@ target dataset per suite, never overlapping.
   bin_sort_100   the same target task with 100 demos (its own dataset): the reference above the
                  paper's regime, for calibrating the benchmark.
   pick_place     a single pick-and-place ("put the red cube in the left bin") in the held-out
-                 domain simkitchen7, 100 demos: the learnability check of the scene (BC from the
-                 first 10 and from all 100 demos).
+                 domain simkitchen7, 100 demos: the learnability check of the scene (BC from
+                 100 demos must succeed in >= 80% of episodes).
+  pick_place_10  the same task from 10 demos (its own dataset; BC: 10-50%).
 
 The prior, as the paper's: 13 tasks in the six training domains, 252 demonstrations each (42 per
 domain): every object into either bin (10 single-object sorts, each scene holding one distractor
@@ -164,6 +165,8 @@ def _build_suites() -> dict[str, Suite]:
       Suite("pick_place", "a pre-training pick-and-place in the held-out domain, 100 demos",
             prior, _target(f"{version}_pick_place_target", PICK_PLACE_TASK, PICK_PLACE_DOMAIN,
                            100)),
+      Suite("pick_place_10", "pick_place from 10 demos", prior,
+            _target(f"{version}_pick_place_10_target", PICK_PLACE_TASK, PICK_PLACE_DOMAIN, 10)),
   ]
   return {suite.name: suite for suite in suites}
 

@@ -19,10 +19,15 @@ from envs import scene as scene_lib
 # x = 0.28 m in every domain); these bound each object's footprint, not just its centre.
 SPAWN_X = (0.285, 0.415)
 SPAWN_Y = (-0.135, 0.135)
-# Free space kept between two objects' footprints [m]: an open finger (4.5 cm from the grasp
+# Free space kept between two objects' footprints [m]: an open finger (4.8 cm from the grasp
 # centre plus its pad) never lands on the other object.
 SPAWN_GAP = 0.03
 EEF_START_JITTER = 0.03      # the arm starts within this many metres of the home pose (per axis)
+# Objects start turned by at most this much [rad] from the yaw the gripper grasps them at from its
+# home yaw (and by less than half their symmetry period: 20 degrees for the octagonal cylinder),
+# so that the yaw a grasp turns to is a continuous function of what the camera sees (a cube at
+# +44 and -46 degrees looks the same but would need turns 90 degrees apart).
+SPAWN_YAW = np.pi / 6
 INSIDE_MARGIN = 0.004        # an object's centre must be this far inside the walls [m]
 RIM_CLEARANCE = 0.02         # ... and at most this far above the rim [m]
 
@@ -117,15 +122,17 @@ class InitialState:
 
 
 def sample_initial_state(setup: TaskSetup, rng: np.random.Generator) -> InitialState:
-  """Objects placed without overlap in the spawn patch, random yaw, jittered arm start."""
+  """Objects placed without overlap in the spawn patch, yaw within SPAWN_YAW, jittered arm
+  start."""
   names = setup.scene.objects
   poses = np.zeros((len(names), 3))
   for _ in range(1000):
     for i, name in enumerate(names):
-      radius = scene_lib.OBJECTS[name].radius
-      poses[i] = (rng.uniform(SPAWN_X[0] + radius, SPAWN_X[1] - radius),
-                  rng.uniform(SPAWN_Y[0] + radius, SPAWN_Y[1] - radius),
-                  rng.uniform(-np.pi, np.pi))
+      spec = scene_lib.OBJECTS[name]
+      turn = min(SPAWN_YAW, 0.45 * spec.yaw_period)   # inside the period, never at its edge
+      poses[i] = (rng.uniform(SPAWN_X[0] + spec.radius, SPAWN_X[1] - spec.radius),
+                  rng.uniform(SPAWN_Y[0] + spec.radius, SPAWN_Y[1] - spec.radius),
+                  rng.uniform(-turn, turn))
     if _separated(names, poses):
       break
   else:

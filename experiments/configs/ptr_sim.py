@@ -3,8 +3,9 @@ r"""PTR and its baselines on the simulated WidowX suites (paper Table 7: simulat
 Arg: "<method>[,<suite>][,smoke]" for one method, or "table[,<suite>][,smoke]" for the whole
 table (every method x `seeds`, for launch.reproduce). method: one of `methods.METHODS` (default
 ptr); suite (`envs.suites`, scene version 2): bin_sort (default: the paper's two-object sort
-from 5 target demos), bin_sort_100 (100 target demos instead of 5), pick_place (a single
-pick-and-place from 100 demos in the held-out domain, the scene's learnability check).
+from 5 target demos), bin_sort_100 (100 target demos instead of 5), pick_place and
+pick_place_10 (a single pick-and-place from 100 or 10 demos in the held-out domain, the scene's
+learnability check).
 
 PTR and the CQL methods are not to be compared on scene version 2 until BC's calibration holds
 (issue 45; docs/simulator.md).
@@ -53,6 +54,7 @@ SUITE_DATASETS = {
     "bin_sort": ("ptr_sim_v2_prior", "ptr_sim_v2_bin_sort_target"),
     "bin_sort_100": ("ptr_sim_v2_prior", "ptr_sim_v2_bin_sort_100_target"),
     "pick_place": ("ptr_sim_v2_prior", "ptr_sim_v2_pick_place_target"),
+    "pick_place_10": ("ptr_sim_v2_prior", "ptr_sim_v2_pick_place_10_target"),
 }
 TARGET_TASKS_PER_SUITE = {}   # suite -> its number of target tasks, where more than one
 ARCHITECTURE = "resnet18"

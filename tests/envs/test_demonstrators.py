@@ -44,8 +44,8 @@ def test_demonstration_ends_a_few_steps_after_success():
   state = tasks.sample_initial_state(setup, rng)
   recording = generation.record(env, state, rng, suites.PICK_PLACE_MAX_STEPS)
   assert recording.success
-  # Replay the actions: the task must first be solved 1-2 steps before the end, and the
-  # recording's sparse reward says when.
+  # Replay the actions: the task must first be solved one or two steps before the end (the
+  # solving step and 1-2 more), and the recording's sparse reward says when.
   env.reset([state])
   solved_at = None
   for t, action in enumerate(recording.actions):
@@ -53,7 +53,7 @@ def test_demonstration_ends_a_few_steps_after_success():
     if success[0] and solved_at is None:
       solved_at = t + 1
   env.close()
-  assert solved_at is not None and 1 <= len(recording.actions) - solved_at + 1 <= 2
+  assert solved_at is not None and 2 <= len(recording.actions) - solved_at + 1 <= 3
   assert recording.rewards[solved_at - 1] == 1.0 and not recording.rewards[:solved_at - 1].any()
 
 

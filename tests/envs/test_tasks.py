@@ -83,6 +83,8 @@ def test_suites_never_overlap_and_follow_the_paper():
   pick_place = suites.get_suite("pick_place")
   assert pick_place.target_demos_per_task == 100
   assert set(pick_place.target_domains) <= set(scene.HELD_OUT_DOMAINS)
+  few = suites.get_suite("pick_place_10")
+  assert few.target_tasks == pick_place.target_tasks and few.target_demos_per_task == 10
   # Every dataset's name says which scene version it is of.
   for suite in suites.SUITES.values():
     for spec in (suite.prior, suite.target):
