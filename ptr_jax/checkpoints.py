@@ -60,7 +60,8 @@ class DamagedCheckpointError(Exception):
     self.workdir, self.step, self.cause = workdir, int(step), cause
     self.path = os.path.join(checkpoint_dir(workdir), str(int(step)))
     super().__init__(f"checkpoint {step} in {checkpoint_dir(workdir)} is damaged: its files "
-                     f"cannot be read ({orbax_errors.summary(cause)})" + (f". {hint}" if hint else ""))
+                     f"cannot be read ({orbax_errors.summary(cause)})"
+                     + (f". {hint}" if hint else ""))
 
 
 class CheckpointSpaceError(OSError):

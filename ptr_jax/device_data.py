@@ -1,12 +1,13 @@
-"""An InMemoryDataset resident on the accelerator, sampled inside jit (no host round trips): on
-one device (`to_device`, `sample_mixed_batch`) or split over the devices of a mesh
-(`shard_transitions`, `sample_sharded_batch`, `jit_sampled_update`).
+"""InMemoryDataset arrays on the accelerator, and rows gathered from them inside jit (`gather`):
+the training loop's device-resident rows (`ptr_jax.dispatch`), and a prior split over the devices
+of a mesh, sampled where it lives (`shard_transitions`, `sample_sharded_batch`,
+`jit_sampled_update`), for prior sets too large for one card.
 
 Lives outside `ptr_jax.data` because it needs jax. The arrays are the in-memory dataset's, so
-labels, s' indices and one-hot ids are exactly those of the numpy path; only the random rows
-differ (jax.random instead of numpy). Memory: one frame per step (128x128x3 uint8 = 48 KiB), e.g.
-the 5 bin-sort demos of 80 steps at 64x64 take ~5 MB; 100k bridge steps at 128x128 take 4.9 GB;
-split over D devices each holds about 1/D of the prior frames.
+labels, s' indices and one-hot ids are exactly those of the numpy path; the sharded sampler's
+random rows differ (jax.random instead of numpy). Memory: one frame per step (128x128x3 uint8 =
+48 KiB), e.g. 100k bridge steps at 128x128 take 4.9 GB; split over D devices each holds about
+1/D of the prior frames.
 """
 
 from __future__ import annotations
@@ -44,47 +45,13 @@ def _host_arrays(dataset: InMemoryDataset) -> DeviceTransitions:
       next_rows=dataset.next_rows.astype(np.int32), task_ids=dataset.task_ids)
 
 
-def to_device(dataset: InMemoryDataset, device: jax.Device | None = None) -> DeviceTransitions:
-  """Copy the dataset's arrays to `device` (default: the first accelerator) once."""
-  return jax.device_put(_host_arrays(dataset), device)
-
-
-def _gather(data: DeviceTransitions, rows: jax.Array, num_tasks: int) -> Batch:
+def gather(data: DeviceTransitions, rows: jax.Array, num_tasks: int) -> Batch:
   """The transitions at `rows` of `data` (each with its s' row), one-hot tasks of `num_tasks`."""
   next_rows = data.next_rows[rows]
   return Batch(images=data.images[rows], states=data.states[rows], actions=data.actions[rows],
                rewards=data.rewards[rows], masks=data.masks[rows],
                next_images=data.images[next_rows], next_states=data.states[next_rows],
                tasks=jax.nn.one_hot(data.task_ids[rows], num_tasks, dtype=jnp.float32))
-
-
-def sample_device_batch(data: DeviceTransitions, key: jax.Array, count: int,
-                        num_tasks: int) -> Batch:
-  """`count` transitions uniformly with replacement; count and num_tasks must be static."""
-  return _gather(data, jax.random.randint(key, (count,), 0, data.rewards.shape[0]), num_tasks)
-
-
-def sample_mixed_batch(prior: DeviceTransitions | None, target: DeviceTransitions | None,
-                       key: jax.Array, batch_size: int, prior_count: int,
-                       num_tasks: int) -> Batch:
-  """prior_count prior rows then batch_size - prior_count target rows (as `BatchMixer`).
-
-  prior_count comes from `MixingSchedule.prior_count(step, batch_size)` on the host; it takes
-  two values over a run (B, then floor(B * tau)), so a jitted caller compiles at most twice.
-  """
-  if not 0 <= prior_count <= batch_size:
-    raise ValueError(f"sample_mixed_batch: prior_count must be in [0, {batch_size}], "
-                     f"got {prior_count}")
-  prior_key, target_key = jax.random.split(key)
-  parts = []
-  for name, data, part_key, count in (("prior", prior, prior_key, prior_count),
-                                      ("target", target, target_key, batch_size - prior_count)):
-    if count == 0:
-      continue
-    if data is None:
-      raise ValueError(f"sample_mixed_batch: {count} {name} rows requested but no {name} data")
-    parts.append(sample_device_batch(data, part_key, count, num_tasks))
-  return Batch(*(jnp.concatenate(fields) for fields in zip(*parts)))
 
 
 class ShardedTransitions(NamedTuple):
@@ -184,15 +151,15 @@ def sample_sharded_batch(data: ShardedTransitions, key: jax.Array, mesh: Mesh, *
     # Slot j of this device takes prior row j while j < local_prior, else target row
     # j - local_prior; only max_prior + max_target <= local_batch + 1 rows are gathered.
     if not max_target:
-      return _gather(prior, jax.random.randint(prior_key, (local_batch,), 0, prior_rows[0]),
+      return gather(prior, jax.random.randint(prior_key, (local_batch,), 0, prior_rows[0]),
                      num_tasks)
-    target_part = _gather(target, jax.random.randint(target_key, (max_target,), 0,
+    target_part = gather(target, jax.random.randint(target_key, (max_target,), 0,
                                                      target.rewards.shape[0]), num_tasks)
     target_part = jax.tree.map(
         lambda field: field[jnp.clip(slots - local_prior, 0, max_target - 1)], target_part)
     if not max_prior:
       return target_part
-    prior_part = _gather(prior, jax.random.randint(prior_key, (max_prior,), 0, prior_rows[0]),
+    prior_part = gather(prior, jax.random.randint(prior_key, (max_prior,), 0, prior_rows[0]),
                          num_tasks)
     is_prior = slots < local_prior
     return jax.tree.map(

@@ -8,8 +8,9 @@ and exact floor(B * tau) prior rows, and resumes from the same sampler state; wh
 where its rows are gathered (`data.placement`):
 
   "device"  in-memory data (the simulated experiments) live on the accelerator, copied there
-            once (`DeviceRows`); the host draws only row indices, (K, B) int32 per dispatch, and
-            the frames are gathered inside the scan. This is the default for in-memory data.
+            once (`build_device_rows`); the host draws only row indices, (K, B) int32 per
+            dispatch, and the frames are gathered inside the scan. The default for in-memory
+            data.
   "host"    the host gathers each batch (the streamed bridge prior, whose rows tf.data yields,
             or data that does not fit the accelerator) and copies K stacked batches per
             dispatch.
@@ -34,6 +35,7 @@ from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import stack_trees
 from ptr_jax.data.memory import InMemoryDataset, InMemorySampler
 from ptr_jax.data.mixing import BatchMixer
+from ptr_jax.device_data import DeviceTransitions, gather
 from ptr_jax.types import Batch
 
 PLACEMENTS = ("device", "host")
@@ -42,30 +44,12 @@ PLACEMENTS = ("device", "host")
 MAX_DEVICE_DATA_FRACTION = 0.6
 
 
-class DeviceRows(NamedTuple):
-  """The prior and target datasets as one row-indexed set of device arrays (N_pad rows).
-
-  Rows [0, prior_rows) are the prior's, [prior_offset, prior_offset + target rows) the target's;
-  next_rows already point into this joint numbering. N_pad is a power of two (padding rows are
-  zeros and never indexed), so the runs of one process whose data differ a little in size (a
-  pre-training and a fine-tuning phase, a held-out split) share one compiled dispatch.
-  """
-
-  images: jax.Array     # (N_pad, H, W, 3) uint8
-  states: jax.Array     # (N_pad, 7) float32
-  actions: jax.Array    # (N_pad, A) float32
-  rewards: jax.Array    # (N_pad,) float32
-  masks: jax.Array      # (N_pad,) float32
-  next_rows: jax.Array  # (N_pad,) int32
-  task_ids: jax.Array   # (N_pad,) int32
-
-
 def _bucket(rows: int) -> int:
   return 1 << max(0, int(rows - 1).bit_length())
 
 
 def device_bytes(datasets: Sequence[InMemoryDataset | None]) -> int:
-  """Bytes that `DeviceRows.build` puts on each device for these datasets, padding included."""
+  """Bytes that `build_device_rows` puts on each device for these datasets, padding included."""
   present = [dataset for dataset in datasets if dataset is not None]
   rows = _bucket(sum(dataset.num_transitions for dataset in present))
   per_row = sum(array.itemsize * int(np.prod(array.shape[1:]))
@@ -74,10 +58,13 @@ def device_bytes(datasets: Sequence[InMemoryDataset | None]) -> int:
 
 
 def build_device_rows(prior: InMemoryDataset | None, target: InMemoryDataset | None,
-                      mesh: Mesh | None) -> tuple[DeviceRows, dict[str, int]]:
-  """(DeviceRows, offsets) with offsets {"prior": 0, "target": prior rows}: the data copied once
-  to the first local device, or replicated on every device of `mesh` (each device gathers its
-  own rows of the global batch; nothing crosses devices)."""
+                      mesh: Mesh | None) -> tuple[DeviceTransitions, dict[str, int]]:
+  """(rows, offsets): the prior and target datasets as one row-indexed set of device arrays,
+  prior rows first, offsets {"prior": 0, "target": prior rows}, next_rows in the joint
+  numbering. The row count is padded to a power of two (zeros, never indexed), so the runs of one
+  process whose data differ a little in size (a pre-training and a fine-tuning phase, a held-out
+  split) share one compiled dispatch. Copied once to the first local device, or replicated on
+  every device of `mesh` (each device gathers its own rows of the global batch)."""
   parts, offsets, start = [], {}, 0
   for name, dataset in (("prior", prior), ("target", target)):
     if dataset is None:
@@ -94,20 +81,12 @@ def build_device_rows(prior: InMemoryDataset | None, target: InMemoryDataset | N
     array = np.concatenate(arrays).astype(dtype or arrays[0].dtype, copy=False)
     return np.concatenate([array, np.zeros((padded - start,) + array.shape[1:], array.dtype)])
 
-  rows = DeviceRows(images=joint("images"), states=joint("states"), actions=joint("actions"),
-                    rewards=joint("rewards"), masks=joint("masks"),
-                    next_rows=joint("next_rows", np.int32), task_ids=joint("task_ids", np.int32))
+  rows = DeviceTransitions(
+      images=joint("images"), states=joint("states"), actions=joint("actions"),
+      rewards=joint("rewards"), masks=joint("masks"), next_rows=joint("next_rows", np.int32),
+      task_ids=joint("task_ids", np.int32))
   where = jax.local_devices()[0] if mesh is None else parallel.replicated(mesh)
   return jax.device_put(rows, where), offsets
-
-
-def gather(data: DeviceRows, rows: jax.Array, num_tasks: int) -> Batch:
-  """The transitions at `rows` ((B,) int32 into DeviceRows), each with its s' row."""
-  next_rows = data.next_rows[rows]
-  return Batch(images=data.images[rows], states=data.states[rows], actions=data.actions[rows],
-               rewards=data.rewards[rows], masks=data.masks[rows],
-               next_images=data.images[next_rows], next_states=data.states[next_rows],
-               tasks=jax.nn.one_hot(data.task_ids[rows], num_tasks, dtype=jnp.float32))
 
 
 def choose_placement(data_config, mixers: Sequence[BatchMixer],
@@ -182,7 +161,7 @@ def compiled_dispatch(agent_config, *, placement: str, num_tasks: int, num_seeds
 
     dispatch(state, first_bad_step, data, rows_or_batches) -> (state, first_bad_step, metrics)
 
-  placement "device": data is DeviceRows and rows_or_batches a (K, [S,] B) int32 array of rows;
+  placement "device": data is `build_device_rows`'s and rows_or_batches a (K, [S,] B) int32 array;
   "host": data is None and rows_or_batches a Batch of (K, [S,] B, ...) arrays. K is the leading
   axis (compiled once per K). num_seeds > 0: the state, rows and batches carry a seed axis and
   the update is vmapped over it (one device). mesh: the state replicated (`state` gives its
@@ -254,7 +233,8 @@ class Draws(NamedTuple):
 def draw(mixers: Sequence[BatchMixer], count: int, *, placement: str,
          offsets: dict[str, int] | None, vmapped: bool, mesh: Mesh | None) -> Draws:
   """`count` batches from every run's mixer, stacked (K, [S,] B, ...) and copied to the device(s)
-  in one transfer: row indices into DeviceRows ("device") or whole batches ("host")."""
+  in one transfer: row indices into `build_device_rows`' arrays ("device") or whole batches
+  ("host")."""
   steps, data_metrics = [], None
   for _ in range(count):
     if placement == "device":

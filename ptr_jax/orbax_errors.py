@@ -57,11 +57,12 @@ def _silence_aborted_orbax_work() -> None:
   the others: each completion prints an "Event loop is closed" traceback through
   sys.unraisablehook, and each of orbax's other write tasks, when garbage-collected (at the
   latest at interpreter shutdown), logs "Task exception was never retrieved" (or
-  "_GatheringFuture exception ...") with the same error. For a large state that is hundreds of tracebacks after the one error that matters (a
-  full disk on the GPU table ended in 92, the cause 1,500 lines up). They carry no information
-  the caller's error lacks, and the first ones arrive before orbax raises, so the hooks are
-  installed before the first operation and stay (late ones arrive until the process exits).
-  Nothing else is dropped: other unraisable errors and log records pass on.
+  "_GatheringFuture exception ...") with the same error. For a large state that is hundreds of
+  tracebacks after the one error that matters (a full disk on the GPU table ended in 92, the cause
+  1,500 lines up). They carry no information the caller's error lacks, and the first ones arrive
+  before orbax raises, so the hooks are installed before the first operation and stay (late ones
+  arrive until the process exits). Nothing else is dropped: other unraisable errors and log
+  records pass on.
   """
   previous = sys.unraisablehook
   if getattr(previous, "drops_aborted_orbax_work", False):
