@@ -184,10 +184,10 @@ def record(spec, setup, count: int, seed: int):
   Returns the features per step and the learner's labels (`EpisodeLabels`), each a list over
   demos, and the demos' median first-close offset and height [m] (EvalResult's: where the
   demonstrator closes)."""
-  from envs import evaluation, generation
+  from envs import evaluation, generation, suites
 
   jobs = [job for job in generation.dataset_jobs(spec, "full") if job.setup == setup]
-  jobs += [generation.EpisodeJob(spec.name + "_extra", i, setup, spec.max_steps)
+  jobs += [generation.EpisodeJob(spec.name + "_extra", i, setup, suites.horizon(setup.task))
            for i in range(max(0, count - len(jobs)))]
   results = _record(jobs[:count], seed, spec.name)
   at_close = []
@@ -202,12 +202,13 @@ def record_prior(suite, per_setup: int, seed: int):
   """`per_setup` pre-training demos of each of the suite's prior setups (unrendered): the
   table's first (its data for seed 0, `episodes_per_setup` of each), then more under another
   dataset name. Returns (features per step, labels, task instruction), each a list over demos."""
-  from envs import generation
+  from envs import generation, suites
 
   spec = suite.prior
   jobs = [job for job in generation.dataset_jobs(spec, "full")
           if job.index % spec.episodes_per_setup < per_setup]
-  jobs += [generation.EpisodeJob(spec.name + "_prior_extra", i, setup, spec.max_steps)
+  jobs += [generation.EpisodeJob(spec.name + "_prior_extra", i, setup,
+                                 suites.horizon(setup.task))
            for i, setup in enumerate(setup for setup in spec.setups
                                      for _ in range(per_setup - spec.episodes_per_setup))]
   results = _record(jobs, seed, spec.name)

@@ -28,6 +28,7 @@ import tqdm
 
 from envs import demonstrator as demonstrator_lib
 from envs import scene as scene_lib
+from envs import suites
 from envs import tasks as tasks_lib
 from envs import vector_env
 from ptr_jax.data.episode import Episode, make_file_path
@@ -155,9 +156,11 @@ def _run_job(job: EpisodeJob):
 
 
 def dataset_jobs(spec, size: str) -> list[EpisodeJob]:
-  """The episodes of a `suites.DatasetSpec` at size "smoke" or "full", indexed in order."""
+  """The episodes of a `suites.DatasetSpec` at size "smoke" or "full", indexed in order, each
+  at most its task's horizon long."""
   setups = [setup for setup, count in spec.sized_setups(size) for _ in range(count)]
-  return [EpisodeJob(spec.name, i, setup, spec.max_steps) for i, setup in enumerate(setups)]
+  return [EpisodeJob(spec.name, i, setup, suites.horizon(setup.task))
+          for i, setup in enumerate(setups)]
 
 
 def to_episode(job: EpisodeJob, recording: Recording, episode_id: int) -> Episode:

@@ -45,15 +45,20 @@ PICK_PLACE_TASK = tasks_lib.pick_place("red cube", "left bin")
 PICK_PLACE_DOMAIN = scene_lib.HELD_OUT_DOMAINS[0]
 
 
+def horizon(task: tasks_lib.Task) -> int:
+  """The step limit of a task's demonstrations and evaluation episodes."""
+  return BIN_SORT_MAX_STEPS if task.kind == "bin_sort" else PICK_PLACE_MAX_STEPS
+
+
 @dataclasses.dataclass(frozen=True)
 class DatasetSpec:
   """A dataset: `episodes_per_setup` successful demonstrations of each setup (full size), or for
-  the smoke size one demonstration each of up to `smoke_setups` evenly spaced setups."""
+  the smoke size one demonstration each of up to `smoke_setups` evenly spaced setups; each one
+  at most its task's `horizon` long."""
 
   name: str
   setups: tuple[tasks_lib.TaskSetup, ...]
   episodes_per_setup: int
-  max_steps: int
   smoke_setups: int = 4
 
   def sized_setups(self, size: str) -> list[tuple[tasks_lib.TaskSetup, int]]:
@@ -114,8 +119,8 @@ class Suite:
                      f"{list(self.target_tasks + self.prior_tasks)}")
 
   def max_steps(self, task: str) -> int:
-    """Evaluation step limit: the demonstrations' own limit for the task's kind."""
-    return BIN_SORT_MAX_STEPS if self.setup(task).task.kind == "bin_sort" else PICK_PLACE_MAX_STEPS
+    """Evaluation step limit: the demonstrations' own (`horizon`)."""
+    return horizon(self.setup(task).task)
 
 
 def _distractor(task: tasks_lib.Task, domain: str, salt: str) -> tuple[str, ...]:
@@ -143,14 +148,13 @@ def _prior(name: str) -> DatasetSpec:
       distractors = _distractor(task, domain, name) if task.kind == "pick_place" else ()
       setups.append(tasks_lib.TaskSetup(task, domain, distractors))
   return DatasetSpec(name, tuple(setups), episodes_per_setup=PRIOR_DEMOS_PER_SETUP,
-                     max_steps=BIN_SORT_MAX_STEPS, smoke_setups=4)
+                     smoke_setups=4)
 
 
 def _target(name: str, task: tasks_lib.Task, domain: str, demos: int) -> DatasetSpec:
   distractors = _distractor(task, domain, "target") if task.kind == "pick_place" else ()
-  max_steps = BIN_SORT_MAX_STEPS if task.kind == "bin_sort" else PICK_PLACE_MAX_STEPS
   return DatasetSpec(name, (tasks_lib.TaskSetup(task, domain, distractors),),
-                     episodes_per_setup=demos, max_steps=max_steps, smoke_setups=1)
+                     episodes_per_setup=demos, smoke_setups=1)
 
 
 def _build_suites() -> dict[str, Suite]:

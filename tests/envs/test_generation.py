@@ -21,7 +21,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 def _jobs():
   spec = suites.get_suite("bin_sort").prior
-  return [generation.EpisodeJob(spec.name, i, setup, spec.max_steps)
+  return [generation.EpisodeJob(spec.name, i, setup, suites.horizon(setup.task))
           for i, (setup, _) in enumerate(spec.sized_setups("smoke")[:3])]
 
 

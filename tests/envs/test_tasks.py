@@ -77,6 +77,10 @@ def test_suites_never_overlap_and_follow_the_paper():
   assert bin_sort.target_demos_per_task == 5
   assert bin_sort.max_steps(bin_sort.target_tasks[0]) == suites.BIN_SORT_MAX_STEPS <= 100
   assert bin_sort.max_steps(bin_sort.prior_tasks[0]) == suites.PICK_PLACE_MAX_STEPS <= 40
+  # Every demonstration is recorded within its own task's horizon, prior ones too.
+  for job in generation.dataset_jobs(bin_sort.prior, "full")[::250]:
+    assert job.max_steps == suites.horizon(job.setup.task)
+    assert job.max_steps == (40 if job.setup.task.kind == "pick_place" else 100)
   variant = suites.get_suite("bin_sort_100")  # bin-sort with more target demos: same prior, task
   assert variant.prior == bin_sort.prior and variant.target_tasks == bin_sort.target_tasks
   assert variant.target_demos_per_task == 100 and variant.target.name != bin_sort.target.name
