@@ -37,3 +37,21 @@ def bridge_data_dir(tmp_path_factory, episodes) -> str:
 @pytest.fixture(scope="session")
 def bridge_index(bridge_data_dir):
   return load_index(bridge_data_dir, DATASET_NAME, image_size=IMAGE_SIZE)
+
+
+@pytest.fixture
+def run_validate_data(capsys):
+  """Runs `launch.validate_data` in this process with the given flags: (exit code, stdout)."""
+  from absl import flags
+  from launch import validate_data
+
+  def run(argv):
+    flags.FLAGS.unparse_flags()
+    flags.FLAGS(["validate_data"] + argv)
+    try:
+      with pytest.raises(SystemExit) as exit_info:
+        validate_data.main([])
+    finally:
+      flags.FLAGS.unparse_flags()
+    return exit_info.value.code, capsys.readouterr().out
+  return run

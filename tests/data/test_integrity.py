@@ -4,13 +4,11 @@ trainer refuses them with the validator's message."""
 
 import glob
 import json
-import os
 import struct
 import zipfile
 
 import ml_collections
 import pytest
-from absl import flags
 
 from envs.generation import load_episodes, save_episodes
 from experiments.configs import methods, ptr_bridge
@@ -26,18 +24,6 @@ SIZE = 16
 def _episodes(count=3, length=3):
   return [make_episode(i, "bridge_data_v2", "toykitchen1", "pick_cube", "pick the cube", length,
                        image_size=SIZE) for i in range(count)]
-
-
-def _validate_data(argv, capsys):
-  from launch import validate_data
-  flags.FLAGS.unparse_flags()
-  flags.FLAGS(["validate_data"] + argv)
-  try:
-    with pytest.raises(SystemExit) as exit_info:
-      validate_data.main([])
-  finally:
-    flags.FLAGS.unparse_flags()
-  return exit_info.value.code, capsys.readouterr().out
 
 
 def _damage_second_record(shard: str, how: str) -> None:
@@ -60,7 +46,7 @@ def _damage_second_record(shard: str, how: str) -> None:
                                         ("flip", "DataLossError: corrupted record at"),
                                         ("boundary", "FailedPreconditionError: Input dataset was "
                                          "expected to contain 3 elements but contained only 1")])
-def test_tfrecord_damaged_after_caching(tmp_path, capsys, how, error):
+def test_tfrecord_damaged_after_caching(tmp_path, how, error, run_validate_data):
   episodes = _episodes()
   write_rlds_dataset(episodes, str(tmp_path), "cut", image_size=SIZE)
   clean = load_index(str(tmp_path), "cut", image_size=SIZE)
@@ -82,8 +68,8 @@ def test_tfrecord_damaged_after_caching(tmp_path, capsys, how, error):
   with open(cache) as file:
     assert json.load(file)["report"]["problems"] == [problem]
 
-  code, output = _validate_data([f"--data_dir={tmp_path}", "--dataset=cut",
-                                 f"--image_size={SIZE}"], capsys)
+  code, output = run_validate_data([f"--data_dir={tmp_path}", "--dataset=cut",
+                                 f"--image_size={SIZE}"])
   assert code == 1 and output.rstrip().endswith(index.report.format_problems())
   config = ptr_bridge.get_config("ptr,smoke")
   config.data.update(prior_path=str(tmp_path / "cut"), stored_image_size=SIZE)
@@ -108,7 +94,7 @@ def _member_data_offset(path: str, name: str) -> int:
   return offset + 30 + name_length + extra_length
 
 
-def test_clean_npz_report(tmp_path, capsys):
+def test_clean_npz_report(tmp_path, run_validate_data):
   path = str(tmp_path / "demos.npz")
   episodes = _episodes(length=4)
   episodes[1].actions[0, 3] = -0.3  # beyond the WidowX bound: a statistic, not a problem
@@ -118,11 +104,11 @@ def test_clean_npz_report(tmp_path, capsys):
   assert report.layouts == {"v2": 3} and report.scene_counts == {"toykitchen1": [3, 12]}
   widowx = plan_lib.action_bounds(_npz_config(path))  # 'fixed', the default
   assert report.statistics.clipping_for(widowx).steps == 1
-  code, output = _validate_data([f"--npz_path={path}"], capsys)
+  code, output = run_validate_data([f"--npz_path={path}"])
   assert code == 0 and output.rstrip().endswith("problems: none")
 
 
-def test_truncated_npz(tmp_path, capsys):
+def test_truncated_npz(tmp_path, run_validate_data):
   path = str(tmp_path / "demos.npz")
   save_episodes(path, _episodes())
   with open(path, "rb") as file:
@@ -137,12 +123,12 @@ def test_truncated_npz(tmp_path, capsys):
   message = str(refused.value)
   assert message == (f"dataset {path} failed validation with 1 problem(s):\n"
                      f"  - {npz.npz_problems(path)[0]}")
-  code, output = _validate_data([f"--npz_path={path}"], capsys)
+  code, output = run_validate_data([f"--npz_path={path}"])
   assert code == 1 and output.rstrip().endswith(message)
   assert "scenes (" not in output, "nothing was read: no empty tables"
 
 
-def test_bit_flipped_npz_names_the_member_and_episode(tmp_path, capsys):
+def test_bit_flipped_npz_names_the_member_and_episode(tmp_path, run_validate_data):
   path = str(tmp_path / "demos.npz")
   save_episodes(path, _episodes())
   offset = _member_data_offset(path, "1/actions.npy") + 150  # past the .npy header
@@ -161,5 +147,5 @@ def test_bit_flipped_npz_names_the_member_and_episode(tmp_path, capsys):
       f"  - {path}: member 1/actions.npy (episode 1 of the file, counting from 0) is damaged "
       "(BadZipFile: Bad CRC-32 for file '1/actions.npy'); regenerate the file "
       "(python -m launch.generate_data)")
-  code, output = _validate_data([f"--npz_path={path}", "--json"], capsys)
+  code, output = run_validate_data([f"--npz_path={path}", "--json"])
   assert code == 1 and json.loads(output)["problems"] == [message.split("\n  - ")[1]]

@@ -262,21 +262,9 @@ def test_trainer_refuses_bad_data_with_the_same_message(tmp_path):
                              "(1 of 3 steps)"]
 
 
-def _run_cli_in_process(argv, capsys):
-  from launch import validate_data
-  flags.FLAGS.unparse_flags()
-  flags.FLAGS(["validate_data"] + argv)
-  try:
-    with pytest.raises(SystemExit) as exit_info:
-      validate_data.main([])
-  finally:
-    flags.FLAGS.unparse_flags()
-  return exit_info.value.code, capsys.readouterr().out
-
-
-def test_cli_text_output_on_clean_data(bridge_data_dir, capsys):
-  code, output = _run_cli_in_process([f"--data_dir={bridge_data_dir}", f"--dataset={DATASET_NAME}",
-                                      f"--image_size={IMAGE_SIZE}"], capsys)
+def test_cli_text_output_on_clean_data(bridge_data_dir, run_validate_data):
+  code, output = run_validate_data([f"--data_dir={bridge_data_dir}", f"--dataset={DATASET_NAME}",
+                                      f"--image_size={IMAGE_SIZE}"])
   assert code == 0
   assert "episodes: 10 (file_path layouts: v1 1, v2 9)\n" in output and "steps: 55\n" in output
   assert ("scenes (4):    episodes     steps\n"
@@ -292,7 +280,8 @@ def test_cli_text_output_on_clean_data(bridge_data_dir, capsys):
   assert output.rstrip().endswith("problems: none")
 
 
-def test_cli_on_a_v1_dataset_reports_real_scenes_and_any_finite_action(tmp_path, capsys):
+def test_cli_on_a_v1_dataset_reports_real_scenes_and_any_finite_action(tmp_path,
+                                                                      run_validate_data):
   """Done-when of issue 47: BridgeData V1 paths give their scene folders, and finite actions of
   any magnitude are no problem."""
   episodes = [make_episode(0, "bridge_data_v1/berkeley", "toykitchen6_room8052", "put_corn_in_pot",
@@ -301,8 +290,8 @@ def test_cli_on_a_v1_dataset_reports_real_scenes_and_any_finite_action(tmp_path,
                            image_size=SIZE)]
   episodes[0].actions[2, 3:6] = (-0.254, 0.9, -3.0)
   write_rlds_dataset(episodes, str(tmp_path), "v1", image_size=SIZE)
-  code, output = _run_cli_in_process([f"--data_dir={tmp_path}", "--dataset=v1",
-                                      f"--image_size={SIZE}"], capsys)
+  code, output = run_validate_data([f"--data_dir={tmp_path}", "--dataset=v1",
+                                      f"--image_size={SIZE}"])
   assert code == 0, output
   assert "(file_path layouts: v1 2)" in output
   assert "scenes (2):" in output and "  toykitchen6 " in output and "  toysink1 " in output
@@ -311,16 +300,16 @@ def test_cli_on_a_v1_dataset_reports_real_scenes_and_any_finite_action(tmp_path,
   assert output.rstrip().endswith("problems: none")
 
 
-def test_cli_action_bounds_flags_count_clipped_steps(tmp_path, capsys):
+def test_cli_action_bounds_flags_count_clipped_steps(tmp_path, run_validate_data):
   episode = _episode(length=4)
   episode.actions[1, 0] = 0.08  # outside WidowX's +-0.05 m: clipped, no problem
   write_rlds_dataset([episode], str(tmp_path), "wide", image_size=SIZE)
   argv = [f"--data_dir={tmp_path}", "--dataset=wide", f"--image_size={SIZE}"]
-  code, output = _run_cli_in_process(argv, capsys)
+  code, output = run_validate_data(argv)
   assert code == 0 and "fixed (WidowX 250): 1 of 4 steps (25.0%) clipped" in output
   wide = ["--action_low=-0.1,-0.1,-0.1,-0.25,-0.25,-0.25,0",
           "--action_high=0.1,0.1,0.1,0.25,0.25,0.25,1"]
-  code, output = _run_cli_in_process(argv + wide, capsys)
+  code, output = run_validate_data(argv + wide)
   assert code == 0 and ("fixed (requested): 0 of 4 steps (0.0%) clipped\n"
                         "    low  [-0.1, -0.1, -0.1, -0.25, -0.25, -0.25, 0]\n") in output
   from launch import validate_data
