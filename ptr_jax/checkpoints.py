@@ -120,9 +120,10 @@ def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, A
     raise ValueError(f"checkpoints.save: metadata lacks {missing}; required: "
                      f"{list(REQUIRED_METADATA)}")
   metadata = {**metadata, "step": int(step), "format_version": FORMAT_VERSION}
-  if step in all_steps(workdir):
+  steps = _finished_step_dirs(workdir)
+  if step in steps:
     raise ValueError(f"checkpoints.save: step {step} already exists in {checkpoint_dir(workdir)}")
-  needed = _bytes_needed(workdir, state)
+  needed = _bytes_needed(workdir, state, steps)
   if _free_bytes(checkpoint_dir(workdir)) < needed:
     raise _space_error(workdir, step, needed)
   try:
@@ -145,10 +146,21 @@ def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, A
   return os.path.join(checkpoint_dir(workdir), str(int(step)))
 
 
-def _bytes_needed(workdir: str, state: AgentState) -> int:
+def _finished_step_dirs(workdir: str) -> list[int]:
+  """The steps whose checkpoint directories orbax has finalised (renamed to the bare step),
+  ascending, read from the filesystem alone. `save` uses this instead of `all_steps`: a reading
+  CheckpointManager joins orbax's numbered barriers on several hosts, and whether the directory
+  exists yet when a host looks depends on the other hosts' timing, which would shift the
+  barrier names between hosts."""
+  directory = checkpoint_dir(workdir)
+  if not os.path.isdir(directory):
+    return []
+  return sorted(int(name) for name in os.listdir(directory) if name.isdigit())
+
+
+def _bytes_needed(workdir: str, state: AgentState, steps: list[int]) -> int:
   """What the next checkpoint takes on disk: the latest one's size (the same state structure),
   else the state's bytes (orbax compresses, so that is an upper bound), plus 1 MiB of JSON."""
-  steps = all_steps(workdir)
   if steps:
     directory = os.path.join(checkpoint_dir(workdir), str(steps[-1]))
     return 2**20 + sum(os.path.getsize(os.path.join(root, name))

@@ -286,19 +286,19 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                          if name in ("train/critic_loss", "train/bc_loss", "train/q_data")})
         interval_start, interval_steps, data_seconds = time.perf_counter(), 0, 0.0
       if save_now:
-        # Everything the write needs is taken now (a copy of the state: the next dispatch donates
-        # it); the write itself overlaps the next updates.
+        # Everything the write needs is taken now (a background write gets a copy of the state:
+        # the next dispatch donates it); the write itself overlaps the next updates.
         saves = [dict(workdir=run.workdir, step=step, max_to_keep=max_to_keep,
-                      state=_seed(state, index) if vmapped else jax.tree.map(jnp.copy, state),
+                      state=_seed(state, index) if vmapped else saver.snapshot(state),
                       metadata={**metadata[index], "train_seconds": train_seconds(index)},
                       data_state=host_shares.checkpoint_data_state(mixers[index].get_state()))
                  for index, run in enumerate(runs)]
         saver.submit(lambda saves=saves: [checkpoints.save(**kwargs) for kwargs in saves])
   except BaseException:
-    saver.wait(reraise=False)  # keep what was being written; the error that stopped us wins
+    saver.close(reraise=False)  # keep what was being written; the error that stopped us wins
     raise
   else:
-    saver.wait()
+    saver.close()
   finally:
     bar.close()
   return [TrainResult(state=_seed(state, index) if vmapped else state,
@@ -314,6 +314,11 @@ class _Saver:
   def __init__(self, asynchronous: bool):
     self._executor = concurrent.futures.ThreadPoolExecutor(1) if asynchronous else None
     self._pending: concurrent.futures.Future | None = None
+
+  def snapshot(self, state):
+    """What a write may hold while training goes on: a copy for a background write (the next
+    dispatch donates `state`), the state itself for a write that finishes before it."""
+    return jax.tree.map(jnp.copy, state) if self._executor is not None else state
 
   def submit(self, write: Callable[[], object]) -> None:
     self.wait()
@@ -332,6 +337,14 @@ class _Saver:
       if reraise:
         raise
       logging.exception("a checkpoint write failed while the run was stopping")
+
+  def close(self, reraise: bool = True) -> None:
+    """Waits for the last write, then ends the thread."""
+    try:
+      self.wait(reraise)
+    finally:
+      if self._executor is not None:
+        self._executor.shutdown()
 
 
 def run(config, workdir: str, phase: str, *, writer: MetricsWriter | None = None,
