@@ -2,8 +2,8 @@
 
 The training loop asks for the updates that take the state from step `start` to step `stop` at
 once (`<phase>.updates_per_dispatch` of them between log and checkpoint steps): one jitted
-`lax.scan` over the update, so the host returns to Python once per K updates instead of once per
-update. Every batch is still drawn by the run's `BatchMixer`, with the same generators, schedule
+`lax.scan` over the update (unrolled on CPU; K = 1 is the update alone), so the host returns to
+Python once per K updates instead of once per update. Every batch is still drawn by the run's `BatchMixer`, with the same generators, schedule
 and exact floor(B * tau) prior rows, and resumes from the same sampler state; what differs is
 where its rows are gathered (`data.placement`):
 
@@ -194,8 +194,17 @@ def compiled_dispatch(agent_config, *, placement: str, num_tasks: int, num_seeds
       state, metrics = update(state, batch_of(data, rows_or_batch))
       return (state, _track_nonfinite(first_bad_step, metrics, state.step)), metrics
 
+    if jax.tree.leaves(rows_or_batches)[0].shape[0] == 1:  # K = 1: no loop at all
+      (state, first_bad_step), metrics = body(
+          (state, first_bad_step), jax.tree.map(lambda leaf: leaf[0], rows_or_batches))
+      return state, first_bad_step, metrics
+    # XLA:CPU runs the convolutions of a while loop's body ~30x slower than the same ones
+    # outside a loop (jax 0.11, measured on 2 cores: 2.7 s vs 0.09 s per small-conv BC step),
+    # so on CPU the K updates are unrolled; accelerators keep the loop (one compile of the body).
+    unroll = jax.default_backend() == "cpu" if mesh is None else (
+        mesh.devices.flat[0].platform == "cpu")
     (state, first_bad_step), metrics = jax.lax.scan(body, (state, first_bad_step),
-                                                    rows_or_batches)
+                                                    rows_or_batches, unroll=unroll)
     return state, first_bad_step, jax.tree.map(lambda leaf: leaf[-1], metrics)
 
   if mesh is None:

@@ -84,6 +84,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       split_seed=0,
       image_size=32 if smoke else 128,
       stored_image_size=256,  # frame size in the RLDS files (bridge: 256x256 JPEGs)
+      placement=placeholder(str),  # device | host; unset: device for in-memory data
       **methods.data_labels(num_placeholders=4),
       action_normalization="dataset",  # real actions exceed the WidowX's nominal bounds
       prior_filter=_prior_filter(scenario),

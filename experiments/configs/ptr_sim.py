@@ -142,6 +142,7 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
       heldout_fraction=0.0,   # held-out share of the target demos; used only without heldout_path
       split_seed=0,
       image_size=64,
+      placement=ml_collections.config_dict.placeholder(str),  # device | host; unset: device
       **methods.data_labels(num_placeholders=TARGET_TASKS_PER_SUITE.get(suite, 1)),
   ))
   if methods.uses_prior_data(method):
