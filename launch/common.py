@@ -67,8 +67,23 @@ def guarded(main):
 
 
 def run(main) -> None:
-  """What each launcher's `if __name__ == "__main__"` calls: absl's app.run of `guarded(main)`."""
-  app.run(guarded(main))
+  """What each launcher's `if __name__ == "__main__"` calls: absl's app.run of `guarded(main)`,
+  with a --config.a.b override of a field the config lacks (or of the wrong type) refused in one
+  line naming the flag, before main."""
+  app.run(guarded(main), flags_parser=_parse_flags)
+
+
+def _parse_flags(argv):
+  try:
+    return app.parse_flags_with_usage(argv)
+  except (AttributeError, KeyError, TypeError) as error:
+    # ml_collections raises these, naming only the last key, while it applies an override.
+    name = str(error).strip("'\"")
+    overrides = [arg.split("=")[0] for arg in argv[1:] if arg.startswith("--config.")]
+    named = [flag for flag in overrides if flag.split(".")[-1] == name] or overrides
+    _exit(f"{' / '.join(named) or 'a --config override'}: the config has no field {name!r} "
+          f"there, or the value's type does not fit it ({type(error).__name__}: {error})",
+          EXIT_REFUSED)
 
 
 def hide_gpus_from_tensorflow() -> None:

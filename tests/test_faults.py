@@ -278,3 +278,12 @@ def test_guarded_main_exit_statuses(monkeypatch, capsys):
 
   with pytest.raises(app.UsageError):  # absl prints the usage
     common.guarded(usage)(["prog", "x"])
+
+
+def test_a_config_override_of_a_missing_field_exits_1_naming_the_flag(tmp_path):
+  result = run_launcher("launch.pretrain", "--config=experiments/configs/ptr_sim.py:ptr,smoke",
+                        f"--workdir={tmp_path}", "--config.pretrain.batch=8")
+  assert result.returncode == common.EXIT_REFUSED, result.stderr[-3000:]
+  assert result.stderr.strip().splitlines()[-1].startswith(
+      "error: --config.pretrain.batch: the config has no field 'batch' there")
+  assert "Traceback" not in result.stderr
