@@ -199,8 +199,9 @@ def compiled_dispatch(agent_config, *, placement: str, num_tasks: int, num_seeds
           (state, first_bad_step), jax.tree.map(lambda leaf: leaf[0], rows_or_batches))
       return state, first_bad_step, metrics
     # XLA:CPU runs the convolutions of a while loop's body ~30x slower than the same ones
-    # outside a loop (jax 0.11, measured on 2 cores: 2.7 s vs 0.09 s per small-conv BC step),
-    # so on CPU the K updates are unrolled; accelerators keep the loop (one compile of the body).
+    # outside a loop (jax 0.11, measured on 2 cores: 2.7 s vs 0.09 s per small-conv BC step;
+    # jax-ml/jax#12868), so on CPU the K updates are unrolled; accelerators keep the loop (one
+    # compile of the body).
     unroll = jax.default_backend() == "cpu" if mesh is None else (
         mesh.devices.flat[0].platform == "cpu")
     (state, first_bad_step), metrics = jax.lax.scan(body, (state, first_bad_step),
