@@ -112,6 +112,12 @@ class EvalResult:
     return float(np.median(closed)) if closed.size else None
 
   @property
+  def success_steps(self) -> list[int]:
+    """The step at which each successful episode succeeded, ascending (the episode lengths the
+    step limit has to allow)."""
+    return sorted(int(step) for step in self.first_success_step[self.first_success_step >= 0])
+
+  @property
   def lift_rate(self) -> float:
     """The share of episodes that lifted the task's first object."""
     return float(self.lifted.mean())
@@ -140,7 +146,7 @@ class EvalResult:
             "median_first_close_height": self.median_first_close_height,
             "median_first_close_step": self.median_first_close_step,
             "closed_fraction": self.closed_fraction, "lift_rate": self.lift_rate,
-            "placed_rates": self.placed_rates,
+            "placed_rates": self.placed_rates, "success_steps": self.success_steps,
             "video_paths": list(self.video_paths)}
 
 

@@ -34,6 +34,7 @@ def test_evaluate_a_policy_and_write_videos(tmp_path):
   assert np.isnan(result.first_close_height).all() and not result.lifted.any()
   assert result.placed.shape == (3, 1) and not result.placed.any()   # one move per episode
   assert result.to_dict()["placed_rates"] == [0.0]
+  assert result.to_dict()["success_steps"] == []
   assert result.to_dict()["median_first_close_offset"] is None
   assert result.to_dict()["median_first_close_height"] is None
   np.testing.assert_array_equal(result.first_close_step, -1)
@@ -100,6 +101,7 @@ def test_demonstrator_solves_the_evaluation_task():
   assert np.all(result.first_close_step < result.first_success_step)
   assert result.to_dict()["closed_fraction"] == 1.0 and result.lift_rate == 1.0
   assert result.placed_rates == [1.0]
+  assert result.to_dict()["success_steps"] == sorted(result.first_success_step.tolist())
 
 
 def test_a_privileged_policy_reads_the_object_poses_without_rendering():
