@@ -287,3 +287,16 @@ def test_a_config_override_of_a_missing_field_exits_1_naming_the_flag(tmp_path):
   assert result.stderr.strip().splitlines()[-1].startswith(
       "error: --config.pretrain.batch: the config has no field 'batch' there")
   assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("config", ["ptr_sim.py:ptr,smoke", "ptr_bridge.py:ptr,smoke"])
+def test_the_placement_that_refusals_suggest_is_a_config_field(tmp_path, config):
+  # The device-placement refusals say "set --config.data.placement=host": the flag must parse,
+  # so the run gets as far as the config's own checks (a step count, or the bridge's data paths).
+  result = run_launcher("launch.pretrain", f"--config=experiments/configs/{config}",
+                        f"--workdir={tmp_path}", "--config.data.placement=host",
+                        "--config.pretrain.num_steps=0")
+  assert result.returncode == common.EXIT_REFUSED, result.stderr[-3000:]
+  assert result.stderr.strip().splitlines()[-1].startswith(
+      ("error: config.pretrain.num_steps must be >= 1, got 0",
+       "error: config.data.prior_path is required"))
