@@ -2,10 +2,11 @@
 
 The training loop asks for the updates that take the state from step `start` to step `stop` at
 once (`<phase>.updates_per_dispatch` of them between log and checkpoint steps): one jitted
-`lax.scan` over the update (unrolled on CPU; K = 1 is the update alone), so the host returns to
-Python once per K updates instead of once per update. Every batch is still drawn by the run's `BatchMixer`, with the same generators, schedule
-and exact floor(B * tau) prior rows, and resumes from the same sampler state; what differs is
-where its rows are gathered (`data.placement`):
+`lax.scan` over the update (written out update by update on CPU; K = 1 is the update alone), so
+the host returns to Python once per K updates instead of once per update. Every batch is still
+drawn by the run's `BatchMixer`, with the same generators, schedule and exact floor(B * tau)
+prior rows, and resumes from the same sampler state; what differs is where its rows are gathered
+(`data.placement`):
 
   "device"  in-memory data (the simulated experiments) live on the accelerator, copied there
             once (`build_device_rows`); the host draws only row indices, (K, B) int32 per
@@ -177,6 +178,7 @@ def compiled_dispatch(agent_config, *, placement: str, num_tasks: int, num_seeds
       raise ValueError("compiled_dispatch: seed-vmapped updates run on one device (mesh=None)")
     update = jax.vmap(update)
   row_sharding = None if mesh is None else NamedSharding(mesh, PartitionSpec(parallel.DATA_AXIS))
+  on_cpu = (jax.default_backend() if mesh is None else mesh.devices.flat[0].platform) == "cpu"
 
   def batch_of(data, rows_or_batch):
     if placement == "host":
@@ -194,18 +196,18 @@ def compiled_dispatch(agent_config, *, placement: str, num_tasks: int, num_seeds
       state, metrics = update(state, batch_of(data, rows_or_batch))
       return (state, _track_nonfinite(first_bad_step, metrics, state.step)), metrics
 
-    if jax.tree.leaves(rows_or_batches)[0].shape[0] == 1:  # K = 1: no loop at all
-      (state, first_bad_step), metrics = body(
-          (state, first_bad_step), jax.tree.map(lambda leaf: leaf[0], rows_or_batches))
-      return state, first_bad_step, metrics
     # XLA:CPU runs the convolutions of a while loop's body ~30x slower than the same ones
     # outside a loop (jax 0.11, measured on 2 cores: 2.7 s vs 0.09 s per small-conv BC step;
-    # jax-ml/jax#12868), so on CPU the K updates are unrolled; accelerators keep the loop (one
-    # compile of the body).
-    unroll = jax.default_backend() == "cpu" if mesh is None else (
-        mesh.devices.flat[0].platform == "cpu")
+    # jax-ml/jax#12868; even lax.scan(unroll=True) keeps a loop of one trip), so K = 1 and every
+    # K on CPU are written out update by update; accelerators scan (one compile of the body).
+    count = jax.tree.leaves(rows_or_batches)[0].shape[0]
+    if count == 1 or on_cpu:
+      carry = (state, first_bad_step)
+      for k in range(count):
+        carry, metrics = body(carry, jax.tree.map(lambda leaf: leaf[k], rows_or_batches))
+      return *carry, metrics
     (state, first_bad_step), metrics = jax.lax.scan(body, (state, first_bad_step),
-                                                    rows_or_batches, unroll=unroll)
+                                                    rows_or_batches)
     return state, first_bad_step, jax.tree.map(lambda leaf: leaf[-1], metrics)
 
   if mesh is None:
