@@ -36,8 +36,10 @@ class DemoConfig:
 
   noise: std of the Gaussian noise added to every dimension of the normalised action (the
     paper's data collection: 0.1; 0 for a noiseless demonstrator).
-  speed: (low, high) [m per step]: the largest commanded EEF step, drawn per episode (the arm
-    trails it by ~15%: 1.7-2 cm of motion per step, as the paper's simulator moves).
+  speed: (low, high) [m per step]: the largest commanded EEF step, drawn per episode. The default
+    commands the whole remaining error up to the bridge bound; the arm moves at most
+    `robot.MAX_MOTION` of it (~1.9 cm of motion per step, as the paper's simulator moves), so
+    far from the goal the commands exceed what the arm does, as the paper's scripted commands do.
   gain: the fraction of the remaining error commanded per step, below the speed limit.
   hover_slope: height [m] kept above the grasp point per metre of horizontal distance to it.
   hover_per_radian: height [m] kept above it per radian the gripper's yaw is still off, so that
@@ -53,7 +55,7 @@ class DemoConfig:
   """
 
   noise: float = 0.1
-  speed: tuple[float, float] = (0.02, 0.024)
+  speed: tuple[float, float] = (MAX_STEP, MAX_STEP)
   gain: float = 1.0
   hover_slope: float = 0.8
   hover_per_radian: float = 0.3

@@ -63,6 +63,11 @@ GRIPPER_OPEN_ABOVE = 0.75
 CONTROL_HZ = 5.0
 WORKSPACE_LOW = np.array([0.10, -0.30, 0.02])
 WORKSPACE_HIGH = np.array([0.48, 0.30, 0.30])
+# The arm's speed: a commanded delta xyz longer than MAX_MOTION is shortened to it (direction
+# kept), so a command beyond it moves the EEF no faster, as in the paper's simulator, where a
+# step commands up to 20 cm and the arm covers 1-1.5 cm of it. The arm then trails the command by
+# ~15%: at most ~1.9 cm of motion per step.
+MAX_MOTION = 0.022
 TILT_LIMIT = 0.6   # |roll|, |pitch| limit of the commanded orientation [rad]
 YAW_LIMIT = 2.4    # |yaw| limit of the commanded orientation [rad]
 
@@ -190,11 +195,14 @@ def command_pose(eef_pos, eef_rpy, raw_action, xp=np):
   """Bridge actions (..., 7) -> the commanded EEF poses (target_pos (..., 3), target_rot
   (..., 3, 3)).
 
-  The deltas are applied to the measured pose (delta xyz in the world frame, delta roll/pitch/yaw
-  added to the Euler angles), then clipped to the workspace and to the tilt/yaw limits.
+  The deltas are applied to the measured pose (delta xyz in the world frame, shortened to
+  MAX_MOTION; delta roll/pitch/yaw added to the Euler angles), then clipped to the workspace and
+  to the tilt/yaw limits.
   """
-  target_pos = xp.clip(eef_pos + raw_action[..., :3], xp.asarray(WORKSPACE_LOW),
-                       xp.asarray(WORKSPACE_HIGH))
+  delta = raw_action[..., :3]
+  length = xp.sqrt(xp.sum(delta * delta, axis=-1, keepdims=True))
+  delta = delta * xp.minimum(1.0, MAX_MOTION / xp.maximum(length, 1e-9))
+  target_pos = xp.clip(eef_pos + delta, xp.asarray(WORKSPACE_LOW), xp.asarray(WORKSPACE_HIGH))
   limits = xp.asarray([TILT_LIMIT, TILT_LIMIT, YAW_LIMIT])
   target_rpy = xp.clip(eef_rpy + raw_action[..., 3:6], -limits, limits)
   return target_pos, euler_to_matrix(target_rpy, xp)

@@ -213,3 +213,19 @@ def test_state_probe_agent_override_sets_the_cql_config():
   (config, first), (_, last) = measured
   assert (config.optim.policy_lr, config.cql.actor_bc_weight) == (0.0, 2.5)
   np.testing.assert_array_equal(first, last)  # a zero policy lr leaves the actor where it was
+
+
+def test_action_scale_measures_a_shrunken_policy():
+  from experiments.probes import action_scale
+
+  rng = np.random.default_rng(0)
+  labels = rng.uniform(-0.5, 0.5, (400, 7))
+  stats = action_scale.scale_stats(0.7 * labels, labels)
+  np.testing.assert_allclose(stats["ratio"], 0.7, rtol=1e-6)
+  np.testing.assert_allclose(stats["slopes"], 0.7, atol=1e-3)
+  assert action_scale.scale_stats(labels, labels)["ratio"] == pytest.approx(1.0)
+  # Scaling multiplies delta xyz only, within the bounds.
+  out = action_scale.scaled(np.array([[0.5, -0.8, 0.1, 0.2, 0.2, 0.2, 1.0]]), 1.5)
+  np.testing.assert_allclose(out, [[0.75, -1.0, 0.15, 0.2, 0.2, 0.2, 1.0]], rtol=1e-6)
+  with pytest.raises(ValueError, match="one shape"):
+    action_scale.scale_stats(labels, labels[:, :2])

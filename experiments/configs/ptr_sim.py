@@ -49,12 +49,12 @@ import ml_collections
 from experiments.configs import methods
 from ptr_jax.agents import configs as agent_configs
 
-# suite -> (prior dataset, target dataset), as `envs.suites` names them (scene version 2).
+# suite -> (prior dataset, target dataset), as `envs.suites` names them (scene version 3).
 SUITE_DATASETS = {
-    "bin_sort": ("ptr_sim_v2_prior", "ptr_sim_v2_bin_sort_target"),
-    "bin_sort_100": ("ptr_sim_v2_prior", "ptr_sim_v2_bin_sort_100_target"),
-    "pick_place": ("ptr_sim_v2_prior", "ptr_sim_v2_pick_place_target"),
-    "pick_place_10": ("ptr_sim_v2_prior", "ptr_sim_v2_pick_place_10_target"),
+    "bin_sort": ("ptr_sim_v3_prior", "ptr_sim_v3_bin_sort_target"),
+    "bin_sort_100": ("ptr_sim_v3_prior", "ptr_sim_v3_bin_sort_100_target"),
+    "pick_place": ("ptr_sim_v3_prior", "ptr_sim_v3_pick_place_target"),
+    "pick_place_10": ("ptr_sim_v3_prior", "ptr_sim_v3_pick_place_10_target"),
 }
 TARGET_TASKS_PER_SUITE = {}   # suite -> its number of target tasks, where more than one
 ARCHITECTURE = "resnet18"

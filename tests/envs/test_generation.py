@@ -108,12 +108,14 @@ def test_datasets_of_another_scene_version_are_refused(episodes, tmp_path):
   path = str(tmp_path / "old.npz")
   np.savez(path, meta=np.frombuffer(pickle.dumps(
       [(["image_0"], e.language_instruction, e.file_path, e.episode_id) for e in old]), np.uint8))
-  with pytest.raises(ValueError, match=r"no scene version .* this simulator is scene version 2"):
+  with pytest.raises(ValueError, match=rf"no scene version .* this simulator is scene version "
+                                       rf"{scene.SCENE_VERSION}"):
     generation.load_episodes(path)
   # ... and a mix of versions in one dataset: both refused, naming the versions found.
   mixed = [episodes[0], old[1]]
-  assert [generation.scene_version_of(e.file_path) for e in mixed] == [2, 1]
-  with pytest.raises(ValueError, match=r"scene version\(s\) 1, 2; this simulator is scene"):
+  assert [generation.scene_version_of(e.file_path) for e in mixed] == [scene.SCENE_VERSION, 1]
+  with pytest.raises(ValueError, match=rf"scene version\(s\) 1, {scene.SCENE_VERSION}; this "
+                                       r"simulator is scene"):
     generation.check_scene_versions([e.file_path for e in mixed])
   generation.check_scene_versions([e.file_path for e in episodes])   # this version passes
 

@@ -8,7 +8,7 @@ from envs import robot, scene, tasks, vector_env
 
 SPEC = scene.SceneSpec("simkitchen1", ("red cube", "green nut"))
 
-# wx250s numbers from the simulator issue; the fingers are scene version 2's (a 9.6 cm opening).
+# wx250s numbers from the simulator issue; the fingers are scene version 2's and 3's (a 9.6 cm opening).
 EXPECTED_RANGES = {
     "waist": (-3.1416, 3.1416), "shoulder": (-1.885, 1.990), "elbow": (-2.147, 1.606),
     "forearm_roll": (-3.1416, 3.1416), "wrist_angle": (-1.745, 2.147),
@@ -91,7 +91,7 @@ def test_controller_tracks_delta_actions_in_physics():
   state = tasks.InitialState(np.array([[0.40, 0.12, 0.0]]), np.zeros(3))
   observation = env.reset([state])
   start = observation.states[0, :3].copy()
-  action = np.array([[0.02, -0.02, -0.025, 0.0, 0.0, 0.2, 1.0]])
+  action = np.array([[0.012, -0.01, -0.014, 0.0, 0.0, 0.2, 1.0]])   # 2.1 cm: within MAX_MOTION
   for _ in range(3):
     observation, _, _ = env.step(action)
   # A 5 Hz position-controlled arm trails its commanded deltas a little (< 20%).
@@ -99,7 +99,25 @@ def test_controller_tracks_delta_actions_in_physics():
   np.testing.assert_allclose(moved, 3 * action[0, :3], rtol=0.2)
   assert np.all(np.abs(moved) > np.abs(2 * action[0, :3]))
   assert 0.45 < observation.states[0, 5] < 0.62
+  # A command beyond the arm's speed moves it no faster: as far as one shortened to MAX_MOTION.
+  reached = []
+  for scale in (robot.MAX_MOTION, 0.05):
+    observation = env.reset([state])
+    direction = np.array([1.0, -1.0, -1.0]) / np.sqrt(3)
+    observation, _, _ = env.step(np.array([[*(scale * direction), 0, 0, 0, 1.0]]))
+    reached.append(observation.states[0, :3])
+  np.testing.assert_allclose(reached[0], reached[1], atol=1e-4)
+  assert 0.015 < np.linalg.norm(reached[0] - start) <= robot.MAX_MOTION
   env.close()
+
+
+def test_command_pose_shortens_long_deltas_only():
+  pos, rpy = np.array([0.3, 0.0, 0.1]), np.zeros(3)
+  short = np.array([0.01, 0.0, -0.01, 0, 0, 0, 1.0])
+  np.testing.assert_allclose(robot.command_pose(pos, rpy, short)[0], pos + short[:3])
+  long = np.array([0.0, 0.04, -0.03, 0, 0, 0, 1.0])   # 5 cm -> MAX_MOTION, direction kept
+  np.testing.assert_allclose(robot.command_pose(pos, rpy, long)[0],
+                             pos + robot.MAX_MOTION * np.array([0.0, 0.8, -0.6]))
 
 
 def test_the_gripper_command_is_a_switch():
