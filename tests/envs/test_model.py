@@ -8,7 +8,7 @@ from envs import robot, scene, tasks, vector_env
 
 SPEC = scene.SceneSpec("simkitchen1", ("red cube", "green nut"))
 
-# wx250s numbers from the simulator issue; the fingers are scene version 2's and 3's (a 9.6 cm opening).
+# wx250s numbers from the simulator issue; the fingers are scene versions 2 and 3's (9.6 cm open).
 EXPECTED_RANGES = {
     "waist": (-3.1416, 3.1416), "shoulder": (-1.885, 1.990), "elbow": (-2.147, 1.606),
     "forearm_roll": (-3.1416, 3.1416), "wrist_angle": (-1.745, 2.147),
