@@ -1,4 +1,4 @@
-"""The MuJoCo/MJX WidowX 250 simulator of ptr-jax (scene version 3): scene, controller, tasks,
+"""The MuJoCo/MJX WidowX 250 simulator of ptr-jax (scene version 4): scene, controller, tasks,
 scripted demonstrators, the PTR suites, dataset generation, batched evaluation and the camera's
 pixel sizes of the objects (docs/simulator.md).
 

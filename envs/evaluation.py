@@ -19,6 +19,7 @@ from PIL import Image, ImageDraw
 from scipy import stats
 
 from envs import demonstrator as demonstrator_lib
+from envs import robot
 from envs import scene as scene_lib
 from envs import suites as suites_lib
 from envs import tasks as tasks_lib
@@ -29,7 +30,7 @@ PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 _SEED_STREAM_EVAL = 2
 _SEED_STREAM_EVAL_DEMO = 3
 DEFAULT_BATCH = {"mujoco": 16, "mjx": 64}
-CLOSE_COMMAND = 0.5   # a raw gripper command below this closes the fingers (1 = open)
+CLOSE_COMMAND = robot.GRIPPER_THRESHOLD   # a raw gripper command below this closes the fingers
 LIFT_HEIGHT = demonstrator_lib.LIFT_HEIGHT   # [m] lifted: this far above its start at some step
 
 
@@ -147,7 +148,19 @@ class EvalResult:
             "median_first_close_step": self.median_first_close_step,
             "closed_fraction": self.closed_fraction, "lift_rate": self.lift_rate,
             "placed_rates": self.placed_rates, "success_steps": self.success_steps,
-            "video_paths": list(self.video_paths)}
+            "episodes": self.episode_records(), "video_paths": list(self.video_paths)}
+
+  def episode_records(self) -> list[dict]:
+    """Per episode: success, its step (-1: never), and the first grasp's step (-1: never
+    closed), offset and height [m] (None: never closed) and whether it lifted the object, so
+    that the failures' grasps can be told from the successes' (docs/simulator.md)."""
+    def metres(value):
+      return round(float(value), 4) if np.isfinite(value) else None
+    return [{"success": bool(self.successes[i]), "success_step": int(self.first_success_step[i]),
+             "close_step": int(self.first_close_step[i]),
+             "close_offset": metres(self.first_close_offset[i]),
+             "close_height": metres(self.first_close_height[i]), "lifted": bool(self.lifted[i])}
+            for i in range(self.num_episodes)]
 
 
 def eval_initial_states(setup: tasks_lib.TaskSetup, num_episodes: int,

@@ -274,8 +274,8 @@ FIRST_COLLECTION = "ptr_sim"   # the first scene's collection, which named no ve
 
 
 def scene_version_of(file_path: str) -> int | None:
-  """The scene version of a simulated episode from its file_path's collection ("ptr_sim_v3" ->
-  2, the first scene's "ptr_sim" -> 1); None for an episode that is not simulated."""
+  """The scene version of a simulated episode from its file_path's collection ("ptr_sim_v4" ->
+  4, the first scene's "ptr_sim" -> 1); None for an episode that is not simulated."""
   collection = parse_file_path(file_path).collection
   if collection == FIRST_COLLECTION:
     return 1

@@ -53,11 +53,11 @@ EEF_QUAT = (0.7071067811865476, 0.0, -0.7071067811865476, 0.0)  # same rotation,
 # 0.02..0.096 m): 2.3-2.7 cm of room on each side of the 4.2-5 cm task objects along the closing
 # axis, a little more than the 2 cm of grasp error along it that the scene must forgive.
 FINGER_RANGE = (0.010, 0.048)
-# The gripper command (1 = open) is read as a switch, as the real WidowX's is: below
-# GRIPPER_CLOSE_BELOW the fingers close, above GRIPPER_OPEN_ABOVE they open, and in between they
-# keep their last command (-0.5 and 0.5 of the normalised [-1, 1] action).
-GRIPPER_CLOSE_BELOW = 0.25
-GRIPPER_OPEN_ABOVE = 0.75
+# The gripper command (1 = open) is read as a switch at one threshold, as the WidowX's is in
+# bridge evaluations: below GRIPPER_THRESHOLD (0 of the normalised [-1, 1] action) the fingers
+# close, otherwise they open. (Scene version 3 kept the last command between 0.25 and 0.75: a
+# policy regressed by MSE often predicts a close at -0.3 to -0.5 normalised and so never closed.)
+GRIPPER_THRESHOLD = 0.5
 
 # Control: 5 Hz, bridge action bounds, and where the controller may put the EEF.
 CONTROL_HZ = 5.0
@@ -208,12 +208,11 @@ def command_pose(eef_pos, eef_rpy, raw_action, xp=np):
   return target_pos, euler_to_matrix(target_rpy, xp)
 
 
-def finger_target(gripper_command, previous_target, xp=np):
-  """Gripper command (..., 1 = open) and the last finger target (...) [m] -> the finger slide
-  target (...) [m]: closed below GRIPPER_CLOSE_BELOW, open above GRIPPER_OPEN_ABOVE, else kept."""
+def finger_target(gripper_command, xp=np):
+  """Gripper command (..., 1 = open) -> the finger slide target (...) [m]: closed below
+  GRIPPER_THRESHOLD, else open."""
   closed, opened = FINGER_RANGE
-  return xp.where(gripper_command < GRIPPER_CLOSE_BELOW, closed,
-                  xp.where(gripper_command > GRIPPER_OPEN_ABOVE, opened, previous_target))
+  return xp.where(gripper_command < GRIPPER_THRESHOLD, closed, opened)
 
 
 def gripper_opening(finger_position):
@@ -221,13 +220,11 @@ def gripper_opening(finger_position):
   return (finger_position - FINGER_RANGE[0]) / (FINGER_RANGE[1] - FINGER_RANGE[0])
 
 
-def controller_targets(joints, raw_action, finger_previous, ik_config: IKConfig = IKConfig(),
-                       xp=np):
-  """One 5 Hz control step: measured arm joints (..., 6), raw bridge actions (..., 7) and the
-  last finger target (...) [m] -> actuator targets (..., 7) = six arm joint angles [rad] and the
-  finger slide target [m]."""
+def controller_targets(joints, raw_action, ik_config: IKConfig = IKConfig(), xp=np):
+  """One 5 Hz control step: measured arm joints (..., 6) and raw bridge actions (..., 7) ->
+  actuator targets (..., 7) = six arm joint angles [rad] and the finger slide target [m]."""
   pos, rpy = eef_pose(joints, xp)
   target_pos, target_rot = command_pose(pos, rpy, raw_action, xp)
   arm = solve_ik(joints, target_pos, target_rot, ik_config, xp)
-  fingers = finger_target(raw_action[..., 6], finger_previous, xp)
+  fingers = finger_target(raw_action[..., 6], xp)
   return xp.concatenate([arm, fingers[..., None]], axis=-1)

@@ -1,4 +1,4 @@
-"""The WidowX 250 tabletop scene (version 3), generated as MJCF from primitives (no meshes, no
+"""The WidowX 250 tabletop scene (version 4), generated as MJCF from primitives (no meshes, no
 downloads).
 
 A scene is a visual domain (table, lighting, camera, decor, bin colour and placement) plus the
@@ -28,7 +28,8 @@ import numpy as np
 
 from envs import robot
 
-SCENE_VERSION = 3   # 3: the arm moves at most robot.MAX_MOTION per step
+# 3: the arm moves at most robot.MAX_MOTION per step; 4: the gripper switches at one threshold.
+SCENE_VERSION = 4
 
 # Physics: 5 Hz control = SUBSTEPS x TIMESTEP seconds, split into CONTROL_RAMP pieces. The actuator
 # targets move linearly from the old to the new targets over the period (RAMP_FRACTIONS of the

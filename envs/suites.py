@@ -1,4 +1,4 @@
-"""The PTR simulation suites of scene version 3: one pre-training ("prior") dataset, shared, and a
+"""The PTR simulation suites of scene version 4: one pre-training ("prior") dataset, shared, and a
 target dataset per suite, never overlapping.
 
   bin_sort       the paper's simulated experiment (App. A.2): two objects, one into each bin in

@@ -120,8 +120,7 @@ class MujocoPhysics:
   def step(self, raw_actions: np.ndarray):
     # The controller runs once, batched over all environments; then physics per environment.
     joints = np.stack([d.qpos[self._scene.arm_qpos] for d in self._datas])
-    fingers = np.array([d.ctrl[-1] for d in self._datas])
-    targets = robot.controller_targets(joints, raw_actions, fingers)
+    targets = robot.controller_targets(joints, raw_actions)
     if self._pool is None:
       for i, target in enumerate(targets):
         self._step_one(i, target)
@@ -159,7 +158,7 @@ def _mjx_functions(spec: scene_lib.SceneSpec):
     return mjx.make_data(model).replace(qpos=qpos, ctrl=ctrl)
 
   def step_one(data, raw_action):
-    targets = robot.controller_targets(data.qpos[arm_qpos], raw_action, data.ctrl[-1], xp=jnp)
+    targets = robot.controller_targets(data.qpos[arm_qpos], raw_action, xp=jnp)
     start = data.ctrl
 
     def piece(data, fraction):

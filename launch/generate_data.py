@@ -6,7 +6,7 @@ r"""Generates a simulation suite's pre-training and target datasets with the scr
 --format=rlds writes the bridge RLDS layout (needs TensorFlow) as <out_dir>/<dataset>/1.0.0, with
 frames rendered at --image_size and stored at --stored_image_size (256, as bridge);
 --format=npz writes <out_dir>/<dataset>.npz for `envs.load_episodes` (TF-free, for GPU machines).
-Every episode's file_path names the scene version (collection "ptr_sim_v3"), and an npz file
+Every episode's file_path names the scene version (collection "ptr_sim_v4"), and an npz file
 stores it too. --noise is the demonstrator's action noise (the paper's 0.1 by default);
 --keep_failures also keeps the failed attempts (npz only), labelled with their outcome and
 sparse reward (`envs.generation.load_outcomes`). Output is deterministic given --seed (and

@@ -361,7 +361,7 @@ def test_experiment_configs_switch_methods_and_set_the_paper_hyperparameters():
   assert sim["ar_bc"].agent.policy.kind == "autoregressive"
   assert sim["awbc"].agent.awbc.enabled and sim["awbc"].awbc_workdir is None
   assert ptr_sim.get_config("ptr,pick_place").data.target_path.endswith(
-      "ptr_sim_v3_pick_place_target.npz")
+      "ptr_sim_v4_pick_place_target.npz")
   from envs import suites
   for name, (prior, target) in ptr_sim.SUITE_DATASETS.items():  # the suites' own dataset names
     suite = suites.get_suite(name)
@@ -369,7 +369,7 @@ def test_experiment_configs_switch_methods_and_set_the_paper_hyperparameters():
   assert set(ptr_sim.SUITE_DATASETS) == set(suites.SUITES)
   variant = ptr_sim.get_config("table,bin_sort_100")
   assert variant.suite == "bin_sort_100" and not variant.paper
-  assert variant.runs.ptr.data.target_path.endswith("ptr_sim_v3_bin_sort_100_target.npz")
+  assert variant.runs.ptr.data.target_path.endswith("ptr_sim_v4_bin_sort_100_target.npz")
   assert ptr_bridge.get_config("ptr").data.prior_path is None  # a required placeholder
   with pytest.raises(ValueError, match="expected one method"):
     ptr_sim.get_config("ptr,bc_joint")

@@ -2,12 +2,12 @@ r"""PTR and its baselines on the simulated WidowX suites (paper Table 7: simulat
 
 Arg: "<method>[,<suite>][,smoke]" for one method, or "table[,<suite>][,smoke]" for the whole
 table (every method x `seeds`, for launch.reproduce). method: one of `methods.METHODS` (default
-ptr); suite (`envs.suites`, scene version 2): bin_sort (default: the paper's two-object sort
+ptr); suite (`envs.suites`, scene version 4): bin_sort (default: the paper's two-object sort
 from 5 target demos), bin_sort_100 (100 target demos instead of 5), pick_place and
 pick_place_10 (a single pick-and-place from 100 or 10 demos in the held-out domain, the scene's
 learnability check).
 
-PTR and the CQL methods are not to be compared on scene version 2 until BC's calibration holds
+PTR and the CQL methods are not to be compared on scene version 4 until BC's calibration holds
 (issue 45; docs/simulator.md).
 
 Data (TF-free npz files; the held-out target demos for checkpoint selection use another seed):
@@ -49,12 +49,12 @@ import ml_collections
 from experiments.configs import methods
 from ptr_jax.agents import configs as agent_configs
 
-# suite -> (prior dataset, target dataset), as `envs.suites` names them (scene version 3).
+# suite -> (prior dataset, target dataset), as `envs.suites` names them (scene version 4).
 SUITE_DATASETS = {
-    "bin_sort": ("ptr_sim_v3_prior", "ptr_sim_v3_bin_sort_target"),
-    "bin_sort_100": ("ptr_sim_v3_prior", "ptr_sim_v3_bin_sort_100_target"),
-    "pick_place": ("ptr_sim_v3_prior", "ptr_sim_v3_pick_place_target"),
-    "pick_place_10": ("ptr_sim_v3_prior", "ptr_sim_v3_pick_place_10_target"),
+    "bin_sort": ("ptr_sim_v4_prior", "ptr_sim_v4_bin_sort_target"),
+    "bin_sort_100": ("ptr_sim_v4_prior", "ptr_sim_v4_bin_sort_100_target"),
+    "pick_place": ("ptr_sim_v4_prior", "ptr_sim_v4_pick_place_target"),
+    "pick_place_10": ("ptr_sim_v4_prior", "ptr_sim_v4_pick_place_10_target"),
 }
 TARGET_TASKS_PER_SUITE = {}   # suite -> its number of target tasks, where more than one
 ARCHITECTURE = "resnet18"

@@ -12,7 +12,7 @@ simulator's demonstrations, on every frame of the first --episodes demos:
   a full-size command would have scored with everything else the policy learned unchanged.
 
   python -m experiments.probes.action_scale runs/pp/bc_target_only/seed_0/pretrain \
-      --data=runs/sim_data/heldout/ptr_sim_v3_pick_place_target.npz [--scales=1,1.45] \
+      --data=runs/sim_data/heldout/ptr_sim_v4_pick_place_target.npz [--scales=1,1.45] \
       [--suite=pick_place] [--max_steps=40]
 """
 

@@ -2,6 +2,7 @@
 episode endings, and a grasp that forgives an error of issue 45's size."""
 
 import numpy as np
+import pytest
 
 from envs import demonstrator, evaluation, generation, scene, suites, tasks, vector_env
 
@@ -109,11 +110,15 @@ def test_the_grasp_tolerance_probe_varies_one_axis_at_a_time():
   # Importable beside the state probe (a test worker may import both): their flags do not clash.
   from benchmarks import grasp_tolerance
   from experiments.probes import state_bc  # noqa: F401  pylint: disable=unused-import
-  grid = grasp_tolerance.error_grid(["0.01"], ["0.02", "0.03"], ["0.04"])
-  assert grid == [(0, 0, 0), (0.01, 0, 0), (0, 0.02, 0), (0, 0.03, 0), (0, 0, 0.04)]
+  grid = grasp_tolerance.error_grid(["0.01"], ["0.02", "0.03"], ["0.04"], ["0:0.02:0.01"])
+  assert grid == [(0, 0, 0), (0.01, 0, 0), (0, 0.02, 0), (0, 0.03, 0), (0, 0, 0.04),
+                  (0, 0.02, 0.01)]
+  # The combined error's failure does not count against either of its axes.
   rows = [{"object": "a", "grasp_error_m": list(e), "success_rate": rate}
-          for e, rate in zip(grid, [1.0, 1.0, 0.95, 0.5, 0.2])]
+          for e, rate in zip(grid, [1.0, 1.0, 0.95, 0.5, 0.2, 0.0])]
   assert grasp_tolerance.forgiven(rows, 0.9) == {"a": {"along": 0.01, "across": 0.02, "up": 0.0}}
+  with pytest.raises(ValueError, match="along:across:up"):
+    grasp_tolerance.error_grid([], [], [], ["0.02:0.01"])
 
 
 def test_bin_sort_evaluation_counts_each_placed_object():

@@ -40,6 +40,9 @@ def test_evaluate_a_policy_and_write_videos(tmp_path):
   np.testing.assert_array_equal(result.first_close_step, -1)
   assert result.to_dict()["median_first_close_step"] is None
   assert result.to_dict()["lift_rate"] == 0.0
+  assert result.to_dict()["episodes"][2] == {
+      "success": False, "success_step": -1, "close_step": -1, "close_offset": None,
+      "close_height": None, "lifted": False}
   low, high = result.interval
   assert low == 0.0 and 0.4 < high < 0.75
   assert len(result.video_paths) == 2 and all(os.path.getsize(p) > 0 for p in result.video_paths)
@@ -62,6 +65,9 @@ def test_a_gripper_closed_at_the_start_closes_high_above_the_object():
   assert result.median_first_close_height == pytest.approx(np.median(result.first_close_height))
   np.testing.assert_array_equal(result.first_close_step, 0)   # closed at its first action
   assert result.to_dict()["median_first_close_step"] == 0.0
+  first = result.to_dict()["episodes"][0]
+  assert first["close_step"] == 0 and first["close_height"] == pytest.approx(
+      result.first_close_height[0], abs=1e-4)
 
 
 def test_rollouts_do_not_depend_on_the_batch_size():

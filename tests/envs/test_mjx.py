@@ -41,5 +41,5 @@ def test_demonstrator_parity_on_shared_initial_states():
 
 def _single_task_suite():
   from envs import suites
-  spec = suites.DatasetSpec("ptr_sim_v3_mjx_test", (SETUP,), episodes_per_setup=1)
+  spec = suites.DatasetSpec("ptr_sim_v4_mjx_test", (SETUP,), episodes_per_setup=1)
   return suites.Suite("mjx_test", "one pick-and-place task", spec, spec)

@@ -129,14 +129,13 @@ def test_the_gripper_command_is_a_switch():
     observation, _, _ = env.step(np.array([[0, 0, 0, 0, 0, 0, command]], float))
     return observation.states[0, 6]
 
-  assert opening_after(0.6) > 0.95        # between the thresholds: stays open
-  assert opening_after(0.2) < 0.05        # below 0.25 (-0.5 normalised): closes in one step
-  assert opening_after(0.7) < 0.05        # between: stays closed
-  assert opening_after(0.8) > 0.95        # above 0.75: opens
+  assert opening_after(0.6) > 0.95        # above the threshold: stays open
+  assert opening_after(0.4) < 0.05        # below 0.5 (0 normalised): closes in one step
+  assert opening_after(0.45) < 0.05       # still below: stays closed
+  assert opening_after(0.55) > 0.95       # above: opens in one step
   env.close()
-  np.testing.assert_allclose(
-      robot.finger_target(np.array([0.0, 0.5, 1.0]), np.array([0.03, 0.03, 0.03])),
-      [robot.FINGER_RANGE[0], 0.03, robot.FINGER_RANGE[1]])
+  np.testing.assert_allclose(robot.finger_target(np.array([0.0, 0.49, 0.5, 1.0])),
+                             [robot.FINGER_RANGE[0]] * 2 + [robot.FINGER_RANGE[1]] * 2)
 
 
 def test_render_shapes_and_domains_differ():

@@ -1,0 +1,38 @@
+# After setup.sh, in one device call: the image-BC calibration of the single pick-and-place
+# (issue 45, docs/simulator.md) at the table's scale: BC target-only from 100 demos (pick_place)
+# and from 10 (pick_place_10), the two suites' processes at the same time on the card, each with
+# its SEEDS as one seed-vmapped update. Only the target datasets are generated (target-only BC
+# reads no prior). STEPS (default 4000+1000: a single-phase method trains for the sum), BUDGET
+# (seconds for the whole call from here, default 540), EXTRA (more --config flags for both).
+# Each suite's workdir comes back as $OUT/<suite>.tgz without checkpoints, its log as
+# $OUT/<suite>.log. SIZE=smoke with TABLE=table,smoke checks the script on a CPU. Evaluation
+# results are in <suite>/bc_target_only/seed_*/pretrain/eval.json.
+START=$SECONDS
+for S in pick_place pick_place_10; do
+  D=$PWD/runs/device_sim_data_$S
+  python3 -m launch.generate_data --suite=$S --size=${SIZE:-full} --datasets=target \
+    --out_dir=$D --workers=16 2>&1 | grep '^{'
+  python3 -m launch.generate_data --suite=$S --size=${SIZE:-full} --datasets=target \
+    --seed=1 --out_dir=$D/heldout --workers=16 2>&1 | grep '^{'
+done
+date -u
+LEFT=$(( ${BUDGET:-540} - (SECONDS - START) ))
+STEPS=${STEPS:-4000+1000}
+export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
+for S in pick_place pick_place_10; do
+  timeout $LEFT python3 -m launch.reproduce \
+    --config=experiments/configs/ptr_sim.py:${TABLE:-table},$S \
+    --workdir=$PWD/runs/calibrate/$S --config.data_dir=$PWD/runs/device_sim_data_$S \
+    --config.methods=bc_target_only --config.num_episodes=${EPISODES:-50} \
+    --config.seeds="${SEEDS:-(0,1,2)}" \
+    --config.vmap_seeds=True --config.pretrain_steps=${STEPS%+*} \
+    --config.finetune_steps=${STEPS#*+} $EXTRA > /tmp/$S.log 2>&1 &
+done
+wait
+date -u
+for S in pick_place pick_place_10; do
+  tar czf $OUT/$S.tgz -C runs/calibrate --exclude=checkpoints --exclude=tensorboard $S
+  cp /tmp/$S.log $OUT/
+  echo "== $S"; F /tmp/$S.log | tr '\r' '\n' | grep -v "it/s\]$\|s/it\]$" | tail -4 | cut -c1-300
+done
+find runs/calibrate -name eval.json
