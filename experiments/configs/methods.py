@@ -129,7 +129,6 @@ SMOKE_SCHEDULE = dict(pretrain_steps=16, finetune_steps=16, batch_size=8, tau=0.
 def make_tiny(agent: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """Shrinks a CQL agent config to CPU-test size: 3-layer conv encoder, 32-wide MLPs."""
   agent.encoder.architecture = "small_conv"
-  agent.encoder.num_filters = 4
   agent.encoder.embed_dim = 16
   agent.critic.hidden_dims = (32, 32)
   agent.policy.hidden_dims = (32, 32)

@@ -115,7 +115,6 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
                   pretrain_checkpoint_every=pretrain_steps // pretrain_checkpoints,
                   finetune_checkpoint_every=finetune_steps // finetune_checkpoints)
   if quickstart:
-    agent.encoder.num_filters = 16
     agent.encoder.embed_dim = 64
     agent.critic.hidden_dims = (128, 128)
     agent.policy.hidden_dims = (128, 128)

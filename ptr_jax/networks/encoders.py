@@ -200,8 +200,9 @@ class SpatialSoftmax(nn.Module):
 class ImageEncoder(nn.Module):
   """backbone -> pooling -> Dense(embed_dim) + LayerNorm + tanh.  (B,H,W,3) in [0,1] -> (B, D).
 
-  architecture: resnet18 | resnet34 | resnet50 | small_conv | impala. num_spatial_features = 0
-  picks the authors' K (8 for ResNet-18/34, 4 for ResNet-50).
+  architecture: resnet18 | resnet34 | resnet50 | small_conv | impala. num_filters and
+  stage_strides shape the ResNets only (small_conv: 32, 64 and 64 filters). num_spatial_features
+  = 0 picks the authors' K (8 for ResNet-18/34, 4 for ResNet-50).
   """
 
   architecture: str = "resnet34"
