@@ -12,9 +12,9 @@ policy's close is often off on two). For each object and error the table gives
 how often the object is lifted (EvalResult.lifted) and its pick-and-place into the left bin
 solved, on that task's evaluation initial states (C back end, no rendering). The demonstrator
 retries a grasp that lifted nothing with the same error, so "lifted" counts any attempt. The
-last table gives, per object and axis, from the single-axis errors, the largest error at which at least --forgives of the
-episodes still succeed: what issue 45 asks of scene version 2 is 2.5 cm across, 2 cm along and
-1.5 cm up for every object.
+last table gives, per object and axis, from the single-axis errors, the largest error at which
+at least --forgives of the episodes still succeed: what issue 45 asks of the scene is 2.5 cm
+across, 2 cm along and 1.5 cm up for every object.
 """
 
 from __future__ import annotations
@@ -93,10 +93,11 @@ def main(argv):
   for obj in objects:
     scene.check_object(obj)
   suite = suites.get_suite("bin_sort")
+  errors = error_grid(FLAGS.along, FLAGS.across, FLAGS.up, FLAGS.combined)
   rows = []
   for obj in objects:
     task = f"put the {obj} in the left bin"
-    for error in error_grid(FLAGS.along, FLAGS.across, FLAGS.up, FLAGS.combined):
+    for error in errors:
       start = time.perf_counter()
       result = evaluation.evaluate_demonstrator(
           suite=suite, task=task, num_episodes=FLAGS.episodes, seed=FLAGS.seed, progress=False,
@@ -108,7 +109,6 @@ def main(argv):
       print(rows[-1], flush=True)
   print(f"The noiseless demonstrator with a fixed grasp error, {FLAGS.episodes} episodes each; "
         "lifted / success")
-  errors = error_grid(FLAGS.along, FLAGS.across, FLAGS.up, FLAGS.combined)
   by_key = {(r["object"], tuple(r["grasp_error_m"])): r for r in rows}
   labels = ["none" if not any(e) else
             ", ".join(f"{axis} {100 * v:g} cm" for axis, v in zip(AXES, e) if v) for e in errors]

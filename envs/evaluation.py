@@ -30,7 +30,6 @@ PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 _SEED_STREAM_EVAL = 2
 _SEED_STREAM_EVAL_DEMO = 3
 DEFAULT_BATCH = {"mujoco": 16, "mjx": 64}
-CLOSE_COMMAND = robot.GRIPPER_THRESHOLD   # a raw gripper command below this closes the fingers
 LIFT_HEIGHT = demonstrator_lib.LIFT_HEIGHT   # [m] lifted: this far above its start at some step
 
 
@@ -207,7 +206,7 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
       for step in range(max_steps):
         actions = act(observation, solved)
         states, poses = observation.states[:real], observation.object_poses[:real]
-        closing = (actions[:real, 6] < CLOSE_COMMAND) & np.isnan(first_close[window])
+        closing = (actions[:real, 6] < robot.GRIPPER_THRESHOLD) & np.isnan(first_close[window])
         first_close[window] = np.where(closing, close_offset(states, poses), first_close[window])
         first_close_z[window] = np.where(closing, close_height(states, poses),
                                          first_close_z[window])

@@ -56,7 +56,7 @@ FINGER_RANGE = (0.010, 0.048)
 # The gripper command (1 = open) is read as a switch at one threshold, as the WidowX's is in
 # bridge evaluations: below GRIPPER_THRESHOLD (0 of the normalised [-1, 1] action) the fingers
 # close, otherwise they open. (Scene version 3 kept the last command between 0.25 and 0.75: a
-# policy regressed by MSE often predicts a close at -0.3 to -0.5 normalised and so never closed.)
+# policy regressed by MSE often predicted a close between 0 and -0.5 normalised and never closed.)
 GRIPPER_THRESHOLD = 0.5
 
 # Control: 5 Hz, bridge action bounds, and where the controller may put the EEF.

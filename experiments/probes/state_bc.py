@@ -184,7 +184,7 @@ def record(spec, setup, count: int, seed: int):
   Returns the features per step and the learner's labels (`EpisodeLabels`), each a list over
   demos, and the demos' median first-close offset and height [m] (EvalResult's: where the
   demonstrator closes)."""
-  from envs import evaluation, generation, suites
+  from envs import evaluation, generation, robot, suites
 
   jobs = [job for job in generation.dataset_jobs(spec, "full") if job.setup == setup]
   jobs += [generation.EpisodeJob(spec.name + "_extra", i, setup, suites.horizon(setup.task))
@@ -192,7 +192,7 @@ def record(spec, setup, count: int, seed: int):
   results = _record(jobs[:count], seed, spec.name)
   at_close = []
   for _, r, _ in results:
-    first = np.argmax(r.actions[:, 6] < evaluation.CLOSE_COMMAND)
+    first = np.argmax(r.actions[:, 6] < robot.GRIPPER_THRESHOLD)
     at_close.append((evaluation.close_offset(r.states[first], r.object_poses[first]),
                      evaluation.close_height(r.states[first], r.object_poses[first])))
   return (*_training_pairs(results), tuple(float(m) for m in np.median(at_close, axis=0)))
