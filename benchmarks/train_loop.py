@@ -21,6 +21,7 @@ import json
 import os
 import statistics
 import tempfile
+import time
 
 from absl import app, flags
 import jax
@@ -87,13 +88,14 @@ def experiment(setting: str, seed: int) -> ml_collections.ConfigDict:
       data=dict(placement=FLAGS.placement), log=dict(wandb_project="")))
 
 
-def loop_rate(workdir: str) -> float:
-  """Median logged steps/s over the log intervals after the first (the compile's)."""
+def loop_rate(workdir: str) -> tuple[float, float]:
+  """Median logged steps/s over the log intervals after the first, and the first interval's
+  seconds (the compile's, with its log_every steps)."""
   records = metrics_writer.read_jsonl(os.path.join(workdir, metrics_writer.JSONL_FILE))
   rates = [record["timer/steps_per_second"] for record in records[1:]]
   if not rates:
     raise ValueError(f"{workdir}: fewer than two log intervals; raise --steps or lower --log_every")
-  return statistics.median(rates)
+  return statistics.median(rates), FLAGS.log_every / records[0]["timer/steps_per_second"]
 
 
 def main(argv):
@@ -101,12 +103,16 @@ def main(argv):
   architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[FLAGS.setting]
   print(f"devices: {jax.devices()}  jax {jax.__version__}  setting {FLAGS.setting}  seeds "
         f"{FLAGS.seeds}  K {FLAGS.updates_per_dispatch}  placement {FLAGS.placement}", flush=True)
+  start = time.perf_counter()
   tasks = [f"prior task {i}" for i in range(PRIOR_TASKS)]
   vocab = TaskVocabulary.build(tasks + ["target task"])
   rng = np.random.default_rng(0)
   prior = random_dataset(rng, FLAGS.prior_steps, image_size, tasks, vocab, "prior")
   target = random_dataset(rng, FLAGS.target_steps, image_size, ["target task"], vocab, "target")
   root = FLAGS.workdir or tempfile.mkdtemp(prefix="train_loop_")
+  # Stage times go out as they happen, so that a call cut off mid-row still says where its time
+  # went (the data, a phase's compile, its steps).
+  print(f"data built: {time.perf_counter() - start:.0f} s", flush=True)
   configs = [experiment(FLAGS.setting, seed) for seed in range(FLAGS.seeds)]
   rows = []
   for phase in ("pretrain", "finetune"):
@@ -118,13 +124,17 @@ def main(argv):
           metrics_writer.make_writer(workdir, tensorboard=False),
           init_workdir=os.path.join(root, f"seed_{config.seed}", "pretrain")
           if phase == "finetune" else None))
+    phase_start = time.perf_counter()
     train.train_seeds(runs, phase=phase, progress=False)
     for run in runs:
       run.writer.close()
-    rate = loop_rate(runs[0].workdir)
+    rate, first_interval = loop_rate(runs[0].workdir)
     rows.append(dict(setting=FLAGS.setting, phase=phase, seeds=FLAGS.seeds, dtype=dtype,
                      updates_per_dispatch=FLAGS.updates_per_dispatch, placement=FLAGS.placement,
-                     loop_steps_per_s=rate, loop_seed_steps_per_s=rate * FLAGS.seeds))
+                     loop_steps_per_s=rate, loop_seed_steps_per_s=rate * FLAGS.seeds,
+                     phase_seconds=time.perf_counter() - phase_start,
+                     first_interval_seconds=first_interval,
+                     elapsed_seconds=time.perf_counter() - start))
     print(json.dumps(rows[-1]), flush=True)
   if FLAGS.update_alone:
     step, state, batch, _ = build(FLAGS.setting, FLAGS.set, seeds=FLAGS.seeds)

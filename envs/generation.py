@@ -32,9 +32,9 @@ from envs import suites
 from envs import tasks as tasks_lib
 from envs import vector_env
 from ptr_jax.data.episode import Episode, make_file_path
-from ptr_jax.data.metadata import parse_file_path
+from ptr_jax.data.metadata import SIM_COLLECTION, parse_file_path
 
-COLLECTION_PREFIX = "ptr_sim_v"
+COLLECTION_PREFIX = f"{SIM_COLLECTION}_v"
 COLLECTION = f"{COLLECTION_PREFIX}{scene_lib.SCENE_VERSION}"
 MAX_ATTEMPTS = 20     # fresh initial states tried per episode before giving up
 _SEED_STREAM_DEMOS = 1
@@ -270,7 +270,7 @@ def generate(jobs: Sequence[EpisodeJob], *, seed: int,
   return episodes, stats
 
 
-FIRST_COLLECTION = "ptr_sim"   # the first scene's collection, which named no version
+FIRST_COLLECTION = SIM_COLLECTION   # the first scene's collection, which named no version
 
 
 def scene_version_of(file_path: str) -> int | None:

@@ -119,11 +119,14 @@ def _percent(value: float) -> str:
 def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str = "",
                  full_steps: int | None = None, paper: dict | None = None, target_tasks: Sequence[str] = (),
                  missing: Sequence[str] = (), curves_file: str | None = None,
-                 selection_file: str | None = None, rollouts_file: str | None = None) -> str:
+                 selection_file: str | None = None, rollouts_file: str | None = None,
+                 learning: dict | None = None, learning_file: str | None = None) -> str:
   """<workdir>/report.md (the table, the target tasks, the device, the dates the runs finished
   (run.json's, absent in runs before 2026-12-22) and the date of writing) and report.png
   (bar chart), with the training-curves figure `curves_file`, the selection-vs-success figure
-  `selection_file` and the rollout frames `rollouts_file` (all in workdir) linked when given.
+  `selection_file`, the learning-curves figure `learning_file` and the rollout frames
+  `rollouts_file` (all in workdir) linked when given; `learning` (`report_plots.learning_curves`)
+  adds each method's mean success rate at every evaluated checkpoint.
   The device is the one each method-seed ran on (its run.json), so a report aggregated
   elsewhere names the machine that did the work, and the scale is the runs' (`scale_text`, with
   `full_steps`), followed by the `setting` (networks, data, machine) when given.
@@ -244,6 +247,14 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str
   if curves_file:
     lines += ["", "Training curves (mean over seeds, the seeds' range shaded; dotted: the end of "
               "pre-training):", "", f"![training curves]({curves_file})"]
+  if learning:
+    lines += ["", "Success by checkpoint (mean over seeds; where each method plateaus):", ""]
+    lines += [f"- {method}: " + ", ".join(
+        f"{step}: {100 * rate:.0f}%" for step, rate in zip(curve["steps"],
+                                                          curve["success"].mean(axis=0)))
+              for method, curve in learning.items()]
+  if learning_file:
+    lines += ["", f"![learning curves]({learning_file})"]
   if selection_file:
     lines += ["", "Selection score against success at every scored checkpoint (a panel per "
               "method, a line per seed, the selected checkpoint ringed):", "",

@@ -1,5 +1,6 @@
-"""The figures of a results table's report: success rates, training curves, selection score
-against success, and rollout frames. Each reads the run records (run.json) and the files the
+"""The figures of a results table's report: success rates, training curves, learning curves
+(success and selection score by checkpoint), selection score against success, and rollout
+frames. Each reads the run records (run.json) and the files the
 method-seeds wrote under <table workdir>/<method>/seed_<seed>/, and writes one PNG into the table
 workdir; a figure with nothing to show writes no file and returns None.
 """
@@ -20,6 +21,7 @@ from ptr_jax.workdirs import phase_workdir, seed_workdir
 CHART_FILE = "report.png"
 CURVES_FILE = "training.png"
 SELECTION_PLOT_FILE = "selection_vs_success.png"
+LEARNING_FILE = "learning_curves.png"
 ROLLOUTS_FILE = "rollouts.png"
 ROLLOUT_FRAMES = 10  # frames per method in rollouts.png, evenly spaced over the episode
 # The training curves of the report: a CQL method's Q(s, a_data) and the share of its actor's
@@ -130,6 +132,63 @@ def plot_selection_vs_success(workdir: str, records: Sequence[dict]) -> str | No
     ax.legend(fontsize=6)
   axes[0].set_ylabel("success rate (%)")
   path = os.path.join(workdir, SELECTION_PLOT_FILE)
+  figure.savefig(path, dpi=110)
+  return path
+
+
+def learning_curves(records: Sequence[dict]) -> dict[str, dict[str, np.ndarray]]:
+  """{method: {"steps": (n,), "success": (seeds, n), "score": (seeds, n), "selected": (seeds,)}}
+  from the every-checkpoint evaluations (eval.every_checkpoint) of each method's seeds, over the
+  checkpoint steps all its seeds have (a resumed seed may have scored more)."""
+  curves = {}
+  for method, runs in selection_panels(records).items():
+    measured = [run["selection_vs_success"] for run in runs]
+    steps = sorted(set.intersection(*(set(m["steps"]) for m in measured)))
+    if steps:
+      curves[method] = dict(
+          steps=np.asarray(steps),
+          success=_at_steps(measured, "success_rates", steps),
+          score=_at_steps(measured, "scores", steps),
+          selected=np.asarray([run["step"] for run in runs]))
+  return curves
+
+
+def _at_steps(measured: Sequence[dict], key: str, steps: Sequence[int]) -> np.ndarray:
+  """(seeds, len(steps)): each seed's `key` values at `steps`."""
+  return np.asarray([[dict(zip(m["steps"], m[key]))[step] for step in steps]
+                     for m in measured], float)
+
+
+def plot_learning_curves(workdir: str, records: Sequence[dict]) -> str | None:
+  """<workdir>/learning_curves.png: success rate and selection score at every scored checkpoint
+  against the checkpoint's step, a line per method (the mean over seeds, their range shaded),
+  the selected checkpoints as ticks on the success axis; where a method plateaus. Selection
+  scores of CQL and BC methods differ in scale, so the score panel has one per method. None
+  (no file) when no run was evaluated at every checkpoint."""
+  curves = learning_curves(records)
+  if not curves:
+    return None
+  figure = Figure(figsize=(3.4 * (1 + len(curves)) + 0.6, 3.4), constrained_layout=True)
+  FigureCanvasAgg(figure)
+  axes = figure.subplots(1, 1 + len(curves), squeeze=False)[0]
+  for index, (method, curve) in enumerate(curves.items()):
+    color = f"C{index}"
+    for ax, key, scale in ((axes[0], "success", 100.0), (axes[1 + index], "score", 1.0)):
+      values = scale * curve[key]
+      ax.plot(curve["steps"], values.mean(axis=0), "o-", ms=3, lw=1.2, color=color,
+              label=f"{method} ({len(values)} seeds)")
+      ax.fill_between(curve["steps"], values.min(axis=0), values.max(axis=0), color=color,
+                      alpha=0.2, lw=0)
+    axes[0].plot(curve["selected"], np.zeros(len(curve["selected"])), "|", ms=12, color=color)
+    axes[1 + index].set_title(f"{method}: selection score", fontsize=9)
+  top = max(100 * curve["success"].max() for curve in curves.values())
+  axes[0].set_ylim(-2, max(10.0, top + 5))
+  axes[0].set_title("success rate (%); ticks: the selected checkpoints", fontsize=9)
+  axes[0].legend(fontsize=7)
+  for ax in axes:
+    ax.set_xlabel("checkpoint step", fontsize=8)
+    ax.tick_params(labelsize=7)
+  path = os.path.join(workdir, LEARNING_FILE)
   figure.savefig(path, dpi=110)
   return path
 

@@ -110,6 +110,7 @@ def _report(table_config, workdir: str, records: Sequence[dict],
   rows = report.aggregate(records)
   curves = report_plots.plot_training_curves(workdir, records)
   selection_plot = report_plots.plot_selection_vs_success(workdir, records)
+  learning_plot = report_plots.plot_learning_curves(workdir, records)
   rollouts = report_plots.plot_rollouts(workdir, records)
   from envs import suites  # pylint: disable=import-outside-toplevel
   report.write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
@@ -118,6 +119,8 @@ def _report(table_config, workdir: str, records: Sequence[dict],
                target_tasks=suites.get_suite(table_config.suite).target_tasks, missing=missing,
                curves_file=curves and os.path.basename(curves),
                selection_file=selection_plot and os.path.basename(selection_plot),
+               learning=report_plots.learning_curves(records),
+               learning_file=learning_plot and os.path.basename(learning_plot),
                rollouts_file=rollouts and os.path.basename(rollouts))
   return rows
 

@@ -31,6 +31,7 @@ from ptr_jax.data import plan as data_plan
 from ptr_jax.data.filters import select_episodes
 from ptr_jax.data.labels import TransitionConfig
 from ptr_jax.data.memory import InMemoryDataset, InMemorySampler
+from ptr_jax.data.metadata import is_simulated
 from ptr_jax.data.mixing import MixingSchedule, TransitionSampler
 from ptr_jax.data.vocab import TaskVocabulary
 
@@ -208,10 +209,12 @@ def load_datasets(data_config, *, include_prior: bool = True
                                            config=transitions)
     if data_config.format == "rlds":
       data_dir, name = os.path.split(os.path.normpath(path))
-      return InMemoryDataset.from_rlds(
+      dataset = InMemoryDataset.from_rlds(
           data_dir, name, config=transitions,
           episode_filter=data_plan.episode_filter(data_config, role),
           stored_image_size=data_config.get("stored_image_size", BRIDGE_STORED_IMAGE_SIZE))
+      check_scene_versions([key.rsplit("#", 1)[0] for key in dataset.episode_keys], path)
+      return dataset
     raise ValueError(f"data.format must be 'npz' or 'rlds', got {data_config.format!r}")
 
   prior = load(data_config.prior_path, "prior") if include_prior else None
@@ -220,6 +223,15 @@ def load_datasets(data_config, *, include_prior: bool = True
   if target is not None and heldout is None and data_config.heldout_fraction > 0:
     target, heldout = target.split(data_config.heldout_fraction, data_config.split_seed)
   return prior, target, heldout
+
+
+def check_scene_versions(file_paths: list[str], source: str) -> None:
+  """Refuses simulated episodes (RLDS written by `launch.generate_data --format=rlds`) of a scene
+  version other than the simulator's, as the npz loader does; bridge episodes pass, and only
+  simulated data import the simulator."""
+  if any(is_simulated(file_path) for file_path in file_paths):
+    from envs import generation  # pylint: disable=import-outside-toplevel
+    generation.check_scene_versions(file_paths, source)
 
 
 def _prior_stream(config, transitions: TransitionConfig):
@@ -232,7 +244,9 @@ def _prior_stream(config, transitions: TransitionConfig):
   index = index_lib.load_index(
       data_dir, name, action_bounds=transitions.action_bounds, num_threads=data_config.num_threads,
       image_size=data_config.get("stored_image_size", BRIDGE_STORED_IMAGE_SIZE))
-  return index, select_episodes(index.records, data_plan.episode_filter(data_config, "prior"))
+  records = select_episodes(index.records, data_plan.episode_filter(data_config, "prior"))
+  check_scene_versions([record.file_path for record in records], data_config.prior_path)
+  return index, records
 
 
 def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = None

@@ -622,6 +622,24 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert [run["seed"] for run in panels["ptr"]] == [0, 1, 2]
   assert panels["bc_finetune"] == [records[3]]
   assert report_plots.plot_selection_vs_success(str(tmp_path), records) == plot
+  # Learning curves: success and score by checkpoint step, over the steps every seed has.
+  records[2]["selection_vs_success"] = {
+      "steps": [10, 20, 30], "scores": [0.2, 0.4, 0.5], "success_rates": [0.3, 0.6, 0.9],
+      "spearman": 1.0}
+  curves = report_plots.learning_curves(records)
+  assert list(curves) == ["ptr", "bc_finetune"]
+  assert curves["ptr"]["steps"].tolist() == [10, 20]
+  assert curves["ptr"]["success"].mean(axis=0) == pytest.approx([(0.1 + 0.1 + 0.3) / 3,
+                                                                  (0.3 + 0.3 + 0.6) / 3])
+  assert curves["bc_finetune"]["score"].tolist() == [[-0.3, -0.2]]
+  assert curves["ptr"]["selected"].tolist() == [20, 20, 20]
+  learning_plot = report_plots.plot_learning_curves(str(tmp_path), records)
+  assert learning_plot == str(tmp_path / report_plots.LEARNING_FILE)
+  text = open(report.write_report(report.aggregate(records), str(tmp_path), title="t",
+                                  learning=curves, learning_file="x.png")).read()
+  assert "- ptr: 10: 17%, 20: 40%" in text and "- bc_finetune: 10: 0%, 20: 10%" in text
+  assert "![learning curves](x.png)" in text
+  assert report_plots.plot_learning_curves(str(tmp_path / "none"), records[:0]) is None
 
 
 def test_table_methods_and_step_counts_come_from_the_command_line():

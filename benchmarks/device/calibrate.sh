@@ -5,10 +5,14 @@
 # reads no prior). STEPS (default 4000+1000: a single-phase method trains for the sum), BUDGET
 # (seconds for the whole call from here, default 540), EXTRA (more --config flags for both).
 # Each suite's workdir comes back as $OUT/<suite>.tgz without checkpoints, its log as
-# $OUT/<suite>.log. SIZE=smoke with TABLE=table,smoke checks the script on a CPU. Evaluation
+# $OUT/<suite>.log. SUITES (default "pick_place pick_place_10") picks the suites. With
+# EXTRA="--config.runs.bc_target_only.eval.every_checkpoint=True" every scored checkpoint is
+# evaluated too (learning curves; an 80-step evaluation of 50 episodes took 8-18 s per
+# checkpoint and seed on the H200, 2026-12-24).
+# SIZE=smoke with TABLE=table,smoke checks the script on a CPU. Evaluation
 # results are in <suite>/bc_target_only/seed_*/pretrain/eval.json.
 START=$SECONDS
-for S in pick_place pick_place_10; do
+for S in ${SUITES:-pick_place pick_place_10}; do
   D=$PWD/runs/device_sim_data_$S
   python3 -m launch.generate_data --suite=$S --size=${SIZE:-full} --datasets=target \
     --out_dir=$D --workers=16 2>&1 | grep '^{'
@@ -19,7 +23,7 @@ date -u
 LEFT=$(( ${BUDGET:-540} - (SECONDS - START) ))
 STEPS=${STEPS:-4000+1000}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
-for S in pick_place pick_place_10; do
+for S in ${SUITES:-pick_place pick_place_10}; do
   timeout $LEFT python3 -m launch.reproduce \
     --config=experiments/configs/ptr_sim.py:${TABLE:-table},$S \
     --workdir=$PWD/runs/calibrate/$S --config.data_dir=$PWD/runs/device_sim_data_$S \
@@ -30,7 +34,7 @@ for S in pick_place pick_place_10; do
 done
 wait
 date -u
-for S in pick_place pick_place_10; do
+for S in ${SUITES:-pick_place pick_place_10}; do
   tar czf $OUT/$S.tgz -C runs/calibrate --exclude=checkpoints --exclude=tensorboard $S
   cp /tmp/$S.log $OUT/
   echo "== $S"; F /tmp/$S.log | tr '\r' '\n' | grep -v "it/s\]$\|s/it\]$" | tail -4 | cut -c1-300

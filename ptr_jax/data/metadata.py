@@ -23,6 +23,8 @@ import re
 
 PATH_MARKERS = ("scripted_numpy_256/", "numpy_256/")
 V1_COLLECTION = "bridge_data_v1"
+# The simulator's collections: "ptr_sim" (the first scene) and "ptr_sim_v<scene version>".
+SIM_COLLECTION = "ptr_sim"
 LAYOUTS = {
     "v2": ".../numpy_256/<collection>/<scene>/<task>/<run>/<split>/<file> (BridgeData V2, "
           "icra, rss, flap, the simulator)",
@@ -115,3 +117,12 @@ def normalize_task(instruction: str, task_folder: str = "") -> str:
     if task:
       return task
   raise ValueError("normalize_task: both the instruction and the task folder are empty")
+
+
+def is_simulated(file_path: str) -> bool:
+  """Whether an episode's file_path names one of the simulator's collections (SIM_COLLECTION);
+  False for a path in no known layout."""
+  try:
+    return parse_file_path(file_path).collection.startswith(SIM_COLLECTION)
+  except ValueError:
+    return False

@@ -158,6 +158,41 @@ def test_rlds_dataset_matches_the_bridge_layout(episodes, tmp_path):
                                       for e in episodes}
 
 
+def test_rlds_datasets_of_another_scene_version_are_refused(episodes, tmp_path):
+  pytest.importorskip("tensorflow_datasets")
+  from experiments.configs import ptr_sim
+  from ptr_jax import training_data
+  from ptr_jax.data import write_rlds_dataset
+  old = [Episode(images=e.images, states=e.states, actions=e.actions,
+                 language_instruction=e.language_instruction,
+                 file_path=e.file_path.replace(generation.COLLECTION, "ptr_sim_v3"),
+                 episode_id=e.episode_id) for e in episodes]
+  write_rlds_dataset(episodes, str(tmp_path), "ptr_sim_now", image_size=32)
+  write_rlds_dataset(old, str(tmp_path), "ptr_sim_old", image_size=32)
+  assert metadata.is_simulated(episodes[0].file_path)
+  assert not metadata.is_simulated(
+      "/x/numpy_256/bridge_data_v2/datacol2_toykitchen7/drawer_pnp/01/train/out.npy")
+  assert not metadata.is_simulated("/somewhere/else/out.npy")   # no known layout
+  data = ptr_sim.get_config("bc_target_only,smoke").data
+  data.update(format="rlds", prior_path="", target_path=str(tmp_path / "ptr_sim_now"),
+              heldout_path="", heldout_fraction=0.0, image_size=32, stored_image_size=32)
+  _, target, _ = training_data.load_datasets(data, include_prior=False)
+  assert target.num_episodes == len(episodes)
+  data.target_path = str(tmp_path / "ptr_sim_old")
+  refused = (rf"ptr_sim_old: simulated episodes of scene version\(s\) 3; this simulator is "
+             rf"scene version {scene.SCENE_VERSION}")
+  with pytest.raises(ValueError, match=refused):
+    training_data.load_datasets(data, include_prior=False)
+  # The streamed prior (tf.data) checks its selected episodes too.
+  config = ptr_sim.get_config("bc_finetune,smoke")
+  config.data.update(data.to_dict())
+  config.data.update(prior_path=str(tmp_path / "ptr_sim_old"),
+                     target_path=str(tmp_path / "ptr_sim_now"), stream_prior=True,
+                     num_threads=1, shuffle_buffer=8)
+  with pytest.raises(ValueError, match=refused):
+    training_data.experiment_data(config, "pretrain")
+
+
 def test_launcher_writes_a_smoke_suite(tmp_path):
   command = [sys.executable, "-m", "launch.generate_data", "--suite=pick_place",
              "--size=smoke", f"--out_dir={tmp_path}", "--format=npz", "--datasets=target",
