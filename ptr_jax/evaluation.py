@@ -114,14 +114,16 @@ def _write(phase_dir: str, record: dict) -> None:
     json.dump(record, file, indent=1)
 
 
-def run(config, workdir: str, *, progress: bool = True) -> dict:
+def run(config, workdir: str, *, progress: bool = True,
+        every_checkpoint: bool | None = None) -> dict:
   """Evaluates the experiment in `workdir` (its finetune phase if present, else pretrain) and
   returns the eval.json record: per task the success rate with its Wilson 95% interval.
 
   With config.eval.every_checkpoint, every scored checkpoint is evaluated too and the record's
   "selection_vs_success" holds their scores, success rates and Spearman's rho between the two:
   how well the selection metric predicts simulated success (None when either is the same at
-  every checkpoint, e.g. when every checkpoint fails).
+  every checkpoint, e.g. when every checkpoint fails). every_checkpoint: overrides the config's
+  (False: the selected checkpoint only; `add_selection_vs_success` adds the rest later).
   """
   phase_dir = workdirs.last_phase_workdir(workdir)
   step, score, heldout = _selected(phase_dir)
@@ -129,7 +131,7 @@ def run(config, workdir: str, *, progress: bool = True) -> dict:
   record = {"method": config.get("method"), "suite": config.suite, "seed": config.seed,
             "step": step, "selection_score": score, **heldout,
             **evaluate_checkpoint(config, phase_dir, step, videos=True, progress=progress)}
-  if config.eval.every_checkpoint:
+  if config.eval.every_checkpoint if every_checkpoint is None else every_checkpoint:
     record["selection_vs_success"] = _selection_vs_success(config, phase_dir, step,
                                                            record["success_rate"], progress)
   record["eval_seconds"] = time.perf_counter() - start

@@ -98,17 +98,28 @@ def read_jsonl(path: str) -> list[dict]:
 class TensorBoardWriter:
   """Scalars to `<logdir>/events.out.tfevents.<time>.<host>.<pid>`, one Event per write, written
   and flushed at once (tensorboardX's synchronous EventsWriter, not its queued FileWriter, so
-  that a killed run loses no logged step). Needs tensorboardX (`tensorboard_available`)."""
+  that a killed run loses no logged step). Needs tensorboardX (`tensorboard_available`).
+
+  Each file starts its scalars with a session START at its first logged step: TensorBoard then
+  drops what an earlier file in the directory logged from that step on, so a run resumed from a
+  checkpoint shows the steps it logs again once (as `drop_rows_after` does for the JSONL)."""
 
   def __init__(self, logdir: str):
     # pylint: disable=import-outside-toplevel
     from tensorboardX.event_file_writer import EventsWriter
     from tensorboardX.proto import event_pb2, summary_pb2
     os.makedirs(logdir, exist_ok=True)
-    self._event, self._summary = event_pb2.Event, summary_pb2.Summary
+    self._event, self._summary, self._session_log = (event_pb2.Event, summary_pb2.Summary,
+                                                     event_pb2.SessionLog)
     self._events = EventsWriter(os.path.join(logdir, "events"), f".{os.getpid()}")
+    self._started = False
 
   def write(self, step: int, metrics: Metrics) -> None:
+    if not self._started:
+      self._events.write_event(self._event(
+          wall_time=time.time(), step=int(step),
+          session_log=self._session_log(status=self._session_log.START)))
+      self._started = True
     values = [self._summary.Value(tag=name, simple_value=float(value))
               for name, value in sorted(metrics.items())]
     self._events.write_event(self._event(wall_time=time.time(), step=int(step),

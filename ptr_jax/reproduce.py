@@ -43,10 +43,10 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
                      progress: bool = True) -> list[dict]:
   """`run_method_seed` for several seeds of one method, trained together (one seed-vmapped
   update, `train.run_seeds`), then selected and evaluated one by one. Seeds whose run.json
-  exists are read, not run; a finished seed whose config asks for eval.every_checkpoint and
-  whose record lacks it has its other scored checkpoints evaluated (no training) and its
-  run.json updated, so the selection-vs-success measurement can follow a table on the same
-  checkpoints. A seed's wall_seconds is its share of the joint training time (the phases' wall
+  exists are read, not run; a seed whose config asks for eval.every_checkpoint has its other
+  scored checkpoints evaluated after every seed's run.json is written (on a later call too,
+  without training, if its record lacks them) and its run.json updated, so the
+  selection-vs-success measurement can follow a table on the same checkpoints. A seed's wall_seconds is its share of the joint training time (the phases' wall
   time over every invocation that resumed them, as their checkpoints record it) plus its own
   selection and evaluation (not counting such a later evaluation)."""
   paths = [os.path.join(workdir, RUN_FILE) for workdir in workdirs]
@@ -59,7 +59,9 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
     for index in todo:
       config, start = configs[index], time.perf_counter()
       selection.run(config, workdirs[index], progress=progress)
-      record = evaluation.run(config, workdirs[index], progress=progress)
+      # The selected checkpoint first, its run.json written before any every-checkpoint
+      # evaluation (below): a call cut off during that curve keeps the seed's result.
+      record = evaluation.run(config, workdirs[index], progress=progress, every_checkpoint=False)
       record["wall_seconds"] = train_seconds / len(todo) + time.perf_counter() - start
       record["seeds_trained_together"] = len(todo)
       record["device"] = jax.devices()[0].device_kind

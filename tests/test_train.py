@@ -511,12 +511,15 @@ def test_tensorboard_events_read_back_with_tensorflow(tmp_path):
   writer.write(2**40, {"data/tau": 0.9})
   (path,) = tmp_path.iterdir()  # events.out.tfevents.<time>.<host>.<pid>
   assert path.name.startswith("events.out.tfevents.") and path.name.endswith(f".{os.getpid()}")
-  assert len(list(tf.compat.v1.train.summary_iterator(str(path)))) == 3  # flushed, not closed
+  assert len(list(tf.compat.v1.train.summary_iterator(str(path)))) == 4  # flushed, not closed
   writer.close()
   events = list(tf.compat.v1.train.summary_iterator(str(path)))
   assert events[0].file_version == "brain.Event:2"
+  # A session START at the first logged step: TensorBoard drops an earlier file's steps from
+  # there on (a resumed run logs them again).
+  assert events[1].step == 5 and events[1].session_log.status == events[1].session_log.START
   scalars = [(event.step, {value.tag: value.simple_value for value in event.summary.value})
-             for event in events[1:]]
+             for event in events[2:]]
   assert scalars[0][0] == 5 and scalars[0][1]["train/critic_loss"] == 1.5
   assert np.isnan(scalars[0][1]["timer/steps_per_second"])
   assert scalars[1] == (2**40, {"data/tau": pytest.approx(0.9)})
@@ -850,8 +853,8 @@ def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path):
                        train.SeedRun(other, str(tmp_path / "x1"), make_data(1))])
 
 
-def test_a_method_trains_its_seeds_together(tmp_path):
-  from ptr_jax import reproduce
+def test_a_method_trains_its_seeds_together(tmp_path, monkeypatch):
+  from ptr_jax import evaluation, reproduce
   configs = []
   for seed in (0, 1):
     config, _ = sim_experiment_config(tmp_path)
@@ -882,3 +885,20 @@ def test_a_method_trains_its_seeds_together(tmp_path):
     assert {key: record[key] for key in old if key != "eval_seconds"} == {
         key: value for key, value in old.items() if key != "eval_seconds"}
   assert reproduce.run_method_seeds(configs, workdirs, progress=False) == measured
+  # A call cut off during the every-checkpoint evaluation has written the seed's run.json with
+  # its selected checkpoint's result; a later call adds the curve.
+  os.remove(os.path.join(workdirs[1], reproduce.RUN_FILE))
+
+  def cut_off(*args, **kwargs):
+    raise KeyboardInterrupt
+
+  monkeypatch.setattr(evaluation, "_selection_vs_success", cut_off)
+  with pytest.raises(KeyboardInterrupt):
+    reproduce.run_method_seeds(configs, workdirs, progress=False)
+  with open(os.path.join(workdirs[1], reproduce.RUN_FILE), encoding="utf-8") as file:
+    kept = json.load(file)
+  assert "selection_vs_success" not in kept and kept["step"] == measured[1]["step"]
+  assert kept["success_rate"] == measured[1]["success_rate"]
+  monkeypatch.undo()
+  again = reproduce.run_method_seeds(configs, workdirs, progress=False)
+  assert again[1]["selection_vs_success"]["steps"] == [6, 8]
