@@ -229,3 +229,20 @@ def test_action_scale_measures_a_shrunken_policy():
   np.testing.assert_allclose(out, [[0.75, -1.0, 0.15, 0.2, 0.2, 0.2, 1.0]], rtol=1e-6)
   with pytest.raises(ValueError, match="one shape"):
     action_scale.scale_stats(labels, labels[:, :2])
+
+
+def test_failure_states_counts_failures_per_initial_state():
+  from experiments.probes import failure_states
+
+  def run(*outcomes):  # (success, success_step) per episode
+    return {"episodes": [{"success": s, "success_step": t} for s, t in outcomes]}
+
+  records = [run((True, 20), (False, -1), (True, 50)), run((True, 39), (True, 41), (False, -1))]
+  # A success after the limit counts as a failure.
+  assert failure_states.failure_counts(records, 40).tolist() == [0, 2, 2]
+  assert failure_states.failure_counts(records, 60).tolist() == [0, 1, 1]
+  with pytest.raises(ValueError, match="different numbers of episodes"):
+    failure_states.failure_counts([records[0], run((True, 3))], 40)
+  r = failure_states.correlations(np.array([0, 1, 2]), {"up": np.array([1.0, 2.0, 3.0]),
+                                                        "flat": np.ones(3)})
+  assert r["up"] == pytest.approx(1.0) and np.isnan(r["flat"])
