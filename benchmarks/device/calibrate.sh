@@ -24,19 +24,12 @@ LEFT=$(( ${BUDGET:-540} - (SECONDS - START) ))
 STEPS=${STEPS:-4000+1000}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
 for S in ${SUITES:-pick_place pick_place_10}; do
-  timeout $LEFT python3 -m launch.reproduce \
-    --config=experiments/configs/ptr_sim.py:${TABLE:-table},$S \
-    --workdir=$PWD/runs/calibrate/$S --config.data_dir=$PWD/runs/device_sim_data_$S \
-    --config.methods=bc_target_only --config.num_episodes=${EPISODES:-50} \
-    --config.seeds="${SEEDS:-(0,1,2)}" \
-    --config.vmap_seeds=True --config.pretrain_steps=${STEPS%+*} \
-    --config.finetune_steps=${STEPS#*+} $EXTRA > /tmp/$S.log 2>&1 &
+  launch_run $S $LEFT $S $PWD/runs/calibrate/$S $PWD/runs/device_sim_data_$S bc_target_only \
+    --config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+}
 done
 wait
 date -u
 for S in ${SUITES:-pick_place pick_place_10}; do
-  tar czf $OUT/$S.tgz -C runs/calibrate --exclude=checkpoints --exclude=tensorboard $S
-  cp /tmp/$S.log $OUT/
-  echo "== $S"; F /tmp/$S.log | tr '\r' '\n' | grep -v "it/s\]$\|s/it\]$" | tail -4 | cut -c1-300
+  pack $S runs/calibrate
 done
 find runs/calibrate -name eval.json

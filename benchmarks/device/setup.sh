@@ -20,3 +20,22 @@ python3 -c "import jax, flax, optax, orbax.checkpoint as o; print('jax', jax.__v
 'flax', flax.__version__, 'optax', optax.__version__, 'orbax', o.__version__)"
 date -u
 F() { grep -v "^[IW]1" "$@"; }
+# launch_run NAME SECONDS SUITE WORKDIR DATA_DIR METHODS [FLAGS...]: one launch.reproduce of the
+# simulated table's config (TABLE, default table) in the background, killed after SECONDS, its
+# output in /tmp/NAME.log; EPISODES, SEEDS, VMAP and EXTRA as table.sh describes.
+launch_run() {
+  local name=$1 seconds=$2 suite=$3 workdir=$4 data=$5 methods=$6
+  shift 6
+  timeout $seconds python3 -m launch.reproduce \
+    --config=experiments/configs/ptr_sim.py:${TABLE:-table},$suite --workdir=$workdir \
+    --config.data_dir=$data --config.methods=$methods --config.num_episodes=${EPISODES:-50} \
+    --config.seeds="${SEEDS:-(0,1,2)}" --config.vmap_seeds=${VMAP:-True} "$@" $EXTRA \
+    > /tmp/$name.log 2>&1 &
+}
+# pack NAME PARENT: PARENT/NAME comes back as $OUT/NAME.tgz (no checkpoints, no TensorBoard
+# events) with /tmp/NAME.log beside it; the log's last lines are printed.
+pack() {
+  tar czf $OUT/$1.tgz -C $2 --exclude=checkpoints --exclude=tensorboard $1
+  cp /tmp/$1.log $OUT/
+  echo "== $1"; F /tmp/$1.log | tr '\r' '\n' | grep -v "it/s\]$\|s/it\]$" | tail -5 | cut -c1-300
+}

@@ -30,18 +30,11 @@ W=$(realpath -m ${TABLE_DIR:-runs/device_table$([ $SUITE = bin_sort ] || echo _$
 for M in $METHOD_LIST; do
   mkdir -p $W/$M
   [ $M = awbc ] && ln -sfn ../ptr/ptr $W/awbc/ptr
-  timeout $LEFT python3 -m launch.reproduce \
-    --config=experiments/configs/ptr_sim.py:${TABLE:-table},$SUITE --workdir=$W/$M \
-    --config.data_dir=$D \
-    --config.num_episodes=${EPISODES:-50} --config.methods=$M \
-    --config.seeds="${SEEDS:-(0,1,2)}" --config.vmap_seeds=${VMAP:-True} $STEP_FLAGS $EXTRA \
-    > /tmp/$M.log 2>&1 &
+  launch_run $M $LEFT $SUITE $W/$M $D $M $STEP_FLAGS
 done
 wait; date -u
 for M in $METHOD_LIST; do
-  (cd $W/$M && tar czf $OUT/$M.tgz --exclude=checkpoints --exclude=tensorboard $M)
-  cp /tmp/$M.log $OUT/
-  echo "== $M"; F /tmp/$M.log | tr '\r' '\n' | grep -v "it/s\]$\|s/it\]$" | tail -5 | cut -c1-300
+  pack $M $W/$M
 done
 NSEEDS=$(echo "${SEEDS:-(0,1,2)}" | tr -cd '0-9,' | tr ',' '\n' | grep -c .)
 for M in $METHOD_LIST; do
