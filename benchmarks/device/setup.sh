@@ -1,7 +1,8 @@
 # Sourced first in every call of the developers' device tool (a borrowed GPU machine whose $OUT
 # folder comes back): unpacks the carried GL loader packages (.gl) and installs the carried
 # wheels (.whl; `bash benchmarks/device/fetch.sh`, run here first, fetches both), then prints the
-# card and the versions. Defines F, a filter for absl's I/W log lines.
+# card and the versions. Defines F (a filter for absl's I/W log lines) and launch_run and pack
+# (the table scripts' reproduce processes and their archives).
 if ! ls .whl/tqdm-*.whl .gl/libegl1_*.deb > /dev/null 2>&1; then
   echo "setup.sh: .whl/ or .gl/ is missing or incomplete: run bash benchmarks/device/fetch.sh on" \
     "the CPU machine and carry [\".whl\", \".gl\"]"; exit 2
