@@ -32,10 +32,9 @@ from envs import suites
 from envs import tasks as tasks_lib
 from envs import vector_env
 from ptr_jax.data.episode import Episode, make_file_path
-from ptr_jax.data.metadata import SIM_COLLECTION, parse_file_path
+from ptr_jax.data.metadata import SIM_COLLECTION_PREFIX, scene_version_of
 
-COLLECTION_PREFIX = f"{SIM_COLLECTION}_v"
-COLLECTION = f"{COLLECTION_PREFIX}{scene_lib.SCENE_VERSION}"
+COLLECTION = f"{SIM_COLLECTION_PREFIX}{scene_lib.SCENE_VERSION}"
 MAX_ATTEMPTS = 20     # fresh initial states tried per episode before giving up
 _SEED_STREAM_DEMOS = 1
 _FORMAT_KEY = "scene_version"   # the npz entry holding the scene version
@@ -268,19 +267,6 @@ def generate(jobs: Sequence[EpisodeJob], *, seed: int,
       retries=sum(r.retries for _, rs, _ in results for r in rs),
       seconds=time.perf_counter() - start, workers=workers, outcomes=outcomes)
   return episodes, stats
-
-
-FIRST_COLLECTION = SIM_COLLECTION   # the first scene's collection, which named no version
-
-
-def scene_version_of(file_path: str) -> int | None:
-  """The scene version of a simulated episode from its file_path's collection ("ptr_sim_v4" ->
-  4, the first scene's "ptr_sim" -> 1); None for an episode that is not simulated."""
-  collection = parse_file_path(file_path).collection
-  if collection == FIRST_COLLECTION:
-    return 1
-  suffix = collection.removeprefix(COLLECTION_PREFIX)
-  return int(suffix) if suffix != collection and suffix.isdigit() else None
 
 
 def check_scene_versions(file_paths: Sequence[str], source: str = "dataset") -> None:

@@ -159,13 +159,12 @@ def _at_steps(measured: Sequence[dict], key: str, steps: Sequence[int]) -> np.nd
                      for m in measured], float)
 
 
-def plot_learning_curves(workdir: str, records: Sequence[dict]) -> str | None:
-  """<workdir>/learning_curves.png: success rate and selection score at every scored checkpoint
-  against the checkpoint's step, a line per method (the mean over seeds, their range shaded),
-  the selected checkpoints as ticks on the success axis; where a method plateaus. Selection
-  scores of CQL and BC methods differ in scale, so the score panel has one per method. None
-  (no file) when no run was evaluated at every checkpoint."""
-  curves = learning_curves(records)
+def plot_learning_curves(workdir: str, curves: dict[str, dict[str, np.ndarray]]) -> str | None:
+  """<workdir>/learning_curves.png of `learning_curves`: success rate and selection score at
+  every scored checkpoint against the checkpoint's step, a line per method (the mean over seeds,
+  their range shaded), the selected checkpoints as ticks on the success axis; where a method
+  plateaus. Selection scores of CQL and BC methods differ in scale, so the score panel has one
+  per method. None (no file) when no run was evaluated at every checkpoint."""
   if not curves:
     return None
   figure = Figure(figsize=(3.4 * (1 + len(curves)) + 0.6, 3.4), constrained_layout=True)

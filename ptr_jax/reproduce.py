@@ -46,9 +46,10 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
   exists are read, not run; a seed whose config asks for eval.every_checkpoint has its other
   scored checkpoints evaluated after every seed's run.json is written (on a later call too,
   without training, if its record lacks them) and its run.json updated, so the
-  selection-vs-success measurement can follow a table on the same checkpoints. A seed's wall_seconds is its share of the joint training time (the phases' wall
-  time over every invocation that resumed them, as their checkpoints record it) plus its own
-  selection and evaluation (not counting such a later evaluation)."""
+  selection-vs-success measurement can follow a table on the same checkpoints. A seed's
+  wall_seconds is its share of the joint training time (the phases' wall time over every
+  invocation that resumed them, as their checkpoints record it) plus its own selection and
+  evaluation (not counting such a later evaluation)."""
   paths = [os.path.join(workdir, RUN_FILE) for workdir in workdirs]
   todo = [index for index, path in enumerate(paths) if not os.path.exists(path)]
   if todo:
@@ -112,7 +113,8 @@ def _report(table_config, workdir: str, records: Sequence[dict],
   rows = report.aggregate(records)
   curves = report_plots.plot_training_curves(workdir, records)
   selection_plot = report_plots.plot_selection_vs_success(workdir, records)
-  learning_plot = report_plots.plot_learning_curves(workdir, records)
+  learning = report_plots.learning_curves(records)
+  learning_plot = report_plots.plot_learning_curves(workdir, learning)
   rollouts = report_plots.plot_rollouts(workdir, records)
   from envs import suites  # pylint: disable=import-outside-toplevel
   report.write_report(rows, workdir, title=f"PTR simulated table: {table_config.suite}",
@@ -121,7 +123,7 @@ def _report(table_config, workdir: str, records: Sequence[dict],
                target_tasks=suites.get_suite(table_config.suite).target_tasks, missing=missing,
                curves_file=curves and os.path.basename(curves),
                selection_file=selection_plot and os.path.basename(selection_plot),
-               learning=report_plots.learning_curves(records),
+               learning=learning,
                learning_file=learning_plot and os.path.basename(learning_plot),
                rollouts_file=rollouts and os.path.basename(rollouts))
   return rows

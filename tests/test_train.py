@@ -636,13 +636,14 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
                                                                   (0.3 + 0.3 + 0.6) / 3])
   assert curves["bc_finetune"]["score"].tolist() == [[-0.3, -0.2]]
   assert curves["ptr"]["selected"].tolist() == [20, 20, 20]
-  learning_plot = report_plots.plot_learning_curves(str(tmp_path), records)
+  learning_plot = report_plots.plot_learning_curves(str(tmp_path), curves)
   assert learning_plot == str(tmp_path / report_plots.LEARNING_FILE)
   text = open(report.write_report(report.aggregate(records), str(tmp_path), title="t",
                                   learning=curves, learning_file="x.png")).read()
   assert "- ptr: 10: 17%, 20: 40%" in text and "- bc_finetune: 10: 0%, 20: 10%" in text
   assert "![learning curves](x.png)" in text
-  assert report_plots.plot_learning_curves(str(tmp_path / "none"), records[:0]) is None
+  assert report_plots.plot_learning_curves(
+      str(tmp_path / "none"), report_plots.learning_curves(records[:0])) is None
 
 
 def test_table_methods_and_step_counts_come_from_the_command_line():

@@ -1,9 +1,10 @@
 # After setup.sh, in one device call: the image-BC calibration of the single pick-and-place
 # (issue 45, docs/simulator.md) at the table's scale: BC target-only from 100 demos (pick_place)
 # and from 10 (pick_place_10), the two suites' processes at the same time on the card, each with
-# its SEEDS as one seed-vmapped update. Only the target datasets are generated (target-only BC
-# reads no prior). STEPS (default 4000+1000: a single-phase method trains for the sum), BUDGET
-# (seconds for the whole call from here, default 540), EXTRA (more --config flags for both).
+# its SEEDS as one seed-vmapped update. Only the target datasets are generated (sim_data.sh with
+# DATASETS=target: target-only BC reads no prior; a warm machine's copy is reused). STEPS
+# (default 4000+1000: a single-phase method trains for the sum), BUDGET (seconds for the whole
+# call from here, default 540), EXTRA (more --config flags for both).
 # Each suite's workdir comes back as $OUT/<suite>.tgz without checkpoints, its log as
 # $OUT/<suite>.log. SUITES (default "pick_place pick_place_10") picks the suites. With
 # EXTRA="--config.runs.bc_target_only.eval.every_checkpoint=True" every scored checkpoint is
@@ -12,14 +13,12 @@
 # SIZE=smoke with TABLE=table,smoke checks the script on a CPU. Evaluation
 # results are in <suite>/bc_target_only/seed_*/pretrain/eval.json.
 START=$SECONDS
+DATASETS=target
 for S in ${SUITES:-pick_place pick_place_10}; do
-  D=$PWD/runs/device_sim_data_$S
-  python3 -m launch.generate_data --suite=$S --size=${SIZE:-full} --datasets=target \
-    --out_dir=$D --workers=16 2>&1 | grep '^{'
-  python3 -m launch.generate_data --suite=$S --size=${SIZE:-full} --datasets=target \
-    --seed=1 --out_dir=$D/heldout --workers=16 2>&1 | grep '^{'
+  SUITE=$S
+  source benchmarks/device/sim_data.sh
 done
-date -u
+unset DATASETS SUITE  # a table.sh later in this shell makes its suite's prior too
 LEFT=$(( ${BUDGET:-540} - (SECONDS - START) ))
 STEPS=${STEPS:-4000+1000}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45

@@ -1,17 +1,19 @@
 # The data of SUITE (default bin_sort; SIZE=full, or smoke for a CPU check of these scripts) in
 # $D, which is git-ignored, so a warm machine keeps it between calls; the generation is
 # deterministic on one machine, so a copy made by an earlier call is the same data.
+# DATASETS=target makes the target datasets only (methods that read no prior).
 SIZE=${SIZE:-full}
 SUITE=${SUITE:-bin_sort}
 D=$PWD/runs/device_sim_data$([ $SUITE = bin_sort ] || echo _$SUITE)
-TARGET=$(python3 -c "from experiments.configs.ptr_sim import SUITE_DATASETS as S; \
-print(S['$SUITE'][1])")
+read -r PRIOR TARGET <<< "$(python3 -c "from experiments.configs.ptr_sim import SUITE_DATASETS \
+as S; print(*S['$SUITE'])")"
 SUFFIX=$([ $SIZE = full ] || echo _$SIZE)
-if [ ! -f $D/heldout/$TARGET$SUFFIX.npz ]; then
+NEEDED="$D/heldout/$TARGET$SUFFIX.npz $([ "$DATASETS" = target ] || echo $D/$PRIOR$SUFFIX.npz)"
+if ! ls $NEEDED > /dev/null 2>&1; then  # a target-only copy gets its prior when one is needed
   python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --out_dir=$D --workers=16 \
-    2>&1 | grep '^{'
+    ${DATASETS:+--datasets=$DATASETS} 2>&1 | grep '^{'
   python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --datasets=target --seed=1 \
-    --out_dir=$D/heldout --workers=5 2>&1 | grep '^{'
+    --out_dir=$D/heldout --workers=16 2>&1 | grep '^{'
 fi
 # One command per line: bash 5.2, sourcing a file inside a subshell `( ... )`, may exec the
 # last command of a final `a; b` line in place of the subshell, ending it there.

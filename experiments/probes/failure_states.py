@@ -73,16 +73,17 @@ def main(argv):
   # pylint: disable=import-outside-toplevel
   from envs import demonstrator, evaluation, generation, suites, vector_env
   suite = suites.get_suite(FLAGS.suite)
-  setup = suite.setup(suite.target_tasks[0])
+  task = suite.target_tasks[0]
+  setup, max_steps = suite.setup(task), suite.max_steps(task)
   records = _records(FLAGS.eval_json)
-  counts = failure_counts(records, FLAGS.limit or suite.max_steps(suite.target_tasks[0]))
+  counts = failure_counts(records, FLAGS.limit or max_steps)
   states = evaluation.eval_initial_states(setup, len(counts), FLAGS.seed)
   env = vector_env.VectorEnv(setup, 1, image_size=None)
   try:
     lengths = np.array([np.mean([len(generation.record(
-        env, state, np.random.default_rng([index, demo]), 2 * suite.max_steps(
-            suite.target_tasks[0]), demonstrator.DemoConfig()).actions)
-        for demo in range(FLAGS.demos)]) for index, state in enumerate(states)])
+        env, state, np.random.default_rng([index, demo]), 2 * max_steps,
+        demonstrator.DemoConfig()).actions) for demo in range(FLAGS.demos)])
+        for index, state in enumerate(states)])
   finally:
     env.close()
   poses = np.array([state.object_poses[0] for state in states])

@@ -25,6 +25,7 @@ PATH_MARKERS = ("scripted_numpy_256/", "numpy_256/")
 V1_COLLECTION = "bridge_data_v1"
 # The simulator's collections: "ptr_sim" (the first scene) and "ptr_sim_v<scene version>".
 SIM_COLLECTION = "ptr_sim"
+SIM_COLLECTION_PREFIX = f"{SIM_COLLECTION}_v"
 LAYOUTS = {
     "v2": ".../numpy_256/<collection>/<scene>/<task>/<run>/<split>/<file> (BridgeData V2, "
           "icra, rss, flap, the simulator)",
@@ -119,10 +120,20 @@ def normalize_task(instruction: str, task_folder: str = "") -> str:
   raise ValueError("normalize_task: both the instruction and the task folder are empty")
 
 
+def scene_version_of(file_path: str) -> int | None:
+  """The scene version of a simulated episode from its file_path's collection ("ptr_sim_v4" ->
+  4, the first scene's "ptr_sim" -> 1); None for an episode that is not simulated."""
+  collection = parse_file_path(file_path).collection
+  if collection == SIM_COLLECTION:
+    return 1
+  suffix = collection.removeprefix(SIM_COLLECTION_PREFIX)
+  return int(suffix) if suffix != collection and suffix.isdigit() else None
+
+
 def is_simulated(file_path: str) -> bool:
-  """Whether an episode's file_path names one of the simulator's collections (SIM_COLLECTION);
-  False for a path in no known layout."""
+  """Whether an episode's file_path names one of the simulator's collections
+  (`scene_version_of`); False for a path in no known layout."""
   try:
-    return parse_file_path(file_path).collection.startswith(SIM_COLLECTION)
+    return scene_version_of(file_path) is not None
   except ValueError:
     return False
