@@ -10,7 +10,9 @@
 # EXTRA="--config.runs.bc_target_only.eval.every_checkpoint=True" every scored checkpoint is
 # evaluated too (learning curves; an 80-step evaluation of 50 episodes took 8-18 s per
 # checkpoint and seed on the H200, 2026-12-24).
-# SIZE=smoke with TABLE=table,smoke checks the script on a CPU. Evaluation
+# IMAGE_SIZE (default 64) trains and evaluates on frames of that size (rendered so; its own
+# data and workdirs, runs/calibrate_<size>px). SIZE=smoke with TABLE=table,smoke checks the
+# script on a CPU. Evaluation
 # results are in <suite>/bc_target_only/seed_*/pretrain/eval.json.
 START=$SECONDS
 DATASETS=target
@@ -23,12 +25,13 @@ LEFT=$(( ${BUDGET:-540} - (SECONDS - START) ))
 STEPS=${STEPS:-4000+1000}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
 for S in ${SUITES:-pick_place pick_place_10}; do
-  launch_run $S $LEFT $S $PWD/runs/calibrate/$S $PWD/runs/device_sim_data_$S bc_target_only \
-    --config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+}
+  launch_run $S $LEFT $S $PWD/runs/calibrate$PX/$S $PWD/runs/device_sim_data_$S$PX bc_target_only \
+    --config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+} \
+    --config.runs.bc_target_only.data.image_size=${IMAGE_SIZE:-64}
 done
 wait
 date -u
 for S in ${SUITES:-pick_place pick_place_10}; do
-  pack $S runs/calibrate
+  pack $S runs/calibrate$PX
 done
-find runs/calibrate -name eval.json
+find runs/calibrate$PX -name eval.json

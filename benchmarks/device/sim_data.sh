@@ -1,19 +1,21 @@
 # The data of SUITE (default bin_sort; SIZE=full, or smoke for a CPU check of these scripts) in
 # $D, which is git-ignored, so a warm machine keeps it between calls; the generation is
 # deterministic on one machine, so a copy made by an earlier call is the same data.
-# DATASETS=target makes the target datasets only (methods that read no prior).
+# DATASETS=target makes the target datasets only (methods that read no prior). IMAGE_SIZE
+# (default 64, the policy's) renders the frames at another size, in a folder of its own ($PX).
 SIZE=${SIZE:-full}
 SUITE=${SUITE:-bin_sort}
-D=$PWD/runs/device_sim_data$([ $SUITE = bin_sort ] || echo _$SUITE)
+PX=$([ ${IMAGE_SIZE:-64} = 64 ] || echo _${IMAGE_SIZE}px)
+D=$PWD/runs/device_sim_data$([ $SUITE = bin_sort ] || echo _$SUITE)$PX
 read -r PRIOR TARGET <<< "$(python3 -c "from experiments.configs.ptr_sim import SUITE_DATASETS \
 as S; print(*S['$SUITE'])")"
 SUFFIX=$([ $SIZE = full ] || echo _$SIZE)
 NEEDED="$D/heldout/$TARGET$SUFFIX.npz $([ "$DATASETS" = target ] || echo $D/$PRIOR$SUFFIX.npz)"
 if ! ls $NEEDED > /dev/null 2>&1; then  # a target-only copy gets its prior when one is needed
   python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --out_dir=$D --workers=16 \
-    ${DATASETS:+--datasets=$DATASETS} 2>&1 | grep '^{'
+    --image_size=${IMAGE_SIZE:-64} ${DATASETS:+--datasets=$DATASETS} 2>&1 | grep '^{'
   python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --datasets=target --seed=1 \
-    --out_dir=$D/heldout --workers=16 2>&1 | grep '^{'
+    --image_size=${IMAGE_SIZE:-64} --out_dir=$D/heldout --workers=16 2>&1 | grep '^{'
 fi
 # One command per line: bash 5.2, sourcing a file inside a subshell `( ... )`, may exec the
 # last command of a final `a; b` line in place of the subshell, ending it there.
