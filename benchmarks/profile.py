@@ -120,7 +120,7 @@ def read_trace(trace_dir: str) -> dict:
 
 
 def profile(name: str, trace_dir: str) -> dict:
-  step, state, batch, _ = update_step.build(name, FLAGS.set, FLAGS.seeds)
+  step, state, batch, _ = update_step.build(name, FLAGS.set, FLAGS.seeds, FLAGS.seed_batching)
   # Untraced timing first (it also compiles and warms up), then the trace.
   times, state, _ = time_steps(step, state, batch, steps=FLAGS.steps_timed, repeats=FLAGS.repeats)
   with jax.profiler.trace(trace_dir, create_perfetto_trace=True):

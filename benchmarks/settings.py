@@ -9,6 +9,7 @@ import jax
 import numpy as np
 
 from benchmarks.common import apply_overrides, random_batch
+from ptr_jax import dispatch
 from ptr_jax.agents import common, configs, cql
 
 # name: (architecture, image size, batch, share_encoder, compute dtype)
@@ -40,9 +41,10 @@ def agent_config(name: str, overrides=()):
   return config
 
 
-def build(name: str, overrides=(), seeds: int = 1):
+def build(name: str, overrides=(), seeds: int = 1, seed_batching: str = "vmap"):
   """(jitted donating step, state, batch, config) for one setting; seeds > 1 stacks that many
-  independent agents and batches and vmaps the update over them, as `train.train_seeds` does."""
+  independent agents and batches and runs the update over them as `train.train_seeds` does
+  (`dispatch.over_seeds`: seed_batching "vmap" or "unroll")."""
   _, image_size, batch_size, _, _ = SETTINGS[name]
   config = agent_config(name, overrides)
   update = functools.partial(cql.update, config=config)
@@ -51,5 +53,6 @@ def build(name: str, overrides=(), seeds: int = 1):
   states = [cql.create(config, jax.random.key(seed), batches[0]) for seed in range(seeds)]
   if seeds == 1:
     return jax.jit(update, donate_argnums=0), states[0], jax.device_put(batches[0]), config
-  return (jax.jit(jax.vmap(update), donate_argnums=0), common.stack_trees(states),
+  return (jax.jit(dispatch.over_seeds(update, seeds, seed_batching), donate_argnums=0),
+          common.stack_trees(states),
           jax.device_put(common.stack_trees(batches, np)), config)

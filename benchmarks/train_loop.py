@@ -42,6 +42,8 @@ flags.DEFINE_integer("log_every", 50, "steps between metric writes")
 flags.DEFINE_integer("checkpoint_every", 300, "steps between checkpoints")
 flags.DEFINE_integer("updates_per_dispatch", 1, "updates per jitted dispatch (lax.scan)")
 flags.DEFINE_enum("placement", "device", ["device", "host"], "where the batches are gathered")
+flags.DEFINE_enum("seed_batching", "vmap", ["vmap", "unroll"],
+                  "with --seeds > 1: the phases' seed_batching (`dispatch.over_seeds`)")
 flags.DEFINE_integer("prior_steps", 40_000, "steps of the random prior dataset")
 flags.DEFINE_integer("target_steps", 400, "steps of the random target dataset")
 flags.DEFINE_bool("update_alone", True, "also time the update alone on a resident batch")
@@ -82,7 +84,8 @@ def experiment(setting: str, seed: int) -> ml_collections.ConfigDict:
   def phase(tau: float) -> dict:
     return dict(num_steps=FLAGS.steps, batch_size=batch_size, tau=tau, log_every=FLAGS.log_every,
                 checkpoint_every=FLAGS.checkpoint_every, max_to_keep=2,
-                updates_per_dispatch=FLAGS.updates_per_dispatch)
+                updates_per_dispatch=FLAGS.updates_per_dispatch,
+                seed_batching=FLAGS.seed_batching)
   return ml_collections.ConfigDict(dict(
       seed=seed, agent=config, pretrain=phase(1.0), finetune=phase(0.9),
       data=dict(placement=FLAGS.placement), log=dict(wandb_project="")))
@@ -131,13 +134,15 @@ def main(argv):
     rate, first_interval = loop_rate(runs[0].workdir)
     rows.append(dict(setting=FLAGS.setting, phase=phase, seeds=FLAGS.seeds, dtype=dtype,
                      updates_per_dispatch=FLAGS.updates_per_dispatch, placement=FLAGS.placement,
+                     seed_batching=FLAGS.seed_batching,
                      loop_steps_per_s=rate, loop_seed_steps_per_s=rate * FLAGS.seeds,
                      phase_seconds=time.perf_counter() - phase_start,
                      first_interval_seconds=first_interval,
                      elapsed_seconds=time.perf_counter() - start))
     print(json.dumps(rows[-1]), flush=True)
   if FLAGS.update_alone:
-    step, state, batch, _ = build(FLAGS.setting, FLAGS.set, seeds=FLAGS.seeds)
+    step, state, batch, _ = build(FLAGS.setting, FLAGS.set, seeds=FLAGS.seeds,
+                                  seed_batching=FLAGS.seed_batching)
     times, _, _ = time_steps(step, state, batch, steps=20, repeats=3)
     alone = 1.0 / statistics.median(times)
     for row in rows:
@@ -146,7 +151,8 @@ def main(argv):
   header = ("setting", "phase", "seeds", "K", "placement", "loop steps/s", "seed-steps/s",
             "update alone steps/s", "loop / update")
   print(markdown_table(header, [
-      (r["setting"], r["phase"], r["seeds"], r["updates_per_dispatch"], r["placement"],
+      (r["setting"], r["phase"], f"{r['seeds']} ({r['seed_batching']})" if r["seeds"] > 1
+       else r["seeds"], r["updates_per_dispatch"], r["placement"],
        f"{r['loop_steps_per_s']:.1f}", f"{r['loop_seed_steps_per_s']:.0f}",
        f"{r.get('update_steps_per_s', float('nan')):.1f}",
        f"{r.get('loop_over_update', float('nan')):.2f}") for r in rows]))

@@ -36,6 +36,9 @@ flags.DEFINE_string("json_out", "", "also write the rows as JSON here")
 flags.DEFINE_bool("flops_only", False, "count FLOPs per step on the lowered HLO, time nothing")
 flags.DEFINE_integer("seeds", 1, "agents trained together by one seed-vmapped update (each "
                      "timed step then advances every seed by one update)")
+flags.DEFINE_enum("seed_batching", "vmap", ["vmap", "unroll"],
+                  "with --seeds > 1: one vmapped update (grouped convolutions) or the update "
+                  "written out per seed (dense ones; `dispatch.over_seeds`); the FLOPs are the same")
 flags.DEFINE_multi_string("set", [], "agent config override KEY=VALUE applied to every setting, "
                           "e.g. --set=encoder.norm=none --set=augment.enabled=False")
 
@@ -73,7 +76,7 @@ def finish_cpu_count(child: subprocess.Popen, path: str) -> float:
 
 def measure(name: str) -> dict:
   architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[name]
-  step, state, batch, _ = build(name, FLAGS.set, FLAGS.seeds)
+  step, state, batch, _ = build(name, FLAGS.set, FLAGS.seeds, FLAGS.seed_batching)
   lowered = step.lower(state, batch)
   flops = lowered_flops(lowered)
   if FLAGS.flops_only:
@@ -92,7 +95,7 @@ def measure(name: str) -> dict:
     raise FloatingPointError(f"{name}: non-finite critic loss")
   return dict(setting=name, architecture=architecture, image=image_size, batch=batch_size,
               share_encoder=share_encoder, dtype=dtype, overrides=list(FLAGS.set),
-              seeds=FLAGS.seeds, steps_per_s=1.0 / seconds,
+              seeds=FLAGS.seeds, seed_batching=FLAGS.seed_batching, steps_per_s=1.0 / seconds,
               seed_steps_per_s=FLAGS.seeds / seconds,
               ms_per_step=1e3 * seconds, spread_ms=1e3 * (max(times) - min(times)),
               tflop_per_step=flops / 1e12, achieved_tflops=achieved,
@@ -114,7 +117,7 @@ def main(argv):
     return
   header = ("setting", "steps/s", "ms/step", "spread ms", "TFLOP/step", "TFLOP/s", "of peak")
   print(markdown_table(header, [
-      (r["setting"] + (f" x {r['seeds']} seeds" if r["seeds"] > 1 else ""),
+      (r["setting"] + (f" x {r['seeds']} seeds ({r['seed_batching']})" if r["seeds"] > 1 else ""),
        f"{r['steps_per_s']:.1f}", f"{r['ms_per_step']:.2f}", f"{r['spread_ms']:.2f}",
        f"{r['tflop_per_step']:.2f}", f"{r['achieved_tflops']:.0f}",
        f"{100 * r['fraction_of_peak']:.0f}%") for r in rows]))

@@ -153,11 +153,33 @@ def _track_nonfinite(first_bad_step: dict, metrics: dict, step: jax.Array) -> di
           for name, first_bad in first_bad_step.items()}
 
 
+SEED_BATCHINGS = ("vmap", "unroll")
+
+
+def over_seeds(update: Callable, num_seeds: int, seed_batching: str = "vmap") -> Callable:
+  """update(state, batch) -> (state, metrics) applied to states and batches with a leading seed
+  axis of num_seeds. "vmap" batches the seeds into every operation, so a convolution with each
+  seed's own kernel becomes one grouped convolution (feature_group_count = num_seeds); "unroll"
+  writes the update out once per seed inside the same jit (dense convolutions, num_seeds times
+  the ops) and stacks the results. The two compute the same update, to float rounding."""
+  if seed_batching == "vmap":
+    return jax.vmap(update)
+  if seed_batching != "unroll":
+    raise ValueError(f"seed_batching must be one of {SEED_BATCHINGS}, got {seed_batching!r}")
+
+  def unrolled(state, batch):
+    outputs = [update(*jax.tree.map(lambda leaf, i=i: leaf[i], (state, batch)))
+               for i in range(num_seeds)]
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *outputs)
+  return unrolled
+
+
 _DISPATCHES: dict[tuple, Callable] = {}
 
 
 def compiled_dispatch(agent_config, *, placement: str, num_tasks: int, num_seeds: int = 0,
-                      mesh: Mesh | None = None, state=None) -> Callable:
+                      mesh: Mesh | None = None, state=None,
+                      seed_batching: str = "vmap") -> Callable:
   """jit(scan of the update) for one agent config, built once per process and setting:
 
     dispatch(state, first_bad_step, data, rows_or_batches) -> (state, first_bad_step, metrics)
@@ -165,18 +187,19 @@ def compiled_dispatch(agent_config, *, placement: str, num_tasks: int, num_seeds
   placement "device": data is `build_device_rows`'s and rows_or_batches a (K, [S,] B) int32 array;
   "host": data is None and rows_or_batches a Batch of (K, [S,] B, ...) arrays. K is the leading
   axis (compiled once per K). num_seeds > 0: the state, rows and batches carry a seed axis and
-  the update is vmapped over it (one device). mesh: the state replicated (`state` gives its
-  structure) and the rows split over "data". The state and the non-finite record are donated;
-  metrics are those of the last update.
+  the update runs over it as seed_batching says (`over_seeds`; one device). mesh: the state
+  replicated (`state` gives its structure) and the rows split over "data". The state and the
+  non-finite record are donated; metrics are those of the last update.
   """
-  key = (agent_config.to_json_best_effort(sort_keys=True), placement, num_tasks, num_seeds, mesh)
+  key = (agent_config.to_json_best_effort(sort_keys=True), placement, num_tasks, num_seeds, mesh,
+         seed_batching)
   if key in _DISPATCHES:
     return _DISPATCHES[key]
   update = functools.partial(get_agent(agent_config.kind).update, config=agent_config)
   if num_seeds:
     if mesh is not None:
       raise ValueError("compiled_dispatch: seed-vmapped updates run on one device (mesh=None)")
-    update = jax.vmap(update)
+    update = over_seeds(update, num_seeds, seed_batching)
   row_sharding = None if mesh is None else NamedSharding(mesh, PartitionSpec(parallel.DATA_AXIS))
   on_cpu = (jax.default_backend() if mesh is None else mesh.devices.flat[0].platform) == "cpu"
 

@@ -31,11 +31,13 @@ from ptr_jax.agents import configs as agent_configs
 from ptr_jax.agents import get_agent
 from ptr_jax.agents.common import AgentState
 from ptr_jax.data.mixing import MixingSchedule
+from ptr_jax.dispatch import SEED_BATCHINGS
 from ptr_jax.training_data import TrainData
 
-# Phase-config keys a resumed run may change (they do not change what any step computes).
+# Phase-config keys a resumed run may change (they do not change what any step computes, but
+# for float rounding in seed_batching's case).
 RESUMABLE_KEYS = ("num_steps", "log_every", "checkpoint_every", "max_to_keep",
-                  "updates_per_dispatch")
+                  "updates_per_dispatch", "seed_batching")
 
 
 def resume_ignore(config, phase: str) -> list[str]:
@@ -114,6 +116,10 @@ def check_phase_config(config, phase: str) -> None:
       raise ValueError(f"config.{phase}.updates_per_dispatch={per_dispatch} must be >= 1 and "
                        f"divide config.{phase}.{key}={phase_config[key]} (log and checkpoint "
                        "steps end a dispatch)")
+  seed_batching = phase_config.get("seed_batching", "vmap")
+  if seed_batching not in SEED_BATCHINGS:
+    raise ValueError(f"config.{phase}.seed_batching={seed_batching!r} is not one of "
+                     f"{SEED_BATCHINGS}")
   init_step = phase_config.get("init_step")
   if phase == "finetune" and init_step is not None and init_step < 0:
     raise ValueError(f"config.finetune.init_step must be a checkpoint step (>= 0), got "

@@ -52,7 +52,9 @@ checkpoint holds every host's sampler positions.
 
 Seeds. `train_seeds` (and `run_seeds`) train several runs that differ only in config.seed as
 one update vmapped over the seeds, each with its own workdir, samplers, checkpoints and writer;
-they match separate `train` runs to float rounding and resume exactly.
+they match separate `train` runs to float rounding and resume exactly. A phase's seed_batching
+"unroll" (default "vmap") writes the update out once per seed instead (`dispatch.over_seeds`:
+dense convolutions where vmap makes grouped ones), the same update to float rounding.
 """
 
 
@@ -232,7 +234,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   del states  # donated to the first dispatch
   step_fn = dispatch.compiled_dispatch(config.agent, placement=placement, num_tasks=vocab_size,
                                        num_seeds=len(runs) if vmapped else 0, mesh=mesh,
-                                       state=state)
+                                       state=state,
+                                       seed_batching=phase_config.get("seed_batching", "vmap"))
   device_rows, offsets = None, None
   if placement == "device" and start_step < end_step:
     mixer = mixers[0]

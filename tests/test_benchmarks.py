@@ -1,5 +1,7 @@
 """The benchmark helpers that turn traces and flags into numbers (no timing is asserted)."""
 
+import re
+
 import ml_collections
 import pytest
 from absl import flags
@@ -83,6 +85,27 @@ def test_update_step_counts_flops_in_a_cpu_child_process_as_in_process():
   assert update_step.finish_cpu_count(*child) == pytest.approx(in_process(fewer))
   with pytest.raises(RuntimeError, match="CPU FLOP count failed"):
     update_step.finish_cpu_count(*update_step.start_cpu_count("no_such_setting", 1, []))
+
+
+def test_seeds_unrolled_do_the_vmapped_update_with_dense_convolutions():
+  def lowered(seeds, batching="vmap"):
+    step, state, batch, _ = update_step.build("tiny", seeds=seeds, seed_batching=batching)
+    return step.lower(state, batch)
+
+  def groups(low):  # (feature_group_count, batch_group_count) of every convolution
+    count = lambda name, conv: int((re.findall(rf"{name} = (\d+)", conv) or [1])[0])
+    return sorted((count("feature_group_count", conv), count("batch_group_count", conv))
+                  for conv in re.findall(r"stablehlo\.convolution.*", low.as_text()))
+
+  one = groups(lowered(1))   # the tiny critics' own ensemble vmap already groups some
+  vmapped, unrolled = lowered(2), lowered(2, "unroll")
+  # vmap folds the 2 seeds into the groups of every convolution; unroll writes each seed's out.
+  assert groups(vmapped) == sorted((2 * f, b) if b == 1 else (f, 2 * b) for f, b in one)
+  assert groups(unrolled) == sorted(one + one)
+  assert update_step.lowered_flops(unrolled) == pytest.approx(
+      update_step.lowered_flops(vmapped), rel=1e-3)
+  with pytest.raises(ValueError, match="seed_batching must be one of"):
+    update_step.build("tiny", seeds=2, seed_batching="loop")
 
 
 def test_markdown_table_and_json_rows(tmp_path):

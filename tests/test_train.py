@@ -166,6 +166,10 @@ def test_bad_dispatch_and_placement_settings_are_refused_before_training(tmp_pat
                                        r"config\.pretrain\.log_every=2"):
     train.train(config, str(tmp_path / "a"), data=make_data(), phase="pretrain", progress=False)
   config = experiment_config()
+  config.pretrain.seed_batching = "loop"
+  with pytest.raises(ValueError, match=r"seed_batching='loop' is not one of \('vmap', 'unroll'\)"):
+    train.train(config, str(tmp_path / "s"), data=make_data(), phase="pretrain", progress=False)
+  config = experiment_config()
   config.data = ml_collections.ConfigDict(dict(placement="gpu"))
   with pytest.raises(ValueError, match=r"data\.placement must be one of \('device', 'host'\)"):
     train.train(config, str(tmp_path / "b"), data=make_data(), phase="pretrain", progress=False)
@@ -831,6 +835,13 @@ def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path):
       np.testing.assert_allclose(mine, theirs, rtol=1e-4, atol=1e-5)
     assert checkpoints.restore(one.workdir)[2] == checkpoints.restore(other.workdir)[2]
   assert not np.allclose(params_of(joint[0].state)[0], params_of(joint[1].state)[0])
+  for config in configs:  # each seed's update written out on its own: the same parameters
+    config.pretrain.seed_batching = "unroll"
+  for one, other in zip(together("unrolled"), joint):
+    for mine, theirs in zip(params_of(one.state), params_of(other.state)):
+      np.testing.assert_allclose(mine, theirs, rtol=1e-5, atol=1e-6)
+  for config in configs:
+    config.pretrain.seed_batching = "vmap"
 
   with pytest.raises(KeyboardInterrupt):  # killed while logging step 4: both keep step 2
     together("killed", writers=(None, KillAtStep(4)))
