@@ -30,7 +30,7 @@ import numpy as np
 
 from benchmarks.common import markdown_table, time_steps, write_json
 from benchmarks.settings import SETTINGS, agent_config, build
-from ptr_jax import metrics_writer, train
+from ptr_jax import dispatch, metrics_writer, train
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
 from ptr_jax.training_data import TrainData
 
@@ -42,7 +42,7 @@ flags.DEFINE_integer("log_every", 50, "steps between metric writes")
 flags.DEFINE_integer("checkpoint_every", 300, "steps between checkpoints")
 flags.DEFINE_integer("updates_per_dispatch", 1, "updates per jitted dispatch (lax.scan)")
 flags.DEFINE_enum("placement", "device", ["device", "host"], "where the batches are gathered")
-flags.DEFINE_enum("seed_batching", "vmap", ["vmap", "unroll"],
+flags.DEFINE_enum("seed_batching", "vmap", list(dispatch.SEED_BATCHINGS),
                   "with --seeds > 1: the phases' seed_batching (`dispatch.over_seeds`)")
 flags.DEFINE_integer("prior_steps", 40_000, "steps of the random prior dataset")
 flags.DEFINE_integer("target_steps", 400, "steps of the random target dataset")

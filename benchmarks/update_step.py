@@ -25,6 +25,7 @@ import numpy as np
 
 from benchmarks.common import markdown_table, time_steps, write_json
 from benchmarks.settings import GROUPS, SETTINGS, build
+from ptr_jax import dispatch
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("settings", "paper", "paper | tiny | comma-separated names from SETTINGS")
@@ -36,7 +37,7 @@ flags.DEFINE_string("json_out", "", "also write the rows as JSON here")
 flags.DEFINE_bool("flops_only", False, "count FLOPs per step on the lowered HLO, time nothing")
 flags.DEFINE_integer("seeds", 1, "agents trained together by one seed-vmapped update (each "
                      "timed step then advances every seed by one update)")
-flags.DEFINE_enum("seed_batching", "vmap", ["vmap", "unroll"],
+flags.DEFINE_enum("seed_batching", "vmap", list(dispatch.SEED_BATCHINGS),
                   "with --seeds > 1: one vmapped update (grouped convolutions) or the update "
                   "written out per seed (dense ones; `dispatch.over_seeds`); the FLOPs are the same")
 flags.DEFINE_multi_string("set", [], "agent config override KEY=VALUE applied to every setting, "
