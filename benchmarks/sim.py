@@ -33,7 +33,8 @@ flags.DEFINE_enum("backend", "mujoco", ["mujoco", "mjx"], "Physics back end.")
 flags.DEFINE_integer("num_episodes", 100, "Episodes to run.")
 flags.DEFINE_integer("steps", 80, "Steps per episode.")
 flags.DEFINE_integer("batch_size", 20, "Environments stepped together.")
-flags.DEFINE_integer("image_size", 64, "Rendered image size; 0 turns rendering off.")
+flags.DEFINE_integer("image_size", 128,
+                     "Rendered image size (the table's policies', 128); 0 turns rendering off.")
 flags.DEFINE_integer("threads", 0, "C back end threads (0: one per core).")
 flags.DEFINE_integer("parity_episodes", 0,
                      "If > 0, also run the demonstrator on this many evaluation initial states on "

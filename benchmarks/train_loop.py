@@ -12,7 +12,8 @@ default) or host-gathered batches (--placement=host), exact floor(B * tau) mixin
 fine-tuning (tau 0.9), metrics written as JSONL every --log_every steps, a checkpoint every
 --checkpoint_every steps. The loop's rate is the median of its logged timer/steps_per_second
 over every log interval but the first (which holds the compile); the update alone is the same
-jitted update on one batch already on the device (`benchmarks.update_step`'s timing).
+jitted update on one batch already on the device (`benchmarks.update_step`'s timing), timed
+before the loop in the same process.
 """
 
 from __future__ import annotations
@@ -101,6 +102,21 @@ def loop_rate(workdir: str) -> tuple[float, float]:
   return statistics.median(rates), FLAGS.log_every / records[0]["timer/steps_per_second"]
 
 
+def update_alone() -> float:
+  """Steps/s of the jitted update on one resident batch, timed before the loop and freed after,
+  so that the loop's resident datasets do not share the card with it (timed after the loop, in
+  the paper's setting with bf16 it came out at 34.2 steps/s where `benchmarks.update_step` gives
+  48.6: H200 and H100, 2026-12-24)."""
+  step, state, batch, _ = build(FLAGS.setting, FLAGS.set, seeds=FLAGS.seeds,
+                                seed_batching=FLAGS.seed_batching)
+  times, state, metrics = time_steps(step, state, batch, steps=20, repeats=3)
+  del step, state, batch, metrics
+  jax.clear_caches()
+  rate = 1.0 / statistics.median(times)
+  print(f"update alone: {rate:.1f} steps/s", flush=True)
+  return rate
+
+
 def main(argv):
   del argv
   architecture, image_size, batch_size, share_encoder, dtype = SETTINGS[FLAGS.setting]
@@ -116,6 +132,7 @@ def main(argv):
   # Stage times go out as they happen, so that a call cut off mid-row still says where its time
   # went (the data, a phase's compile, its steps).
   print(f"data built: {time.perf_counter() - start:.0f} s", flush=True)
+  alone = update_alone() if FLAGS.update_alone else None
   configs = [experiment(FLAGS.setting, seed) for seed in range(FLAGS.seeds)]
   rows = []
   for phase in ("pretrain", "finetune"):
@@ -140,12 +157,8 @@ def main(argv):
                      first_interval_seconds=first_interval,
                      elapsed_seconds=time.perf_counter() - start))
     print(json.dumps(rows[-1]), flush=True)
-  if FLAGS.update_alone:
-    step, state, batch, _ = build(FLAGS.setting, FLAGS.set, seeds=FLAGS.seeds,
-                                  seed_batching=FLAGS.seed_batching)
-    times, _, _ = time_steps(step, state, batch, steps=20, repeats=3)
-    alone = 1.0 / statistics.median(times)
-    for row in rows:
+  for row in rows:
+    if alone:
       row.update(update_steps_per_s=alone, loop_over_update=row["loop_steps_per_s"] / alone)
   write_json(FLAGS.json_out, rows)
   header = ("setting", "phase", "seeds", "K", "placement", "loop steps/s", "seed-steps/s",

@@ -329,15 +329,16 @@ def evaluate_demonstrator(*, suite: str | suites_lib.Suite, task: str, num_episo
 
 
 def domain_contact_sheet(path: str, *, image_size: int = scene_lib.DEFAULT_IMAGE_SIZE,
-                         scale: int = 3, seed: int = 0,
+                         scale: int | None = None, seed: int = 0,
                          task: tasks_lib.Task = tasks_lib.bin_sort(*suites_lib.TARGET_PAIR),
                          distractors: tuple[str, ...] = ()) -> str:
   """A PNG with one labelled start frame per visual domain (held-out domains marked), rendered at
-  `image_size` (the policy's resolution) and shown `scale` times larger pixel for pixel, each
-  labelled with its objects' pixel sizes (`envs.camera`)."""
+  `image_size` (the policy's resolution) and shown `scale` times larger pixel for pixel (None:
+  256 pixels a side), each labelled with its objects' pixel sizes (`envs.camera`)."""
   from envs import camera  # pylint: disable=import-outside-toplevel
 
   scene_lib.check_image_size(image_size)
+  scale = scale or max(1, 256 // image_size)
   side, header = image_size * scale, 28
   tiles = []
   for domain in scene_lib.DOMAINS:

@@ -70,11 +70,13 @@ WALL_BITS = (4, 0)
 OBJECT_BITS = (2, 15)
 FINGER_BITS = (8, 1)
 
-# Image sizes the camera serves (square): powers of two up to the offscreen buffer. 64 is the
-# policy's (every task object spans >= 6 pixels there: `envs.camera`); the small ones are for
-# tests.
+# Image sizes the camera serves (square): powers of two up to the offscreen buffer. 128 is the
+# policy's at the table's scale, as in the paper's simulator: every task object spans >= 6
+# pixels already at 64 (`envs.camera`), but image BC from 100 single pick-and-place demos
+# reaches 90% of episodes at 128 and 71-75% at 64 (docs/simulator.md, Calibration); the CPU
+# scales train on 64 (frames downsampled when loaded) and the small sizes are for tests.
 IMAGE_SIZES = (16, 32, 64, 128, 256)
-DEFAULT_IMAGE_SIZE = 64
+DEFAULT_IMAGE_SIZE = 128
 
 
 def check_image_size(image_size: int) -> int:

@@ -28,8 +28,8 @@ flags.DEFINE_string("out_dir", None, "Output directory.", required=True)
 flags.DEFINE_enum("format", "npz", ["rlds", "npz"], "rlds (bridge layout, TF) or npz (TF-free).")
 flags.DEFINE_integer("seed", 0, "Generation seed.")
 flags.DEFINE_integer("workers", 1, "Worker processes.")
-flags.DEFINE_integer("image_size", 64, "Rendered image size (square), as policies see it "
-                     "(envs.scene.IMAGE_SIZES).")
+flags.DEFINE_integer("image_size", 0, "Rendered image size (square), as policies see it "
+                     "(envs.scene.IMAGE_SIZES); 0: the scene's default, 128.")
 flags.DEFINE_integer("stored_image_size", 256,
                      "rlds only: frames are resampled to this size (bridge stores 256x256).")
 flags.DEFINE_list("datasets", ["prior", "target"], "Which of the suite's datasets to write.")
@@ -46,7 +46,7 @@ def main(argv):
   from envs import demonstrator, generation, scene, suites
 
   suite = suites.get_suite(FLAGS.suite)
-  scene.check_image_size(FLAGS.image_size)
+  image_size = scene.check_image_size(FLAGS.image_size or scene.DEFAULT_IMAGE_SIZE)
   if FLAGS.keep_failures and FLAGS.format == "rlds":
     raise app.UsageError("--keep_failures needs --format=npz: the RLDS layout has no per-episode "
                          "outcome, and a failed attempt would read as a demonstration")
@@ -62,7 +62,7 @@ def main(argv):
     jobs = generation.dataset_jobs(spec, FLAGS.size)
     name = spec.name if FLAGS.size == "full" else f"{spec.name}_smoke"
     episodes, stats = generation.generate(
-        jobs, seed=FLAGS.seed, image_size=FLAGS.image_size, workers=FLAGS.workers,
+        jobs, seed=FLAGS.seed, image_size=image_size, workers=FLAGS.workers,
         description=name, demo_config=demo_config, keep_failures=FLAGS.keep_failures)
     if FLAGS.format == "rlds":
       from ptr_jax.data import write_rlds_dataset

@@ -175,12 +175,13 @@ def report_table(table_config, workdir: str) -> tuple[list[dict], list[str]]:
   return _report(table_config, workdir, records, missing), missing
 
 
-def generate_suite_data(suite: str, data_dir: str, *, size: str, image_size: int = 64,
+def generate_suite_data(suite: str, data_dir: str, *, size: str, image_size: int | None = None,
                         seed: int = 0, heldout_seed: int = 1, workers: int = 1) -> None:
   """Writes what the sim configs read: <data_dir>/<prior>.npz and <target>.npz (seed) and
   <data_dir>/heldout/<target>.npz (heldout_seed), as launch.generate_data --format=npz names
-  them; files that exist are kept."""
-  from envs import generation, suites  # pylint: disable=import-outside-toplevel
+  them, frames rendered at image_size (None: the scene's default); files that exist are kept."""
+  from envs import generation, scene, suites  # pylint: disable=import-outside-toplevel
+  image_size = image_size or scene.DEFAULT_IMAGE_SIZE
   suite_spec = suites.get_suite(suite)
   outputs = ((suite_spec.prior, data_dir, seed), (suite_spec.target, data_dir, seed),
              (suite_spec.target, os.path.join(data_dir, "heldout"), heldout_seed))

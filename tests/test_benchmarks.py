@@ -116,3 +116,29 @@ def test_markdown_table_and_json_rows(tmp_path):
   common.write_json(str(path), [{"a": 1}])
   assert path.read_text().replace(" ", "").replace("\n", "") == '[{"a":1}]'
   common.write_json("", [{"a": 1}])  # no --json_out: nothing written
+
+
+def test_card_share_counts_only_the_steps_that_every_process_shared_the_card_for(tmp_path):
+  from benchmarks import card_share
+  from ptr_jax import metrics_writer
+  import numpy as np
+  # Process a logs 10 steps/s from t = 100 to 160; b compiles longer and logs 5 steps/s from
+  # t = 120 to 200. Both train from 120 to 160: a makes 400 steps there, b 200.
+  a = (np.array([100.0, 110, 130, 160]), np.array([50.0, 150, 350, 650]))
+  b = (np.array([120.0, 140, 200]), np.array([50.0, 150, 450]))
+  rate = card_share.shared_rate([a, b])
+  assert rate["window_seconds"] == 40.0 and rate["processes"] == 2
+  assert rate["per_process_steps_per_s"] == pytest.approx([10.0, 5.0])
+  assert rate["steps_per_s"] == pytest.approx(15.0)
+  # b starting after a finished: no shared window, said so.
+  with pytest.raises(ValueError, match="never trained at the same time"):
+    card_share.shared_rate([a, (b[0] + 100, b[1])])
+  # The rows come from each process's seed-0 metrics; a phase that never logged is named.
+  for name, (times, steps) in {"a": a, "b": b}.items():
+    path = tmp_path / name / "seed_0" / "pretrain" / metrics_writer.JSONL_FILE
+    path.parent.mkdir(parents=True)
+    path.write_text("".join(f'{{"step": {s}, "time": {t}}}\n' for t, s in zip(times, steps)))
+  curves = [card_share.progress(str(tmp_path / name), "pretrain") for name in "ab"]
+  assert card_share.shared_rate(curves)["steps_per_s"] == pytest.approx(15.0)
+  with pytest.raises(FileNotFoundError, match="did the process reach its finetune"):
+    card_share.progress(str(tmp_path / "a"), "finetune")

@@ -350,8 +350,10 @@ def test_experiment_configs_switch_methods_and_set_the_paper_hyperparameters():
       full, smoke = module.get_config(method), module.get_config(f"{method},smoke")
       assert full.method == smoke.method == method
       assert smoke.pretrain.num_steps <= 32 and smoke.pretrain.batch_size <= 8
-      alpha, discount, image_size = (1.0, 0.98, 64) if module is ptr_sim else (10.0, 0.96, 128)
+      alpha, discount, image_size = (1.0, 0.98, 128) if module is ptr_sim else (10.0, 0.96, 128)
       assert full.data.image_size == image_size
+      if module is ptr_sim:  # the CPU scales train on 64 x 64 frames
+        assert smoke.data.image_size == 64
       if full.agent.kind == "cql" or method == "awbc":  # AW-BC's frozen critic is PTR's
         critic_agent = full.agent if full.agent.kind == "cql" else full.agent.awbc.agent
         assert (critic_agent.cql.alpha, critic_agent.discount) == (alpha, discount)

@@ -10,8 +10,11 @@
 # EXTRA="--config.runs.bc_target_only.eval.every_checkpoint=True" every scored checkpoint is
 # evaluated too (learning curves; an 80-step evaluation of 50 episodes took 8-18 s per
 # checkpoint and seed on the H200, 2026-12-24).
-# IMAGE_SIZE (default 64) trains and evaluates on frames of that size (rendered so; its own
-# data and workdirs, runs/calibrate_<size>px). SIZE=smoke with TABLE=table,smoke checks the
+# IMAGE_SIZE (default 128, the table's) trains and evaluates on frames of that size (rendered
+# so; its own data and workdirs, runs/calibrate_<size>px). At 128 the two suites' processes ran
+# at 11.2 steps/s each (3 seeds, H200, 2026-12-24): 5,000 steps took 450 s, so with BUDGET=530
+# a call ends in training; a second call at once (the warm machine keeps runs/) resumes from the
+# last checkpoint, selects and evaluates (130 s). SIZE=smoke with TABLE=table,smoke checks the
 # script on a CPU. Evaluation
 # results are in <suite>/bc_target_only/seed_*/pretrain/eval.json.
 START=$SECONDS
@@ -27,7 +30,7 @@ export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
 for S in ${SUITES:-pick_place pick_place_10}; do
   launch_run $S $LEFT $S $PWD/runs/calibrate$PX/$S $PWD/runs/device_sim_data_$S$PX bc_target_only \
     --config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+} \
-    --config.runs.bc_target_only.data.image_size=${IMAGE_SIZE:-64}
+    --config.runs.bc_target_only.data.image_size=${IMAGE_SIZE:-128}
 done
 wait
 date -u

@@ -2,10 +2,11 @@
 # $D, which is git-ignored, so a warm machine keeps it between calls; the generation is
 # deterministic on one machine, so a copy made by an earlier call is the same data.
 # DATASETS=target makes the target datasets only (methods that read no prior). IMAGE_SIZE
-# (default 64, the policy's) renders the frames at another size, in a folder of its own ($PX).
+# (default 128, the table's) renders the frames at another size; each size has its own folder
+# ($PX in its name; the table's config trains on 128, and refuses smaller frames).
 SIZE=${SIZE:-full}
 SUITE=${SUITE:-bin_sort}
-PX=$([ ${IMAGE_SIZE:-64} = 64 ] || echo _${IMAGE_SIZE}px)
+PX=_${IMAGE_SIZE:-128}px
 D=$PWD/runs/device_sim_data$([ $SUITE = bin_sort ] || echo _$SUITE)$PX
 read -r PRIOR TARGET <<< "$(python3 -c "from experiments.configs.ptr_sim import SUITE_DATASETS \
 as S; print(*S['$SUITE'])")"
@@ -13,9 +14,9 @@ SUFFIX=$([ $SIZE = full ] || echo _$SIZE)
 NEEDED="$D/heldout/$TARGET$SUFFIX.npz $([ "$DATASETS" = target ] || echo $D/$PRIOR$SUFFIX.npz)"
 if ! ls $NEEDED > /dev/null 2>&1; then  # a target-only copy gets its prior when one is needed
   python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --out_dir=$D --workers=16 \
-    --image_size=${IMAGE_SIZE:-64} ${DATASETS:+--datasets=$DATASETS} 2>&1 | grep '^{'
+    --image_size=${IMAGE_SIZE:-128} ${DATASETS:+--datasets=$DATASETS} 2>&1 | grep '^{'
   python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --datasets=target --seed=1 \
-    --image_size=${IMAGE_SIZE:-64} --out_dir=$D/heldout --workers=16 2>&1 | grep '^{'
+    --image_size=${IMAGE_SIZE:-128} --out_dir=$D/heldout --workers=16 2>&1 | grep '^{'
 fi
 # One command per line: bash 5.2, sourcing a file inside a subshell `( ... )`, may exec the
 # last command of a final `a; b` line in place of the subshell, ending it there.

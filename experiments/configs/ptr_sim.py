@@ -38,8 +38,10 @@ launch.quickstart: "table,quickstart") uses the smoke data with small networks a
 steps.
 
 Simulation hyperparameters (DESIGN section 2): alpha = 1, gamma = 0.98 (60-80-step episodes),
-64x64 images (every task object spans >= 6 pixels there: docs/simulator.md), batch 64,
-tau = 0.9, rewards 11 * r - 1 on the last 3 steps.
+128x128 images at the table's scale (`IMAGE_SIZE`, the data's default rendering: image BC
+from 100 pick-and-place demos 90% there against 71-75% at 64x64, docs/simulator.md; the smoke
+and quickstart scales train on 64x64, downsampled when loaded), batch 64, tau = 0.9, rewards
+11 * r - 1 on the last 3 steps.
 """
 
 from __future__ import annotations
@@ -58,6 +60,8 @@ SUITE_DATASETS = {
 }
 TARGET_TASKS_PER_SUITE = {}   # suite -> its number of target tasks, where more than one
 ARCHITECTURE = "resnet18"
+IMAGE_SIZE = 128        # the table's frames: envs.scene.DEFAULT_IMAGE_SIZE, what data is rendered at
+SMOKE_IMAGE_SIZE = 64   # the smoke and quickstart scales'
 # Paper Table 7 (simulated bin-sort): success rate in %, 95% interval half-width.
 PAPER_BIN_SORT = {"bc_joint": (7.00, 0.00), "cql_joint": (8.00, 1.00),
                   "bc_finetune": (4.88, 4.07), "ptr": (17.41, 1.77)}
@@ -140,7 +144,7 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
       heldout_path=data_dir + f"/heldout/{target_name}{suffix}.npz",
       heldout_fraction=0.0,   # held-out share of the target demos; used only without heldout_path
       split_seed=0,
-      image_size=64,
+      image_size=SMOKE_IMAGE_SIZE if smoke else IMAGE_SIZE,
       placement=ml_collections.config_dict.placeholder(str),  # device | host; unset: device
       **methods.data_labels(num_placeholders=TARGET_TASKS_PER_SUITE.get(suite, 1)),
   ))

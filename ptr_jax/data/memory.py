@@ -85,6 +85,11 @@ class InMemoryDataset:
           "is_last": (np.arange(length) == length - 1) & (not episode.truncated)})
       if config.camera not in episode.images:
         problems.append(f"{where}: no {config.camera} frames (cameras: {sorted(episode.images)})")
+      elif min(np.shape(episode.images[config.camera])[1:3]) < config.image_size:
+        problems.append(f"{where}: {config.camera} frames of "
+                        f"{'x'.join(map(str, np.shape(episode.images[config.camera])[1:3]))}, "
+                        f"smaller than image_size {config.image_size} (frames are not upsampled: "
+                        f"generate the data at that size, launch.generate_data --image_size)")
     if problems:
       raise DataValidationError(f"{len(problems)} problem(s) in the episodes:\n" +
                                 "\n".join(f"  - {problem}" for problem in problems))

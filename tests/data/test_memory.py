@@ -94,15 +94,18 @@ def test_refuses_bad_episodes(episodes):
   wrist_only = make_episode(52, "sim", "kitchen", "pick", "pick", 3, cameras=("image_2",))
   with pytest.raises(DataValidationError, match="no image_0 frames"):
     InMemoryDataset.from_episodes([wrist_only])
+  small = make_episode(55, "sim", "kitchen", "pick", "pick", 3, image_size=8)
+  with pytest.raises(DataValidationError, match="frames of 8x8, smaller than image_size 16"):
+    InMemoryDataset.from_episodes([small], config=CONFIG)
   with pytest.raises(ValueError, match="unknown task 'open drawer'"):
-    InMemoryDataset.from_episodes([episodes[2]], vocab=TaskVocabulary(("pick",)))
+    InMemoryDataset.from_episodes([episodes[2]], vocab=TaskVocabulary(("pick",)), config=CONFIG)
 
 
 def test_large_actions_are_clipped_not_refused():
   """Real robots record actions beyond the nominal bounds: they are data, clipped to [-1, 1]."""
   wide = make_episode(55, "sim", "kitchen", "pick", "pick", 3)
   wide.actions[2, 1] = 0.3  # WidowX: +-0.05 m
-  dataset = InMemoryDataset.from_episodes([wide])
+  dataset = InMemoryDataset.from_episodes([wide], config=CONFIG)
   assert dataset.actions[2, 1] == 1.0
 
 

@@ -1,4 +1,4 @@
-"""The camera's pixel size of an object: what the default image size was chosen by."""
+"""The camera's pixel size of an object, by which the image sizes were checked."""
 
 import numpy as np
 import pytest
@@ -32,7 +32,10 @@ def test_pixel_sizes_count_only_what_the_camera_sees():
 
 def test_every_task_object_spans_six_pixels_at_the_default_size_in_one_domain():
   # The full survey over every domain is `python -m benchmarks.sim --pixel_sizes`.
-  assert scene.DEFAULT_IMAGE_SIZE == 64
+  from experiments.configs import ptr_sim
+  # The table trains on the scene's default frames, and its CPU scales on 64 x 64 ones: every
+  # task object must span the minimum at the smaller of the two.
+  assert ptr_sim.IMAGE_SIZE == scene.DEFAULT_IMAGE_SIZE == 128 and ptr_sim.SMOKE_IMAGE_SIZE == 64
   for obj in scene.OBJECTS:
     smallest = min(camera.object_pixel_size(obj, "simkitchen7", (x, y, 0.0), 64)
                    for x, y in camera.spawn_corners(obj)[:1])   # a corner farthest away

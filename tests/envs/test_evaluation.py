@@ -25,7 +25,8 @@ def test_evaluate_a_policy_and_write_videos(tmp_path):
 
   result = envs.evaluate(still_policy, suite=SUITE, task=task, num_episodes=3, seed=0,
                          batch_size=2, max_steps=4, video_dir=str(tmp_path), num_videos=2)
-  assert seen[0] == ((2, 64, 64, 3), np.uint8, (2, 7), np.float32)
+  side = envs.scene.DEFAULT_IMAGE_SIZE   # the frames the table's policies see
+  assert seen[0] == ((2, side, side, 3), np.uint8, (2, 7), np.float32)
   assert len(seen) == 2 * 4          # two batches (the last one padded) of four steps
   assert result.num_episodes == 3 and result.success_rate == 0.0
   np.testing.assert_array_equal(result.returns, 0.0)

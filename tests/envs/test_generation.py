@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from envs import demonstrator, generation, scene, suites
-from ptr_jax.data import InMemoryDataset, metadata
+from ptr_jax.data import InMemoryDataset, TransitionConfig, metadata
 from ptr_jax.data.episode import Episode
 from ptr_jax.types import ActionBounds
 
@@ -92,8 +92,9 @@ def test_npz_round_trip_and_in_memory_dataset(episodes, tmp_path):
   for a, b in zip(episodes, loaded):
     np.testing.assert_array_equal(a.images["image_0"], b.images["image_0"])
     np.testing.assert_array_equal(a.actions, b.actions)
-  dataset = InMemoryDataset.from_episodes(loaded)
-  assert dataset.images.shape[0] == sum(len(e) for e in episodes)
+  side = loaded[0].images["image_0"].shape[1]
+  dataset = InMemoryDataset.from_episodes(loaded, config=TransitionConfig(image_size=side))
+  assert dataset.images.shape[:2] == (sum(len(e) for e in episodes), side)
   assert all(e.language_instruction in dataset.vocab for e in episodes)
 
 
