@@ -21,10 +21,13 @@ SETTINGS = {
     "b256_shared_bf16": ("resnet34", 128, 256, True, "bfloat16"),
     "b256_independent_bf16": ("resnet34", 128, 256, False, "bfloat16"),
     "b512_independent_bf16": ("resnet34", 128, 512, False, "bfloat16"),
-    # experiments/configs/ptr_sim.py: independent encoders (vmapped: grouped convolutions) vs one
+    # experiments/configs/ptr_sim.py: independent encoders (vmapped: grouped convolutions) vs one,
+    # on the 64x64 frames the table trained on before its move to 128x128 (`sim128_*`)
     "sim_resnet18_fp32": ("resnet18", 64, 64, False, "float32"),
     "sim_resnet18_shared_fp32": ("resnet18", 64, 64, True, "float32"),
     "sim_resnet18_shared_bf16": ("resnet18", 64, 64, True, "bfloat16"),
+    "sim128_resnet18_shared_fp32": ("resnet18", 128, 64, True, "float32"),
+    "sim128_resnet18_shared_bf16": ("resnet18", 128, 64, True, "bfloat16"),
     "tiny": ("small_conv", 32, 8, False, "float32"),
 }
 GROUPS = {"paper": [k for k in SETTINGS if k.startswith(("paper", "b256", "b512"))],
