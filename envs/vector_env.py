@@ -206,7 +206,8 @@ class VectorEnv:
   """
 
   def __init__(self, setup: tasks_lib.TaskSetup, num_envs: int, *, backend: str = "mujoco",
-               image_size: int | None = 64, threads: int | None = None):
+               image_size: int | None = scene_lib.DEFAULT_IMAGE_SIZE,
+               threads: int | None = None):
     if backend not in BACKENDS:
       raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if num_envs < 1:
