@@ -157,8 +157,8 @@ def main(argv):
                      first_interval_seconds=first_interval,
                      elapsed_seconds=time.perf_counter() - start))
     print(json.dumps(rows[-1]), flush=True)
-  for row in rows:
-    if alone:
+  if alone:
+    for row in rows:
       row.update(update_steps_per_s=alone, loop_over_update=row["loop_steps_per_s"] / alone)
   write_json(FLAGS.json_out, rows)
   header = ("setting", "phase", "seeds", "K", "placement", "loop steps/s", "seed-steps/s",

@@ -69,8 +69,9 @@ class InMemoryDataset:
     vocab: maps each episode's task (task_of(episode), by default its normalised instruction or
       task folder) to an id; None builds one from the episodes' tasks.
     Raises DataValidationError listing every problem (one-step episodes, actions or states of
-    the wrong shape or dtype, non-finite values, a missing camera), and ValueError for unknown
-    tasks. Actions beyond config.action_bounds are no problem: normalisation clips them.
+    the wrong shape or dtype, non-finite values, a missing camera, frames smaller than
+    config.image_size), and ValueError for unknown tasks. Actions beyond config.action_bounds
+    are no problem: normalisation clips them.
     """
     episodes = list(episodes)
     if not episodes:
@@ -85,9 +86,10 @@ class InMemoryDataset:
           "is_last": (np.arange(length) == length - 1) & (not episode.truncated)})
       if config.camera not in episode.images:
         problems.append(f"{where}: no {config.camera} frames (cameras: {sorted(episode.images)})")
-      elif min(np.shape(episode.images[config.camera])[1:3]) < config.image_size:
-        problems.append(f"{where}: {config.camera} frames of "
-                        f"{'x'.join(map(str, np.shape(episode.images[config.camera])[1:3]))}, "
+        continue
+      frame_shape = np.shape(episode.images[config.camera])[1:3]
+      if min(frame_shape) < config.image_size:
+        problems.append(f"{where}: {config.camera} frames of {'x'.join(map(str, frame_shape))}, "
                         f"smaller than image_size {config.image_size} (frames are not upsampled: "
                         f"generate the data at that size, launch.generate_data --image_size)")
     if problems:
