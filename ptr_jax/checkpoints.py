@@ -9,7 +9,7 @@ A checkpoint directory (`<workdir>/checkpoints/<step>/`) holds three orbax items
 
 Orbax writes every step to a temporary directory and renames it only once all items are on disk,
 so a run killed mid-save leaves the previous checkpoint as the latest one; older checkpoints are
-deleted only after a newer save succeeded.
+deleted (`prune`) only after a newer save succeeded.
 
 Faults. `save` refuses to start a checkpoint that the filesystem has no room for, and a disk that
 fills during a save ends in one `CheckpointSpaceError` naming the path and the space needed, its
@@ -80,11 +80,10 @@ def checkpoint_dir(workdir: str) -> str:
   return os.path.join(os.path.abspath(workdir), CHECKPOINT_SUBDIR)
 
 
-def _manager(workdir: str, *, max_to_keep: int | None = None,
-             for_reading: bool = False) -> ocp.CheckpointManager:
+def _manager(workdir: str, *, for_reading: bool = False) -> ocp.CheckpointManager:
   # Synchronous saves: the caller donates the state to the next update right after `save`.
   # (orbax's read_only option only logs warnings here; readers simply never save.)
-  options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=not for_reading,
+  options = ocp.CheckpointManagerOptions(create=not for_reading,
                                          enable_async_checkpointing=False)
   return ocp.CheckpointManager(checkpoint_dir(workdir), options=options)
 
@@ -106,12 +105,11 @@ def all_steps(workdir: str) -> list[int]:
 
 
 def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, Any],
-         data_state: Mapping[str, Any] | None, max_to_keep: int | None = None) -> str:
-  """Writes checkpoint `step` atomically and returns its directory.
+         data_state: Mapping[str, Any] | None) -> str:
+  """Writes checkpoint `step` atomically and returns its directory; older ones stay (`prune`).
 
   metadata: JSON-ready dict with at least `REQUIRED_METADATA`; the step and the format version
     are added. data_state: JSON-ready sampler state (None when there is none).
-  max_to_keep: keep only the newest this many checkpoints (None keeps all).
   Raises CheckpointSpaceError, before writing anything, when the filesystem has less room than
   the checkpoint needs, and when it fills during the save (the partial files removed).
   """
@@ -127,7 +125,7 @@ def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, A
   if _free_bytes(checkpoint_dir(workdir)) < needed:
     raise _space_error(workdir, step, needed)
   try:
-    with (_manager(workdir, max_to_keep=max_to_keep) as manager,
+    with (_manager(workdir) as manager,
           orbax_errors.operation(orbax_errors.out_of_space)):
       saved = manager.save(int(step), args=ocp.args.Composite(
           state=ocp.args.StandardSave(state),
@@ -144,6 +142,22 @@ def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, A
     raise RuntimeError(f"checkpoints.save: orbax declined to save step {step} in "
                        f"{checkpoint_dir(workdir)}")
   return os.path.join(checkpoint_dir(workdir), str(int(step)))
+
+
+def prune(workdir: str, max_to_keep: int | None) -> None:
+  """Deletes all but the newest `max_to_keep` checkpoints of `workdir` (None or 0 keeps all).
+  The training loop calls it once a step's save succeeded, for seeds trained together once every
+  seed's save did, so that a run killed mid-way leaves all of them a step in common."""
+  if max_to_keep:
+    delete_steps(workdir, _finished_step_dirs(workdir)[:-max_to_keep])
+
+
+def delete_steps(workdir: str, steps) -> None:
+  """Deletes the checkpoints `steps` of `workdir`."""
+  if steps:
+    with _manager(workdir) as manager:
+      for step in steps:
+        manager.delete(int(step))
 
 
 def _finished_step_dirs(workdir: str) -> list[int]:

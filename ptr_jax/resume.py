@@ -13,9 +13,10 @@ and a fine-tuning start from a pre-training run that did not finish (its latest 
 not the step its config ends at), unless `finetune.init_step` names the checkpoint to start
 from. A resumed run whose latest checkpoint cannot be read moves it aside
 (`checkpoints.move_aside`) and resumes from the newest intact one, saying so; a config mismatch
-is refused as before. Wherever a phase starts, the rows of metrics.jsonl past its start step
-(written by a run that was cut before its next checkpoint) are dropped, so that every step is
-logged once.
+is refused as before. Seeds trained together whose checkpoints a kill left at different steps
+resume from the newest step they all hold (`align_seed_runs`). Wherever a phase starts, the rows
+of metrics.jsonl past its start step (written by a run that was cut before its next checkpoint)
+are dropped, so that every step is logged once.
 """
 
 from __future__ import annotations
@@ -223,6 +224,25 @@ def _restore_newest_intact(workdir: str, check, restore):
       f"them aside (mv {newest.path} {os.path.dirname(newest.path)}/"
       f"{checkpoints.DAMAGED_PREFIX}{newest.step}, and the others alike) and re-run to train "
       "again from the start; if they are intact, they need the ptr_jax version that wrote them")
+
+
+def align_seed_runs(workdirs) -> None:
+  """Seeds trained together write a checkpoint step one seed after another; a run killed between
+  those writes leaves some seeds a step ahead. This deletes, with a warning, each workdir's
+  checkpoints newer than the newest step that all of them hold (none in common: all of them), so
+  that the seeds resume from one step; the resumed run writes the deleted steps again, with the
+  same values, since resuming is exact."""
+  held = [set(checkpoints.all_steps(workdir)) for workdir in workdirs]
+  if len({max(steps, default=-1) for steps in held}) <= 1:
+    return
+  common = max(set.intersection(*held), default=None)
+  for workdir, steps in zip(workdirs, held):
+    ahead = sorted(step for step in steps if common is None or step > common)
+    if ahead:
+      logging.warning("%s: deleting checkpoints %s, which not every seed trained with it reached; "
+                      "the seeds resume together from %s", workdir, ahead,
+                      f"step {common}" if common is not None else "the start")
+      checkpoints.delete_steps(workdir, ahead)
 
 
 def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_factory,

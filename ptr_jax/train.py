@@ -178,10 +178,11 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   """`train` for several runs that differ only in config.seed (and so in parameters and data
   draws), as one jitted update vmapped over the seeds: many small kernels become fewer larger
   ones on an accelerator. Each run keeps its own workdir, samplers, checkpoints (one seed's
-  state each, as `train` writes them) and writer, and resumes like `train`; all runs must be at
-  the same step. A non-finite metric in any seed stops all of them (NonFiniteMetricsError, the
-  last good checkpoints kept). One run is exactly `train`. Returns one TrainResult per run, in
-  order.
+  state each, as `train` writes them) and writer, and resumes like `train`, from the newest step
+  that every run holds (`resume.align_seed_runs`: a kill during one step's writes leaves some
+  seeds a step ahead). A non-finite metric in any seed stops all of them
+  (NonFiniteMetricsError, the last good checkpoints kept). One run is exactly `train`. Returns
+  one TrainResult per run, in order.
   """
   if phase not in PHASES:
     raise ValueError(f"unknown phase {phase!r}; expected one of {PHASES}")
@@ -192,6 +193,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
     _check_seed_runs(runs, phase)
   for run in runs:  # bad step counts and sizes, an unfinished pre-training: before any work
     resume.preflight(run.config, run.workdir, phase, run.init_workdir)
+  if vmapped:
+    resume.align_seed_runs([run.workdir for run in runs])
   config = runs[0].config
   phase_config = config[phase]
   mesh = parallel.mesh_from_config(config.get("mesh"))
@@ -291,12 +294,12 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
       if save_now:
         # Everything the write needs is taken now (a background write gets a copy of the state:
         # the next dispatch donates it); the write itself overlaps the next updates.
-        saves = [dict(workdir=run.workdir, step=step, max_to_keep=max_to_keep,
+        saves = [dict(workdir=run.workdir, step=step,
                       state=_seed(state, index) if vmapped else saver.snapshot(state),
                       metadata={**metadata[index], "train_seconds": train_seconds(index)},
                       data_state=host_shares.checkpoint_data_state(mixers[index].get_state()))
                  for index, run in enumerate(runs)]
-        saver.submit(lambda saves=saves: [checkpoints.save(**kwargs) for kwargs in saves])
+        saver.submit(lambda saves=saves: _write_checkpoints(saves, max_to_keep))
   except BaseException:
     saver.close(reraise=False)  # keep what was being written; the error that stopped us wins
     raise
@@ -308,6 +311,15 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
                       step=max(start_step, end_step), metrics=last_metrics[index],
                       workdir=run.workdir, train_seconds=train_seconds(index))
           for index, run in enumerate(runs)]
+
+
+def _write_checkpoints(saves: Sequence[dict], max_to_keep: int | None) -> None:
+  """Saves one step of every run, then deletes their older checkpoints: a kill during the saves
+  leaves every run the previous step, which `resume.align_seed_runs` resumes them from."""
+  for kwargs in saves:
+    checkpoints.save(**kwargs)
+  for kwargs in saves:
+    checkpoints.prune(kwargs["workdir"], max_to_keep)
 
 
 class _Saver:

@@ -88,8 +88,11 @@ def test_interrupted_save_keeps_the_last_complete_checkpoint(tmp_path, state, me
 
 def test_retention_and_argument_errors(tmp_path, state, metadata):
   for step in (1, 2, 3):
-    checkpoints.save(tmp_path, state, step=step, metadata=metadata, data_state=None,
-                     max_to_keep=2)
+    checkpoints.save(tmp_path, state, step=step, metadata=metadata, data_state=None)
+  assert checkpoints.all_steps(tmp_path) == [1, 2, 3]  # saving deletes nothing
+  checkpoints.prune(tmp_path, None)
+  assert checkpoints.all_steps(tmp_path) == [1, 2, 3]
+  checkpoints.prune(tmp_path, 2)
   assert checkpoints.all_steps(tmp_path) == [2, 3]
   with pytest.raises(ValueError, match="step 3 already exists"):
     checkpoints.save(tmp_path, state, step=3, metadata=metadata, data_state=None)

@@ -819,7 +819,7 @@ def test_report_rollouts_show_each_methods_first_seed_from_the_collected_gifs(tm
   assert report_plots.plot_rollouts(str(tmp_path), records[3:]) is None
 
 
-def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path):
+def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path, monkeypatch):
   configs = [experiment_config() for _ in range(2)]
   configs[1].seed = 1
 
@@ -851,6 +851,29 @@ def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path):
   for resumed, uninterrupted in zip(together("killed"), joint):
     for mine, theirs in zip(params_of(resumed.state), params_of(uninterrupted.state)):
       np.testing.assert_array_equal(mine, theirs)
+
+  # Killed between the seeds' writes of step 4 (seed 0's done, seed 1's not) with one checkpoint
+  # kept: seed 0 still holds step 2 beside 4, and both seeds resume from 2.
+  for config in configs:
+    config.pretrain.max_to_keep = 1
+  real_save = checkpoints.save
+
+  def save_but_seed_1_at_4(**kwargs):
+    if kwargs["step"] == 4 and kwargs["workdir"].endswith("cut1"):
+      raise KeyboardInterrupt("killed while writing step 4")
+    return real_save(**kwargs)
+
+  monkeypatch.setattr(checkpoints, "save", save_but_seed_1_at_4)
+  with pytest.raises(KeyboardInterrupt):
+    together("cut")
+  monkeypatch.undo()
+  assert [checkpoints.all_steps(str(tmp_path / f"cut{seed}")) for seed in (0, 1)] == [[2, 4], [2]]
+  for resumed, uninterrupted in zip(together("cut"), joint):
+    for mine, theirs in zip(params_of(resumed.state), params_of(uninterrupted.state)):
+      np.testing.assert_array_equal(mine, theirs)
+    assert checkpoints.all_steps(resumed.workdir) == [resumed.step]
+  for config in configs:
+    config.pretrain.max_to_keep = 0
 
   finetuned = together("finetune", phase="finetune")
   reference = train.train(configs[1], str(tmp_path / "alone_finetune"), data=make_data(1),
