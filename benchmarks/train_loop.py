@@ -92,14 +92,15 @@ def experiment(setting: str, seed: int) -> ml_collections.ConfigDict:
       data=dict(placement=FLAGS.placement), log=dict(wandb_project="")))
 
 
-def loop_rate(workdir: str) -> tuple[float, float]:
-  """Median logged steps/s over the log intervals after the first, and the first interval's
-  seconds (the compile's, with its log_every steps)."""
+def loop_rate(workdir: str) -> tuple[float, float, list[float]]:
+  """Median logged steps/s over the log intervals after the first, the first interval's seconds
+  (the compile's, with its log_every steps), and every interval's steps/s in order (where the
+  checkpoint writes fall: every checkpoint_every / log_every intervals)."""
   records = metrics_writer.read_jsonl(os.path.join(workdir, metrics_writer.JSONL_FILE))
-  rates = [record["timer/steps_per_second"] for record in records[1:]]
-  if not rates:
+  rates = [record["timer/steps_per_second"] for record in records]
+  if len(rates) < 2:
     raise ValueError(f"{workdir}: fewer than two log intervals; raise --steps or lower --log_every")
-  return statistics.median(rates), FLAGS.log_every / records[0]["timer/steps_per_second"]
+  return statistics.median(rates[1:]), FLAGS.log_every / rates[0], rates
 
 
 def update_alone() -> float:
@@ -148,13 +149,14 @@ def main(argv):
     train.train_seeds(runs, phase=phase, progress=False)
     for run in runs:
       run.writer.close()
-    rate, first_interval = loop_rate(runs[0].workdir)
+    rate, first_interval, interval_rates = loop_rate(runs[0].workdir)
     rows.append(dict(setting=FLAGS.setting, phase=phase, seeds=FLAGS.seeds, dtype=dtype,
                      updates_per_dispatch=FLAGS.updates_per_dispatch, placement=FLAGS.placement,
                      seed_batching=FLAGS.seed_batching,
                      loop_steps_per_s=rate, loop_seed_steps_per_s=rate * FLAGS.seeds,
                      phase_seconds=time.perf_counter() - phase_start,
                      first_interval_seconds=first_interval,
+                     interval_steps_per_s=[round(value, 2) for value in interval_rates],
                      elapsed_seconds=time.perf_counter() - start))
     print(json.dumps(rows[-1]), flush=True)
   if alone:

@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import logging
 import time
 from typing import Callable, Sequence
@@ -153,8 +154,19 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
   return train_seeds([run], phase=phase, progress=progress)[0]
 
 
-def _seed(tree, index: int):
-  return jax.tree.map(lambda leaf: leaf[index], tree)
+@functools.partial(jax.jit, static_argnums=1)
+def _split_seeds(tree, num_seeds: int) -> tuple:
+  """The seeds of a seed-stacked tree, each its own tree, in one dispatch (slicing leaf by leaf
+  would dispatch one op per leaf and seed in the loop's thread: ~1,600 for a CQL state of 3
+  seeds at every checkpoint)."""
+  return tuple(jax.tree.map(lambda leaf, index=index: leaf[index], tree)
+               for index in range(num_seeds))
+
+
+@jax.jit
+def _copy_tree(tree):
+  """A copy of every leaf, in one dispatch."""
+  return jax.tree.map(jnp.copy, tree)
 
 
 def _check_seed_runs(runs: Sequence[SeedRun], phase: str) -> None:
@@ -294,8 +306,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
       if save_now:
         # Everything the write needs is taken now (a background write gets a copy of the state:
         # the next dispatch donates it); the write itself overlaps the next updates.
-        saves = [dict(workdir=run.workdir, step=step,
-                      state=_seed(state, index) if vmapped else saver.snapshot(state),
+        seed_states = _split_seeds(state, len(runs)) if vmapped else (saver.snapshot(state),)
+        saves = [dict(workdir=run.workdir, step=step, state=seed_states[index],
                       metadata={**metadata[index], "train_seconds": train_seconds(index)},
                       data_state=host_shares.checkpoint_data_state(mixers[index].get_state()))
                  for index, run in enumerate(runs)]
@@ -307,7 +319,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
     saver.close()
   finally:
     bar.close()
-  return [TrainResult(state=_seed(state, index) if vmapped else state,
+  seed_states = _split_seeds(state, len(runs)) if vmapped else (state,)
+  return [TrainResult(state=seed_states[index],
                       step=max(start_step, end_step), metrics=last_metrics[index],
                       workdir=run.workdir, train_seconds=train_seconds(index))
           for index, run in enumerate(runs)]
@@ -333,7 +346,7 @@ class _Saver:
   def snapshot(self, state):
     """What a write may hold while training goes on: a copy for a background write (the next
     dispatch donates `state`), the state itself for a write that finishes before it."""
-    return jax.tree.map(jnp.copy, state) if self._executor is not None else state
+    return _copy_tree(state) if self._executor is not None else state
 
   def submit(self, write: Callable[[], object]) -> None:
     self.wait()
