@@ -11,7 +11,7 @@ import traceback
 from absl import app, flags
 from ml_collections import config_flags
 
-from ptr_jax import checkpoints, parallel, train, workdir_lock
+from ptr_jax import checkpoint_writer, checkpoints, parallel, train, workdir_lock
 
 _TRACEBACK = flags.DEFINE_bool(
     "traceback", False, "Also print the Python traceback of a refusal (a bad config, an "
@@ -23,7 +23,7 @@ _TRACEBACK = flags.DEFINE_bool(
 # TensorFlow for RLDS data or wandb). Any other exception is a bug and keeps its traceback.
 REFUSALS = (ValueError, OSError, ImportError, train.NonFiniteMetricsError,
             checkpoints.DamagedCheckpointError, workdir_lock.WorkdirLockedError)
-EXIT_REFUSED, EXIT_ERROR, EXIT_INTERRUPTED = 1, 2, 130
+EXIT_REFUSED, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_TERMINATED = 1, 2, 130, 143
 
 
 def _show_traceback() -> bool:
@@ -45,7 +45,8 @@ def _exit(message: str, status: int) -> None:
 def guarded(main):
   """`main` with its failures turned into exit statuses: a refusal (`REFUSALS`) exits 1 with
   its message as the last line (its traceback above it with --traceback), any other error
-  exits 2 with its traceback and a last line naming it, Ctrl-C exits 130."""
+  exits 2 with its traceback and a last line naming it, Ctrl-C exits 130, and SIGTERM during
+  training exits 143 once the interim checkpoint is written."""
   @functools.wraps(main)
   def guarded_main(argv):
     try:
@@ -55,6 +56,8 @@ def guarded(main):
     except KeyboardInterrupt:
       _exit("interrupted: re-run the same command to resume from the latest checkpoint",
             EXIT_INTERRUPTED)
+    except checkpoint_writer.Terminated as error:  # SIGTERM, after an interim checkpoint
+      _exit(str(error), EXIT_TERMINATED)
     except REFUSALS as error:
       if _show_traceback():
         traceback.print_exc()

@@ -9,7 +9,9 @@ A checkpoint directory (`<workdir>/checkpoints/<step>/`) holds three orbax items
 
 Orbax writes every step to a temporary directory and renames it only once all items are on disk,
 so a run killed mid-save leaves the previous checkpoint as the latest one; older checkpoints are
-deleted (`prune`) only after a newer save succeeded.
+deleted (`prune`) only after a newer save succeeded. An interim checkpoint (`save(interim=True)`:
+a run stopped off its cadence, by SIGTERM) is listed in checkpoints/interim_steps.json and
+pruned once a regular checkpoint after it exists.
 
 Faults. `save` refuses to start a checkpoint that the filesystem has no room for, and a disk that
 fills during a save ends in one `CheckpointSpaceError` naming the path and the space needed, its
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import errno
 import glob
+import json
 import os
 import shutil
 from typing import Any, Mapping
@@ -50,6 +53,7 @@ CHECKPOINT_SUBDIR = "checkpoints"
 #   image_size:    side of the square frames the networks saw
 REQUIRED_METADATA = ("agent_config", "vocab", "action_bounds", "image_size")
 DAMAGED_PREFIX = "damaged_"  # checkpoints/damaged_<step>: a damaged checkpoint moved aside
+INTERIM_FILE = "interim_steps.json"  # checkpoints/interim_steps.json: the interim steps
 
 
 class DamagedCheckpointError(Exception):
@@ -105,11 +109,13 @@ def all_steps(workdir: str) -> list[int]:
 
 
 def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, Any],
-         data_state: Mapping[str, Any] | None) -> str:
+         data_state: Mapping[str, Any] | None, interim: bool = False) -> str:
   """Writes checkpoint `step` atomically and returns its directory; older ones stay (`prune`).
 
   metadata: JSON-ready dict with at least `REQUIRED_METADATA`; the step and the format version
     are added. data_state: JSON-ready sampler state (None when there is none).
+  interim: a checkpoint off the run's cadence (a run stopped by SIGTERM), which `prune` deletes
+    once a regular checkpoint after it exists.
   Raises CheckpointSpaceError, before writing anything, when the filesystem has less room than
   the checkpoint needs, and when it fills during the save (the partial files removed).
   """
@@ -141,15 +147,49 @@ def save(workdir: str, state: AgentState, *, step: int, metadata: Mapping[str, A
   if not saved:
     raise RuntimeError(f"checkpoints.save: orbax declined to save step {step} in "
                        f"{checkpoint_dir(workdir)}")
+  if interim:
+    _write_interim_steps(workdir, interim_steps(workdir) + [int(step)])
   return os.path.join(checkpoint_dir(workdir), str(int(step)))
 
 
+def interim_steps(workdir: str) -> list[int]:
+  """The steps of `workdir` written as interim checkpoints (`save(interim=True)`) and not yet
+  pruned, ascending."""
+  path = os.path.join(checkpoint_dir(workdir), INTERIM_FILE)
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return sorted(int(step) for step in json.load(f))
+
+
+def _write_interim_steps(workdir: str, steps: list[int]) -> None:
+  if jax.process_index() != 0:
+    return
+  path = os.path.join(checkpoint_dir(workdir), INTERIM_FILE)
+  if not steps:
+    if os.path.exists(path):
+      os.remove(path)
+    return
+  with open(path + ".tmp", "w") as f:
+    json.dump(sorted(set(steps)), f)
+  os.replace(path + ".tmp", path)
+
+
 def prune(workdir: str, max_to_keep: int | None) -> None:
-  """Deletes all but the newest `max_to_keep` checkpoints of `workdir` (None or 0 keeps all).
-  The training loop calls it once a step's save succeeded, for seeds trained together once every
-  seed's save did, so that a run killed mid-way leaves all of them a step in common."""
+  """Deletes the interim checkpoints of `workdir` older than its newest regular one, then all but
+  the newest `max_to_keep` checkpoints (None or 0 keeps all). The training loop calls it once a
+  step's save succeeded, for seeds trained together once every seed's save did, so that a run
+  killed mid-way leaves all of them a step in common."""
+  steps = _finished_step_dirs(workdir)
+  interim = [step for step in interim_steps(workdir) if step in steps]
+  regular = [step for step in steps if step not in interim]
+  superseded = [step for step in interim if regular and step < regular[-1]]
+  delete_steps(workdir, superseded)
+  steps = [step for step in steps if step not in superseded]
   if max_to_keep:
-    delete_steps(workdir, _finished_step_dirs(workdir)[:-max_to_keep])
+    delete_steps(workdir, steps[:-max_to_keep])
+    steps = steps[-max_to_keep:]
+  _write_interim_steps(workdir, [step for step in interim if step in steps])
 
 
 def delete_steps(workdir: str, steps) -> None:

@@ -37,7 +37,9 @@ log_every and checkpoint_every): K updates run per jitted call (`dispatch.compil
 lax.scan), with every batch drawn by the run's BatchMixer and its rows gathered on the
 accelerator from device-resident data (config.data.placement "device", the default for in-memory
 data) or on the host ("host": the streamed prior). Both give the same batches. Checkpoints are
-written in a background thread from a copy of the state (one host).
+written in a background thread from a copy of the state (one host; `checkpoint_writer`), and
+SIGTERM stops the loop after its current dispatch with an interim checkpoint of the step it
+reached (`checkpoint_writer.Terminated`), so a killed and re-run command loses no step.
 
 Non-finite values. Every step records, on device, the first step at which each metric became
 NaN or Inf; log and checkpoint steps check the record, so a broken run raises
@@ -60,20 +62,18 @@ dense convolutions where vmap makes grouped ones), the same update to float roun
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
-import functools
 import logging
 import time
-from typing import Callable, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 import tqdm
 
-from ptr_jax import (checkpoints, compatibility, dispatch, host_shares, metrics_writer, parallel,
-                     resume, workdir_lock)
+from ptr_jax import (checkpoint_writer, checkpoints, compatibility, dispatch, host_shares,
+                     metrics_writer, parallel, resume, workdir_lock)
 from ptr_jax.agents.common import AgentState, stack_trees
 from ptr_jax.data.mixing import BatchMixer, MixingSchedule
 from ptr_jax.metrics_writer import MetricsWriter
@@ -101,7 +101,8 @@ class TrainResult:
   train_seconds: float = 0.0
 
 
-def _raise_if_nonfinite(first_bad_step: dict, workdir: str, saver: "_Saver") -> None:
+def _raise_if_nonfinite(first_bad_step: dict, workdir: str,
+                        saver: checkpoint_writer.Writer) -> None:
   bad = {name: int(step) for name, step in jax.device_get(first_bad_step).items() if step >= 0}
   if not bad:
     return
@@ -152,21 +153,6 @@ def train(config, workdir: str, *, data: TrainData, phase: str = "pretrain",
   """
   run = SeedRun(config, workdir, data, writer, init_workdir, frozen_agent)
   return train_seeds([run], phase=phase, progress=progress)[0]
-
-
-@functools.partial(jax.jit, static_argnums=1)
-def _split_seeds(tree, num_seeds: int) -> tuple:
-  """The seeds of a seed-stacked tree, each its own tree, in one dispatch (slicing leaf by leaf
-  would dispatch one op per leaf and seed in the loop's thread: ~1,600 for a CQL state of 3
-  seeds at every checkpoint)."""
-  return tuple(jax.tree.map(lambda leaf, index=index: leaf[index], tree)
-               for index in range(num_seeds))
-
-
-@jax.jit
-def _copy_tree(tree):
-  """A copy of every leaf, in one dispatch."""
-  return jax.tree.map(jnp.copy, tree)
 
 
 def _check_seed_runs(runs: Sequence[SeedRun], phase: str) -> None:
@@ -259,120 +245,80 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
         mixer.target.dataset if mixer.target is not None else None, mesh)
   first_bad_step = dispatch.first_bad_record(names, mesh)
   per_dispatch = phase_config.get("updates_per_dispatch", 1)  # checked by resume.preflight
-  max_to_keep = phase_config.max_to_keep or None
-  saver = _Saver(asynchronous=jax.process_count() == 1)
+  saver = checkpoint_writer.Writer(asynchronous=jax.process_count() == 1,
+                                   max_to_keep=phase_config.max_to_keep or None)
   last_metrics: list[dict[str, float]] = [{} for _ in runs]
   interval_start, interval_steps, data_seconds = time.perf_counter(), 0, 0.0
   bar = tqdm.tqdm(total=end_step, initial=start_step, desc=phase, disable=not progress,
                   dynamic_ncols=True)
   step = start_step  # = state.step
-  try:
-    while step < end_step:
-      # Up to the next multiple of updates_per_dispatch, which divides the log and checkpoint
-      # intervals, so every log and checkpoint step ends a dispatch.
-      stop = min(end_step, (step // per_dispatch + 1) * per_dispatch)
-      data_start = time.perf_counter()
-      draws = dispatch.draw(mixers, stop - step, placement=placement, offsets=offsets,
-                            vmapped=vmapped, mesh=mesh)
-      data_seconds += time.perf_counter() - data_start
-      with jax.transfer_guard("disallow"):  # no hidden host<->device copies in the hot loop
-        state, first_bad_step, metrics = step_fn(state, first_bad_step, device_rows,
-                                                 draws.rows_or_batches)
-      interval_steps += stop - step
-      bar.update(stop - step)
-      step = stop
-      log_now = step % phase_config.log_every == 0 or step == end_step
-      save_now = step % phase_config.checkpoint_every == 0 or step == end_step
-      if log_now or save_now:
-        _raise_if_nonfinite(first_bad_step, runs[0].workdir, saver)
-      if log_now:
-        host_metrics = jax.device_get(metrics)
-        elapsed = time.perf_counter() - interval_start  # after the sync: device time included
-        timers = {"timer/steps_per_second": interval_steps / elapsed,
-                  "timer/data_seconds_per_step": data_seconds / interval_steps,
-                  "timer/data_fraction": data_seconds / elapsed}
-        for index, run in enumerate(runs):
-          values = {f"train/{name}": float(value[index] if vmapped else value)
-                    for name, value in host_metrics.items()}
-          values.update(draws.data_metrics[index])
-          values.update(timers)
-          last_metrics[index] = values
-          if run.writer is not None:
-            run.writer.write(step, values)
-        bar.set_postfix({name.split("/")[-1]: f"{value:.3g}"
-                         for name, value in last_metrics[0].items()
-                         if name in ("train/critic_loss", "train/bc_loss", "train/q_data")})
-        interval_start, interval_steps, data_seconds = time.perf_counter(), 0, 0.0
-      if save_now:
-        # Everything the write needs is taken now (a background write gets a copy of the state:
-        # the next dispatch donates it); the write itself overlaps the next updates.
-        seed_states = _split_seeds(state, len(runs)) if vmapped else (saver.snapshot(state),)
-        saves = [dict(workdir=run.workdir, step=step, state=seed_states[index],
-                      metadata={**metadata[index], "train_seconds": train_seconds(index)},
-                      data_state=host_shares.checkpoint_data_state(mixers[index].get_state()))
-                 for index, run in enumerate(runs)]
-        saver.submit(lambda saves=saves: _write_checkpoints(saves, max_to_keep))
-  except BaseException:
-    saver.close(reraise=False)  # keep what was being written; the error that stopped us wins
-    raise
-  else:
-    saver.close()
-  finally:
-    bar.close()
-  seed_states = _split_seeds(state, len(runs)) if vmapped else (state,)
-  return [TrainResult(state=seed_states[index],
+  with checkpoint_writer.StopRequest() as stop_request:
+    try:
+      while step < end_step:
+        # Up to the next multiple of updates_per_dispatch, which divides the log and checkpoint
+        # intervals, so every log and checkpoint step ends a dispatch.
+        stop = min(end_step, (step // per_dispatch + 1) * per_dispatch)
+        data_start = time.perf_counter()
+        draws = dispatch.draw(mixers, stop - step, placement=placement, offsets=offsets,
+                              vmapped=vmapped, mesh=mesh)
+        data_seconds += time.perf_counter() - data_start
+        with jax.transfer_guard("disallow"):  # no hidden host<->device copies in the hot loop
+          state, first_bad_step, metrics = step_fn(state, first_bad_step, device_rows,
+                                                   draws.rows_or_batches)
+        interval_steps += stop - step
+        bar.update(stop - step)
+        step = stop
+        log_now = step % phase_config.log_every == 0 or step == end_step
+        regular_save = step % phase_config.checkpoint_every == 0 or step == end_step
+        stopping = stop_request.requested and step < end_step
+        save_now = regular_save or stopping
+        if log_now or save_now:
+          _raise_if_nonfinite(first_bad_step, runs[0].workdir, saver)
+        if log_now:
+          host_metrics = jax.device_get(metrics)
+          elapsed = time.perf_counter() - interval_start  # after the sync: device time included
+          timers = {"timer/steps_per_second": interval_steps / elapsed,
+                    "timer/data_seconds_per_step": data_seconds / interval_steps,
+                    "timer/data_fraction": data_seconds / elapsed}
+          for index, run in enumerate(runs):
+            values = {f"train/{name}": float(value[index] if vmapped else value)
+                      for name, value in host_metrics.items()}
+            values.update(draws.data_metrics[index])
+            values.update(timers)
+            last_metrics[index] = values
+            if run.writer is not None:
+              run.writer.write(step, values)
+          bar.set_postfix({name.split("/")[-1]: f"{value:.3g}"
+                           for name, value in last_metrics[0].items()
+                           if name in ("train/critic_loss", "train/bc_loss", "train/q_data")})
+          interval_start, interval_steps, data_seconds = time.perf_counter(), 0, 0.0
+        if save_now:
+          # Everything the write needs is taken now; the write itself overlaps the next updates.
+          run_states = checkpoint_writer.run_states(state, len(runs), vmapped=vmapped,
+                                                    copy=saver.asynchronous)
+          saver.submit([dict(workdir=run.workdir, step=step, state=run_states[index],
+                             metadata={**metadata[index], "train_seconds": train_seconds(index)},
+                             data_state=host_shares.checkpoint_data_state(
+                                 mixers[index].get_state()))
+                        for index, run in enumerate(runs)], interim=not regular_save)
+        if stopping:
+          saver.close()
+          raise checkpoint_writer.Terminated(
+              f"stopped by SIGTERM at step {step} of {end_step}: an interim checkpoint of step "
+              f"{step} is in {', '.join(checkpoints.checkpoint_dir(run.workdir) for run in runs)}; "
+              "re-run the same command to resume from it")
+    except BaseException:
+      saver.close(reraise=False)  # keep what was being written; the error that stopped us wins
+      raise
+    else:
+      saver.close()
+    finally:
+      bar.close()
+  run_states = checkpoint_writer.run_states(state, len(runs), vmapped=vmapped, copy=False)
+  return [TrainResult(state=run_states[index],
                       step=max(start_step, end_step), metrics=last_metrics[index],
                       workdir=run.workdir, train_seconds=train_seconds(index))
           for index, run in enumerate(runs)]
-
-
-def _write_checkpoints(saves: Sequence[dict], max_to_keep: int | None) -> None:
-  """Saves one step of every run, then deletes their older checkpoints: a kill during the saves
-  leaves every run the previous step, which `resume.align_seed_runs` resumes them from."""
-  for kwargs in saves:
-    checkpoints.save(**kwargs)
-  for kwargs in saves:
-    checkpoints.prune(kwargs["workdir"], max_to_keep)
-
-
-class _Saver:
-  """Checkpoint writes in one background thread, one at a time (single host; several hosts write
-  in the loop, as orbax coordinates them). A failed write raises at the next submit or wait."""
-
-  def __init__(self, asynchronous: bool):
-    self._executor = concurrent.futures.ThreadPoolExecutor(1) if asynchronous else None
-    self._pending: concurrent.futures.Future | None = None
-
-  def snapshot(self, state):
-    """What a write may hold while training goes on: a copy for a background write (the next
-    dispatch donates `state`), the state itself for a write that finishes before it."""
-    return _copy_tree(state) if self._executor is not None else state
-
-  def submit(self, write: Callable[[], object]) -> None:
-    self.wait()
-    if self._executor is None:
-      write()
-    else:
-      self._pending = self._executor.submit(write)
-
-  def wait(self, reraise: bool = True) -> None:
-    pending, self._pending = self._pending, None
-    if pending is None:
-      return
-    try:
-      pending.result()
-    except Exception:  # pylint: disable=broad-except
-      if reraise:
-        raise
-      logging.exception("a checkpoint write failed while the run was stopping")
-
-  def close(self, reraise: bool = True) -> None:
-    """Waits for the last write, then ends the thread."""
-    try:
-      self.wait(reraise)
-    finally:
-      if self._executor is not None:
-        self._executor.shutdown()
 
 
 def run(config, workdir: str, phase: str, *, writer: MetricsWriter | None = None,

@@ -94,6 +94,15 @@ def test_retention_and_argument_errors(tmp_path, state, metadata):
   assert checkpoints.all_steps(tmp_path) == [1, 2, 3]
   checkpoints.prune(tmp_path, 2)
   assert checkpoints.all_steps(tmp_path) == [2, 3]
+  # An interim checkpoint (a run stopped off its cadence) stays the latest until a regular one
+  # follows it; then it goes, whatever max_to_keep.
+  checkpoints.save(tmp_path, state, step=4, metadata=metadata, data_state=None, interim=True)
+  checkpoints.prune(tmp_path, None)
+  assert checkpoints.all_steps(tmp_path) == [2, 3, 4] and checkpoints.interim_steps(tmp_path) == [4]
+  assert checkpoints.latest_step(tmp_path) == 4  # orbax ignores the interim list
+  checkpoints.save(tmp_path, state, step=6, metadata=metadata, data_state=None)
+  checkpoints.prune(tmp_path, None)
+  assert checkpoints.all_steps(tmp_path) == [2, 3, 6] and checkpoints.interim_steps(tmp_path) == []
   with pytest.raises(ValueError, match="step 3 already exists"):
     checkpoints.save(tmp_path, state, step=3, metadata=metadata, data_state=None)
   with pytest.raises(ValueError, match=r"metadata lacks \['vocab'\]"):

@@ -6,6 +6,7 @@ import datetime
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -15,8 +16,8 @@ import ml_collections
 import numpy as np
 import pytest
 
-from ptr_jax import (checkpoints, dispatch, metrics_writer, report, report_plots, train,
-                     training_data, workdirs)
+from ptr_jax import (checkpoint_writer, checkpoints, dispatch, metrics_writer, report,
+                     report_plots, train, training_data, workdirs)
 from ptr_jax.policy import load_policy
 from ptr_jax.training_data import TrainData, dataset_tasks, joint_vocabulary
 from ptr_jax.data import InMemoryDataset, TaskVocabulary, TransitionConfig
@@ -117,6 +118,32 @@ def test_killed_run_resumes_to_the_same_parameters(tmp_path, pretrained):
   assert resumed_data == reference_data
   # The killed and the resumed run reused the uninterrupted run's compiled dispatch.
   assert compiled._cache_size() == variants
+
+
+class SigtermAtStep(KillAtStep):
+  """A writer that sends this process SIGTERM when asked to log `step`."""
+
+  def write(self, step, metrics):
+    del metrics
+    if step == self.step:
+      os.kill(os.getpid(), signal.SIGTERM)
+
+
+def test_sigterm_stops_with_an_interim_checkpoint_and_loses_no_step(tmp_path, pretrained):
+  workdir = str(tmp_path)
+  handler = signal.getsignal(signal.SIGTERM)
+  # Signalled while step 2 is logged: the next dispatch ends at step 3, off the cadence of 2.
+  with pytest.raises(checkpoint_writer.Terminated, match="stopped by SIGTERM at step 3 of 6"):
+    train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
+                writer=SigtermAtStep(2), progress=False)
+  assert signal.getsignal(signal.SIGTERM) == handler
+  assert checkpoints.all_steps(workdir) == [2, 3] and checkpoints.interim_steps(workdir) == [3]
+  resumed = train.train(experiment_config(), workdir, data=make_data(), phase="pretrain",
+                        progress=False)
+  for mine, theirs in zip(params_of(resumed.state), params_of(pretrained.state)):
+    np.testing.assert_array_equal(mine, theirs)
+  # The interim step went once step 4 was written: selection sees the cadence's steps only.
+  assert checkpoints.all_steps(workdir) == [2, 4, 6] and checkpoints.interim_steps(workdir) == []
 
 
 def test_device_rows_gather_the_host_mixers_batches_with_exact_prior_rows():
