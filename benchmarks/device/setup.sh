@@ -22,8 +22,9 @@ python3 -c "import jax, flax, optax, orbax.checkpoint as o; print('jax', jax.__v
 date -u
 F() { grep -v "^[IW]1" "$@"; }
 # launch_run NAME SECONDS SUITE WORKDIR DATA_DIR METHODS [FLAGS...]: one launch.reproduce of the
-# simulated table's config (TABLE, default table) in the background, killed after SECONDS, its
-# output in /tmp/NAME.log; EPISODES, SEEDS, VMAP and EXTRA as table.sh describes.
+# simulated table's config (TABLE, default table) in the background, sent SIGTERM after SECONDS
+# (training writes the step it reached and stops; a later call resumes from there), its output in
+# /tmp/NAME.log; EPISODES, SEEDS, VMAP and EXTRA as table.sh describes.
 launch_run() {
   local name=$1 seconds=$2 suite=$3 workdir=$4 data=$5 methods=$6
   shift 6

@@ -9,10 +9,10 @@
 # script on a CPU. Each method's workdir comes back as
 # $OUT/<method>.tgz without checkpoints, and its log as $OUT/<method>.log.
 # The workdirs live in the git-ignored runs/device_table (runs/device_table_<SUITE> for another
-# suite), which a warm machine keeps: a later call
-# resumes a method that ran out of time from its last checkpoint, reads finished method-seeds
-# instead of training them again, and gives awbc the PTR runs it needs (run awbc in a call after
-# the one that trained ptr). The disk (64 GiB) holds about four methods' checkpoints (a CQL
+# suite), which a warm machine keeps: a later call resumes a method that ran out of time from
+# the step it reached (an interim checkpoint), reads finished method-seeds instead of training
+# them again, and gives awbc the PTR runs it needs (run awbc in a call after the one that
+# trained ptr). The disk (64 GiB) holds about four methods' checkpoints (a CQL
 # checkpoint is ~340 MiB; 3 seeds keep 12 each): once all seeds of a method have finished, its
 # checkpoints are deleted, except those of the methods in KEEP (default "ptr bc_finetune": AW-BC
 # reads PTR's, and the every-checkpoint evaluation of the selection score reads both).
