@@ -67,8 +67,9 @@ class StopRequest:
                     "(send it again to stop at once)")
 
   def __exit__(self, *exc_info) -> None:
-    if self._installed:
-      signal.signal(signal.SIGTERM, self._previous)
+    if self._installed:  # (None: a handler not set from Python, which cannot be put back)
+      signal.signal(signal.SIGTERM,
+                    signal.SIG_DFL if self._previous is None else self._previous)
       self._installed = False
 
 

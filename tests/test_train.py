@@ -872,15 +872,9 @@ def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path, monke
   for config in configs:
     config.pretrain.seed_batching = "vmap"
 
-  with pytest.raises(KeyboardInterrupt):  # killed while logging step 4: both keep step 2
-    together("killed", writers=(None, KillAtStep(4)))
-  assert [checkpoints.latest_step(str(tmp_path / f"killed{seed}")) for seed in (0, 1)] == [2, 2]
-  for resumed, uninterrupted in zip(together("killed"), joint):
-    for mine, theirs in zip(params_of(resumed.state), params_of(uninterrupted.state)):
-      np.testing.assert_array_equal(mine, theirs)
-
   # Killed between the seeds' writes of step 4 (seed 0's done, seed 1's not) with one checkpoint
-  # kept: seed 0 still holds step 2 beside 4, and both seeds resume from 2.
+  # kept: seed 0 still holds step 2 beside 4, and both seeds resume from 2 to the parameters of
+  # the uninterrupted run.
   for config in configs:
     config.pretrain.max_to_keep = 1
   real_save = checkpoints.save

@@ -23,12 +23,13 @@ date -u
 F() { grep -v "^[IW]1" "$@"; }
 # launch_run NAME SECONDS SUITE WORKDIR DATA_DIR METHODS [FLAGS...]: one launch.reproduce of the
 # simulated table's config (TABLE, default table) in the background, sent SIGTERM after SECONDS
-# (training writes the step it reached and stops; a later call resumes from there), its output in
-# /tmp/NAME.log; EPISODES, SEEDS, VMAP and EXTRA as table.sh describes.
+# (training writes the step it reached and stops; a later call resumes from there) and killed 10 s
+# later if still running (a compile outlasts it), its output in /tmp/NAME.log; EPISODES, SEEDS,
+# VMAP and EXTRA as table.sh describes.
 launch_run() {
   local name=$1 seconds=$2 suite=$3 workdir=$4 data=$5 methods=$6
   shift 6
-  timeout $seconds python3 -m launch.reproduce \
+  timeout -k 10 $seconds python3 -m launch.reproduce \
     --config=experiments/configs/ptr_sim.py:${TABLE:-table},$suite --workdir=$workdir \
     --config.data_dir=$data --config.methods=$methods --config.num_episodes=${EPISODES:-50} \
     --config.seeds="${SEEDS:-(0,1,2)}" --config.vmap_seeds=${VMAP:-True} "$@" $EXTRA \
