@@ -13,12 +13,15 @@ step it reached and raises `Terminated`, so re-running the same command loses no
 second SIGTERM stops the process at once. `checkpoints.prune` deletes an interim checkpoint once
 a regular one after it is written, so checkpoint selection never scores it.
 
+    writer = checkpoint_writer.Writer(asynchronous=True, max_to_keep=2)
     with checkpoint_writer.StopRequest() as stop:
-      writer = checkpoint_writer.Writer(asynchronous=True, max_to_keep=2)
-      ...
-      writer.submit([dict(workdir=..., step=..., state=..., metadata=..., data_state=...)],
-                    interim=stop.requested)
-      writer.close()
+      ...  # after each dispatch, at a checkpoint step or once stop.requested:
+      states = checkpoint_writer.run_states(state, 1, vmapped=False, copy=writer.asynchronous)
+      writer.submit([dict(workdir=..., step=step, state=states[0], metadata=..., data_state=...)],
+                    interim=step % checkpoint_every != 0)  # off the cadence: stopped by SIGTERM
+      if stop.requested:
+        writer.close()
+        raise checkpoint_writer.Terminated(...)
 """
 
 from __future__ import annotations
