@@ -381,6 +381,8 @@ def test_experiment_configs_switch_methods_and_set_the_paper_hyperparameters():
       assert full.data.image_size == image_size
       if module is ptr_sim:  # the CPU scales train on 64 x 64 frames
         assert smoke.data.image_size == 64
+        # At 128 x 128 seeds trained together run 2.4x faster written out than vmapped.
+        assert full.pretrain.seed_batching == full.finetune.seed_batching == "unroll"
       if full.agent.kind == "cql" or method == "awbc":  # AW-BC's frozen critic is PTR's
         critic_agent = full.agent if full.agent.kind == "cql" else full.agent.awbc.agent
         assert (critic_agent.cql.alpha, critic_agent.discount) == (alpha, discount)

@@ -1,8 +1,10 @@
-# After setup.sh, in one device call: the image-BC calibration of the single pick-and-place
-# (issue 45, docs/simulator.md) at the table's scale: BC target-only from 100 demos (pick_place)
-# and from 10 (pick_place_10), the two suites' processes at the same time on the card, each with
-# its SEEDS as one seed-vmapped update. Only the target datasets are generated (sim_data.sh with
-# DATASETS=target: target-only BC reads no prior; a warm machine's copy is reused). STEPS
+# After setup.sh, in one device call: the image-BC calibration (issue 45, docs/simulator.md) at
+# the table's scale: by default BC target-only from 100 demos (pick_place) and from 10
+# (pick_place_10), the suites' processes at the same time on the card, each with its SEEDS
+# trained together. METHOD (default bc_target_only) runs another BC method, e.g.
+# METHOD=bc_finetune SUITES="bin_sort_held_out bin_sort_apart" STEPS=5000+2500 for the bin-sort's
+# candidates. For target-only BC only the target datasets are generated (sim_data.sh with
+# DATASETS=target: it reads no prior; a warm machine's copy is reused). STEPS
 # (default 4000+1000: a single-phase method trains for the sum), BUDGET (seconds for the whole
 # call from here, default 540), EXTRA (more --config flags for both).
 # Each suite's workdir comes back as $OUT/<suite>.tgz without checkpoints, its log as
@@ -16,9 +18,10 @@
 # a call ends in training; a second call at once (the warm machine keeps runs/) resumes from the
 # last checkpoint, selects and evaluates (130 s). SIZE=smoke with TABLE=table,smoke checks the
 # script on a CPU. Evaluation
-# results are in <suite>/bc_target_only/seed_*/pretrain/eval.json.
+# results are in <suite>/<METHOD>/seed_*/<last phase>/eval.json.
 START=$SECONDS
-DATASETS=target
+METHOD=${METHOD:-bc_target_only}
+[ $METHOD = bc_target_only ] && DATASETS=target
 for S in ${SUITES:-pick_place pick_place_10}; do
   SUITE=$S
   source benchmarks/device/sim_data.sh
@@ -28,9 +31,10 @@ LEFT=$(( ${BUDGET:-540} - (SECONDS - START) ))
 STEPS=${STEPS:-4000+1000}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
 for S in ${SUITES:-pick_place pick_place_10}; do
-  launch_run $S $LEFT $S $PWD/runs/calibrate$PX/$S $PWD/runs/device_sim_data_$S$PX bc_target_only \
+  launch_run $S $LEFT $S $PWD/runs/calibrate$PX/$S \
+    $PWD/runs/device_sim_data$([ $S = bin_sort ] || echo _$S)$PX $METHOD \
     --config.pretrain_steps=${STEPS%+*} --config.finetune_steps=${STEPS#*+} \
-    --config.runs.bc_target_only.data.image_size=${IMAGE_SIZE:-128}
+    --config.runs.$METHOD.data.image_size=${IMAGE_SIZE:-128}
 done
 wait
 date -u

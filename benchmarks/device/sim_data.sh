@@ -11,10 +11,21 @@ D=$PWD/runs/device_sim_data$([ $SUITE = bin_sort ] || echo _$SUITE)$PX
 read -r PRIOR TARGET <<< "$(python3 -c "from experiments.configs.ptr_sim import SUITE_DATASETS \
 as S; print(*S['$SUITE'])")"
 SUFFIX=$([ $SIZE = full ] || echo _$SIZE)
-NEEDED="$D/heldout/$TARGET$SUFFIX.npz $([ "$DATASETS" = target ] || echo $D/$PRIOR$SUFFIX.npz)"
-if ! ls $NEEDED > /dev/null 2>&1; then  # a target-only copy gets its prior when one is needed
+# A dataset's name fixes its content, so another suite's copy of the same prior or target (same
+# size and image size) is linked instead of generated again; what is still missing is generated.
+mkdir -p $D/heldout
+for F_ in $PRIOR$SUFFIX.npz $TARGET$SUFFIX.npz heldout/$TARGET$SUFFIX.npz; do
+  COPY=$(ls runs/device_sim_data*$PX/$F_ 2> /dev/null | head -1)
+  [ -e $D/$F_ ] || [ -z "$COPY" ] || ln $COPY $D/$F_
+done
+MISSING=""
+[ "$DATASETS" = target ] || [ -e $D/$PRIOR$SUFFIX.npz ] || MISSING=prior
+[ -e $D/$TARGET$SUFFIX.npz ] || MISSING=${MISSING:+$MISSING,}target
+if [ -n "$MISSING" ]; then
   python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --out_dir=$D --workers=16 \
-    --image_size=${IMAGE_SIZE:-128} ${DATASETS:+--datasets=$DATASETS} 2>&1 | grep '^{'
+    --image_size=${IMAGE_SIZE:-128} --datasets=$MISSING 2>&1 | grep '^{'
+fi
+if [ ! -e $D/heldout/$TARGET$SUFFIX.npz ]; then
   python3 -m launch.generate_data --suite=$SUITE --size=$SIZE --datasets=target --seed=1 \
     --image_size=${IMAGE_SIZE:-128} --out_dir=$D/heldout --workers=16 2>&1 | grep '^{'
 fi

@@ -1,7 +1,7 @@
 # After setup.sh, in one device call: generate the data of SUITE (default bin_sort; e.g.
 # bin_sort_100), then train, select and evaluate the table methods in METHODS (default ptr) for
 # SEEDS, one process per method running at the same time on the card, each with its seeds as one
-# seed-vmapped update (VMAP=True).
+# update (VMAP=True; the config's seed_batching says how).
 # BUDGET: seconds for the whole call from here (default 480), the data generation included: the
 # training processes get what the generation leaves, so that the archives below still come back.
 # EXTRA: more --config flags for every process (with TABLE_DIR, another folder than

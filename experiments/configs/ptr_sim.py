@@ -5,7 +5,8 @@ table (every method x `seeds`, for launch.reproduce). method: one of `methods.ME
 ptr); suite (`envs.suites`, scene version 4): bin_sort (default: the paper's two-object sort
 from 5 target demos), bin_sort_100 (100 target demos instead of 5), pick_place and
 pick_place_10 (a single pick-and-place from 100 or 10 demos in the held-out domain, the scene's
-learnability check).
+learnability check), and the bin-sort's calibration candidates bin_sort_held_out (its target in
+the held-out domain) and bin_sort_apart (a prior whose sorts hold neither target object).
 
 PTR and the CQL methods are not to be compared on scene version 4 until BC's calibration holds
 (issue 45; docs/simulator.md).
@@ -55,6 +56,8 @@ from ptr_jax.agents import configs as agent_configs
 SUITE_DATASETS = {
     "bin_sort": ("ptr_sim_v4_prior", "ptr_sim_v4_bin_sort_target"),
     "bin_sort_100": ("ptr_sim_v4_prior", "ptr_sim_v4_bin_sort_100_target"),
+    "bin_sort_held_out": ("ptr_sim_v4_prior", "ptr_sim_v4_bin_sort_held_out_target"),
+    "bin_sort_apart": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_bin_sort_target"),
     "pick_place": ("ptr_sim_v4_prior", "ptr_sim_v4_pick_place_target"),
     "pick_place_10": ("ptr_sim_v4_prior", "ptr_sim_v4_pick_place_10_target"),
 }
@@ -77,13 +80,10 @@ def cql_agent(smoke: bool) -> ml_collections.ConfigDict:
   return methods.make_tiny(agent) if smoke else agent
 
 
-# Full scale: one method-seed (generation, both phases, selection, 50-100 evaluation episodes) in
-# one 10-minute GPU command. Calibrated on an H200 (2026-12-14), where the CQL step of this config
-# ran at ~20 steps/s in each of 3 PTR processes sharing the card (~60 steps/s together, with the
-# independent critic encoders used then): 18k steps take ~5 min at 60 steps/s, which leaves
-# ~3 min for compiling, data, selection and evaluation. Measured on an H200 (2026-12-19, 3 seeds
-# vmapped per process, four method processes sharing the card): PTR 12-16 steps/s per process,
-# so these step counts take several 10-minute calls (benchmarks/device/table.sh resumes them).
+# Full scale. The CQL update of 3 seeds trained together at 128x128 (seed_batching unroll)
+# runs at 30.5 steps/s in bf16 on an H200 (one seed: 88.3 bf16, 56.9 fp32; BENCHMARKS.md), so
+# one method's 12,000 + 6,000 steps take ~10 minutes of the card in bf16 and more in fp32, the
+# table's: several 10-minute calls, which benchmarks/device/table.sh resumes.
 FULL_PRETRAIN_STEPS = 12_000
 FULL_FINETUNE_STEPS = 6_000
 FINETUNE_CHECKPOINTS = 10  # fine-tuning checkpoints scored for selection (full scale)
@@ -131,6 +131,10 @@ def method_config(method: str, suite: str, smoke: bool, data_dir="runs/sim_data"
   else:
     config = methods.experiment_config(method, cql_agent=agent, architecture=ARCHITECTURE,
                                        batch_size=64, tau=0.9, log_every=200, **schedule)
+    # Seeds trained together (--config.vmap_seeds=True) run written out one after another in
+    # the jitted step: at 128x128 the vmapped seeds' grouped convolutions run 2.4x slower
+    # (a 3-seed CQL update, bf16, one H200: 30.5 against 12.5 steps/s; BENCHMARKS.md).
+    config.pretrain.seed_batching = config.finetune.seed_batching = "unroll"
   if smoke:
     methods.shrink_bc_policy(config, agent.policy.hidden_dims)
 
@@ -176,8 +180,9 @@ def table_config(suite: str, smoke: bool, quickstart: bool = False) -> ml_collec
   table.suite = suite
   table.methods = ("ptr", "bc_finetune") if quickstart else ()  # () = every method
   table.seeds = (0,) if smoke else (0, 1, 2)
-  # Train each method's seeds as one seed-vmapped update (on a GPU, small steps leave the card
-  # idle); the numbers equal separate runs to float rounding.
+  # Train each method's seeds together in one jitted update (on a GPU, one seed's small step
+  # leaves the card idle; the runs' seed_batching says how); the numbers equal separate runs
+  # to float rounding.
   table.vmap_seeds = False
   table.data_dir = ml_collections.FieldReference("runs/sim_data")
   table.num_episodes = ml_collections.FieldReference(

@@ -107,6 +107,19 @@ def test_no_prior_scene_holds_the_target_pair():
   for obj in target:
     assert any(objects == {obj} for objects in prior_objects)
     assert any(obj in objects and len(objects) == 2 for objects in prior_objects)
+  # The calibration candidates: bin_sort_apart's sorts hold no target object, its singles do;
+  # bin_sort_held_out evaluates the target in a domain that its prior never shows.
+  apart = suites.get_suite("bin_sort_apart")
+  assert apart.target == suites.get_suite("bin_sort").target
+  apart_tasks = {s.task for s in apart.prior.setups}
+  assert len(apart_tasks) == 13 and apart.prior.name != suites.get_suite("bin_sort").prior.name
+  for task in apart_tasks:
+    assert len(task.objects) == 1 or not target & set(task.objects), task
+  assert all(any(t.objects == (obj,) for t in apart_tasks) for obj in target)
+  held_out = suites.get_suite("bin_sort_held_out")
+  assert held_out.target_tasks == suites.get_suite("bin_sort").target_tasks
+  assert set(held_out.target_domains) <= set(scene.HELD_OUT_DOMAINS)
+  assert not set(held_out.target_domains) & set(held_out.prior_domains)
 
 
 def test_initial_states_are_fixed_separated_and_unused_by_demos():
