@@ -47,24 +47,27 @@ def run_method_seeds(configs: Sequence, workdirs: Sequence[str], *,
   scored checkpoints evaluated after every seed's run.json is written (on a later call too,
   without training, if its record lacks them) and its run.json updated, so the
   selection-vs-success measurement can follow a table on the same checkpoints. A seed's
-  wall_seconds is its share of the joint training time (the phases' wall time over every
-  invocation that resumed them, as their checkpoints record it) plus its own selection and
-  evaluation (not counting such a later evaluation)."""
+  wall_seconds is its share of the joint training time (`train.TrainResult.train_seconds`, over
+  every invocation that resumed its phases, as their checkpoints record it) plus its own
+  selection and evaluation (not counting such a later evaluation); seeds_trained_together is
+  the most seeds that any of those invocations trained together."""
   paths = [os.path.join(workdir, RUN_FILE) for workdir in workdirs]
   todo = [index for index, path in enumerate(paths) if not os.path.exists(path)]
   if todo:
     todo_configs, todo_dirs = [configs[i] for i in todo], [workdirs[i] for i in todo]
     phases = ["pretrain"] + (["finetune"] if todo_configs[0].finetune.enabled else [])
-    train_seconds = sum(train.run_seeds(todo_configs, todo_dirs, phase, progress=progress)[0]
-                        .train_seconds for phase in phases)
-    for index in todo:
+    results = [train.run_seeds(todo_configs, todo_dirs, phase, progress=progress)
+               for phase in phases]
+    for slot, index in enumerate(todo):
       config, start = configs[index], time.perf_counter()
       selection.run(config, workdirs[index], progress=progress)
       # The selected checkpoint first, its run.json written before any every-checkpoint
       # evaluation (below): a call cut off during that curve keeps the seed's result.
       record = evaluation.run(config, workdirs[index], progress=progress, every_checkpoint=False)
-      record["wall_seconds"] = train_seconds / len(todo) + time.perf_counter() - start
-      record["seeds_trained_together"] = len(todo)
+      runs = [phase_results[slot] for phase_results in results]
+      record["wall_seconds"] = (sum(run.train_seconds for run in runs)
+                                + time.perf_counter() - start)
+      record["seeds_trained_together"] = max(run.seeds_trained_together for run in runs)
       record["device"] = jax.devices()[0].device_kind
       record["date"] = report.utc_today()
       record["train_steps"] = {

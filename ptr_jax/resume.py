@@ -35,6 +35,9 @@ from ptr_jax.data.mixing import MixingSchedule
 from ptr_jax.dispatch import SEED_BATCHINGS
 from ptr_jax.training_data import TrainData
 
+# A fresh phase's timing record (`initial_state`).
+FRESH_TIMING = dict(train_seconds=0.0, seeds_trained_together=1)
+
 # Phase-config keys a resumed run may change (they do not change what any step computes, but
 # for float rounding in seed_batching's case).
 RESUMABLE_KEYS = ("num_steps", "log_every", "checkpoint_every", "max_to_keep",
@@ -248,9 +251,10 @@ def align_seed_runs(workdirs) -> None:
 def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_factory,
                   init_workdir: str | None, frozen_agent: AgentState | None,
                   mesh: Mesh | None):
-  """(state, mixer, init, seconds) for a fresh or resumed run; init = {"workdir", "step"} of the
-  checkpoint fine-tuning started from (None when pre-training); seconds = the wall time that the
-  resumed checkpoint records for its phase (0 for a fresh one). The state is on the first local
+  """(state, mixer, init, timing) for a fresh or resumed run; init = {"workdir", "step"} of the
+  checkpoint fine-tuning started from (None when pre-training); timing = {"train_seconds",
+  "seeds_trained_together"} as the resumed checkpoint records them for its phase (0 and 1 for a
+  fresh one; `train.TrainResult` says what they mean). The state is on the first local
   device, or replicated over `mesh` when one is given. The rows of <workdir>/metrics.jsonl past
   the step the phase starts from are dropped (the resumed run logs them again)."""
   agent_config = config.agent
@@ -289,7 +293,9 @@ def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_facto
       mixer.set_state(host_state)
     logging.info("resuming %s from step %d in %s", phase, metadata["step"], workdir)
     metrics_writer.drop_rows_after(metrics_path, int(metadata["step"]))
-    return state, mixer, init, float(metadata.get("train_seconds", 0.0))
+    return state, mixer, init, dict(
+        train_seconds=float(metadata.get("train_seconds", 0.0)),
+        seeds_trained_together=int(metadata.get("seeds_trained_together", 1)))
   if phase == "finetune":
     if init_workdir is None:
       raise ValueError("phase 'finetune' needs init_workdir: the pre-training run to continue")
@@ -312,7 +318,7 @@ def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_facto
     mixer.step = init["step"]  # the schedule counts global steps: tau applies from here on
     logging.info("fine-tuning from step %d of %s", init["step"], init_workdir)
     metrics_writer.drop_rows_after(metrics_path, init["step"])
-    return state, mixer, init, 0.0
+    return state, mixer, init, FRESH_TIMING
   metrics_writer.drop_rows_after(metrics_path, 0)
   agent = get_agent(agent_config.kind)
   batch = checkpoints.example_batch(agent_config, vocab_size=data.vocab.size,
@@ -321,7 +327,7 @@ def initial_state(config, workdir: str, phase: str, data: TrainData, mixer_facto
   extra = (frozen_agent,) if agent_config.kind == "bc" and agent_config.awbc.enabled else ()
   state = agent.create(agent_config, rng, batch, *extra)
   if mesh is not None:
-    return parallel.put_state(state, mesh), mixer_factory(0), None, 0.0
+    return parallel.put_state(state, mesh), mixer_factory(0), None, FRESH_TIMING
   # Committed to the device a restore places it on, so fresh and resumed runs share one
   # compiled update (jit keys its cache on whether arguments are committed).
-  return jax.device_put(state, jax.local_devices()[0]), mixer_factory(0), None, 0.0
+  return jax.device_put(state, jax.local_devices()[0]), mixer_factory(0), None, FRESH_TIMING

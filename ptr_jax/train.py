@@ -90,15 +90,17 @@ class NonFiniteMetricsError(FloatingPointError):
 @dataclasses.dataclass
 class TrainResult:
   """state: the final AgentState; step: its step; metrics: the last logged metrics (host
-  floats); workdir: where the checkpoints are; train_seconds: the phase's wall time so far, over
-  every invocation that resumed it (each adds its time up to its last checkpoint; runs trained
-  together as seeds share one clock)."""
+  floats); workdir: where the checkpoints are; train_seconds: this run's share of the phase's
+  wall time so far, over every invocation that resumed it (each adds its time up to its last
+  checkpoint, divided by the number of runs it trained together as seeds);
+  seeds_trained_together: the most runs any of those invocations trained together."""
 
   state: AgentState
   step: int
   metrics: dict[str, float]
   workdir: str
   train_seconds: float = 0.0
+  seeds_trained_together: int = 1
 
 
 def _raise_if_nonfinite(first_bad_step: dict, workdir: str,
@@ -211,12 +213,16 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
     return make
 
   clock_start = time.perf_counter()
-  states, mixers, inits, seconds_before = zip(*[
+  states, mixers, inits, timings = zip(*[
       resume.initial_state(run.config, run.workdir, phase, run.data, mixer_factory(run.data),
                            run.init_workdir, run.frozen_agent, mesh) for run in runs])
 
-  def train_seconds(index: int) -> float:  # the phase's wall time, earlier invocations included
-    return seconds_before[index] + time.perf_counter() - clock_start
+  def train_seconds(index: int) -> float:  # run index's share, earlier invocations included
+    return timings[index]["train_seconds"] + (time.perf_counter() - clock_start) / len(runs)
+
+  def together(index: int) -> int:  # this invocation counts only if it trains
+    return max(timings[index]["seeds_trained_together"],
+               len(runs) if start_step < end_step else 1)
 
   start_steps = {int(jax.device_get(state.step)) for state in states}
   if len(start_steps) > 1:
@@ -297,7 +303,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
           run_states = checkpoint_writer.run_states(state, len(runs), vmapped=vmapped,
                                                     copy=saver.asynchronous)
           saver.submit([dict(workdir=run.workdir, step=step, state=run_states[index],
-                             metadata={**metadata[index], "train_seconds": train_seconds(index)},
+                             metadata={**metadata[index], "train_seconds": train_seconds(index),
+                                       "seeds_trained_together": together(index)},
                              data_state=host_shares.checkpoint_data_state(
                                  mixers[index].get_state()))
                         for index, run in enumerate(runs)], interim=not regular_save)
@@ -317,7 +324,8 @@ def train_seeds(runs: Sequence[SeedRun], *, phase: str = "pretrain",
   run_states = checkpoint_writer.run_states(state, len(runs), vmapped=vmapped, copy=False)
   return [TrainResult(state=run_states[index],
                       step=max(start_step, end_step), metrics=last_metrics[index],
-                      workdir=run.workdir, train_seconds=train_seconds(index))
+                      workdir=run.workdir, train_seconds=train_seconds(index),
+                      seeds_trained_together=together(index))
           for index, run in enumerate(runs)]
 
 

@@ -931,10 +931,11 @@ def test_a_method_trains_its_seeds_together(tmp_path, monkeypatch):
              for record in records)  # the UTC date the run finished
   for workdir in workdirs:
     assert checkpoints.all_steps(os.path.join(workdir, "finetune")) == [6, 8]
-  # Finished seeds are read back, not retrained.
+  # Finished seeds are read back, not retrained; a seed finished alone later (its training
+  # done, run.json lost) still records the two seeds that its checkpoints were trained with.
   os.remove(os.path.join(workdirs[1], reproduce.RUN_FILE))
   again = reproduce.run_method_seeds(configs, workdirs, progress=False)
-  assert again[0] == records[0] and again[1]["seeds_trained_together"] == 1
+  assert again[0] == records[0] and again[1]["seeds_trained_together"] == 2
   # Asking for every checkpoint's evaluation later adds it to the finished records; the rest
   # of each record (training steps, device, wall time, the selected checkpoint's success) stays.
   for config in configs:
