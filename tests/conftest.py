@@ -105,3 +105,48 @@ def truncate_arrays(checkpoint: str) -> None:
 @pytest.fixture(scope="session")
 def batch():
   return random_batch()
+
+
+# Seconds each test module takes in one process on 2 cores (`-n 0`, 2026-12-24). Under xdist
+# (`make test`: 2 workers) the modules run longest first, whole, each on the worker that frees up
+# first (longest-processing-time scheduling): both workers finish within seconds of each other.
+# With work stealing, one idled for a minute or more while the other ran the long module it had
+# started last, and a module split between the workers ran its module fixtures twice (test_train's
+# pre-training run, test_parallel's 4-device and 2-host subprocesses). Unlisted modules go last.
+MODULE_SECONDS = {
+    "tests/test_train.py": 185, "tests/test_agents.py": 110, "tests/test_parallel.py": 71,
+    "tests/test_faults.py": 49, "tests/data/test_pipeline.py": 41,
+    "tests/data/test_end_to_end_rlds.py": 32, "tests/test_networks.py": 30,
+    "tests/envs/test_mjx.py": 29, "tests/test_selection.py": 28, "tests/test_benchmarks.py": 27,
+    "tests/test_probes.py": 15, "tests/envs/test_generation.py": 14,
+    "tests/test_checkpoints.py": 14, "tests/data/test_index.py": 11,
+    "tests/data/test_validate.py": 10, "tests/envs/test_demonstrators.py": 9,
+    "tests/test_notebook.py": 8, "tests/test_augment.py": 7, "tests/data/test_plan.py": 6,
+    "tests/envs/test_evaluation.py": 6, "tests/data/test_integrity.py": 3,
+}
+
+
+def _module(item) -> str:
+  return item.nodeid.split("::")[0]
+
+
+def pytest_collection_modifyitems(config, items):
+  """In an xdist worker: the modules in MODULE_SECONDS' order, each one's tests in theirs. (One
+  process keeps the collection's order.)"""
+  if not hasattr(config, "workerinput"):
+    return
+  first = {}
+  for index, item in enumerate(items):
+    first.setdefault(_module(item), index)
+  items.sort(key=lambda item: (-MODULE_SECONDS.get(_module(item), 0), first[_module(item)]))
+
+
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook
+def pytest_xdist_make_scheduler(config, log):
+  """`--dist worksteal` (`make test`'s) and `--dist loadscope`: whole modules per worker, in the
+  collection's order above (see MODULE_SECONDS)."""
+  if config.getvalue("dist") not in ("worksteal", "loadscope"):
+    return None
+  from xdist.scheduler import LoadScopeScheduling
+  config.option.loadscopereorder = False  # keep that order, not one by the modules' test counts
+  return LoadScopeScheduling(config, log)
