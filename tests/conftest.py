@@ -2,6 +2,7 @@
 
 import functools
 import os
+import pathlib
 
 # XLA's CPU compiles dominate this suite (tiny networks, short runs): LLVM optimisation level 0
 # cuts them by about a third and the whole suite from 12 to 8 minutes on 2 cores (2026-12-19).
@@ -20,6 +21,18 @@ from ptr_jax.types import Batch
 
 IMAGE_SIZE = 16
 NUM_TASKS = 3
+
+
+def pytest_configure(config):
+  """In an xdist worker: XLA's executables go to a persistent compilation cache of this run
+  (beside the workers' base temporary folders, removed with them), so that a program both
+  workers build (the tiny agent's update, a training dispatch) compiles once. Set in the
+  worker's jax config, not in the environment: the subprocess tests (the 4-device and 2-host
+  workers, which count their compilations) compile on their own."""
+  if hasattr(config, "workerinput") and config.option.basetemp:
+    cache = pathlib.Path(config.option.basetemp).parent / "xla_compilation_cache"
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def tiny_encoder(config, architecture: str = "small_conv"):
