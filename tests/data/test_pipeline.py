@@ -171,6 +171,9 @@ def test_streamed_prior_trains_and_resumes_from_the_bridge_config(bridge_data_di
                      stream_prior=True, stored_image_size=IMAGE_SIZE,
                      image_size=conftest.IMAGE_SIZE, shuffle_buffer=64, num_threads=2)
   config.data.target_filter = dict(scenes=("toykitchen6",), tasks=("put the spoon in the pot",))
+  # 2 prior tasks + 6 reserved slots: the task one-hot of test_end_to_end_rlds's run (8 wide),
+  # whose host-placement dispatch (same agent, batch and frames) this run then reuses, compiled.
+  config.data.num_placeholders = 6
   for phase_config in (config.pretrain, config.finetune):
     phase_config.update(num_steps=2, batch_size=8, log_every=1, checkpoint_every=1)
   workdir = str(tmp_path / "run")
