@@ -848,7 +848,8 @@ def test_report_rollouts_show_each_methods_first_seed_from_the_collected_gifs(tm
   assert report_plots.plot_rollouts(str(tmp_path), records[3:]) is None
 
 
-def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path, monkeypatch):
+def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path, monkeypatch,
+                                                                 pretrained):
   configs = [experiment_config() for _ in range(2)]
   configs[1].seed = 1
 
@@ -858,8 +859,9 @@ def test_seed_vmapped_training_matches_separate_runs_and_resumes(tmp_path, monke
                           else None) for config, writer in zip(configs, writers)]
     return train.train_seeds(runs, phase=phase, progress=False)
 
-  alone = [train.train(config, str(tmp_path / f"alone{config.seed}"), data=make_data(config.seed),
-                       progress=False) for config in configs]
+  # Seed 0 alone is the module's uninterrupted run (experiment_config() on make_data(0)).
+  alone = [pretrained, train.train(configs[1], str(tmp_path / "alone1"), data=make_data(1),
+                                   progress=False)]
   joint = together("together")
   for one, other in zip(alone, joint):
     for mine, theirs in zip(params_of(one.state), params_of(other.state)):
