@@ -80,9 +80,10 @@ def test_update_step_counts_flops_in_a_cpu_child_process_as_in_process():
     return update_step.lowered_flops(step.lower(state, batch))
 
   fewer = ["cql.num_sampled_actions=2"]
-  assert 0 < in_process(fewer) != pytest.approx(in_process([]))
+  fewer_flops = in_process(fewer)  # a count of the lowered program: the same every time
+  assert 0 < fewer_flops != pytest.approx(in_process([]))
   child = update_step.start_cpu_count("tiny", 1, fewer)
-  assert update_step.finish_cpu_count(*child) == pytest.approx(in_process(fewer))
+  assert update_step.finish_cpu_count(*child) == pytest.approx(fewer_flops)
   with pytest.raises(RuntimeError, match="CPU FLOP count failed"):
     update_step.finish_cpu_count(*update_step.start_cpu_count("no_such_setting", 1, []))
 
