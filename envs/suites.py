@@ -3,7 +3,8 @@ target dataset per suite, never overlapping.
 
   bin_sort       the paper's simulated experiment (App. A.2): two objects, one into each bin in
                  one episode; 5 target demos of "put the red cube in the left bin and the blue
-                 cylinder in the right bin" in simkitchen1.
+                 cylinder in the right bin" in simkitchen1 (calibrated: BC finetune 20%, BC
+                 target-only 5%, docs/simulator.md measurement 19).
   bin_sort_100   the same target task with 100 demos (its own dataset): the reference above the
                  paper's regime, for calibrating the benchmark.
   pick_place     a single pick-and-place ("put the red cube in the left bin") in the held-out
@@ -11,17 +12,12 @@ target dataset per suite, never overlapping.
                  100 demos must succeed in >= 80% of episodes).
   pick_place_10  the same task from 10 demos (its own dataset; BC: 10-50%).
 
-Two candidates for the bin-sort's calibration (docs/simulator.md, measurement 18: on 128 x 128
-frames BC finetune succeeds in 41% from the prior below, above the 3-20% the benchmark asks for):
-  bin_sort_held_out  the same target task, its 5 demos and evaluation in the held-out domain
-                     simkitchen7 (a scene never pre-trained on), from the same prior.
-  bin_sort_apart     the same target demos, from a prior whose three two-object sorts hold
-                     neither target object (the pair's objects appear in single sorts only).
-
 The prior, as the paper's: 13 tasks in the six training domains, 252 demonstrations each (42 per
 domain): every object into either bin (10 single-object sorts, each scene holding one distractor
-besides the task's object) and three two-object sorts. No prior scene ever holds the target pair
-(tested), so the target's compound behaviour is never demonstrated; each of its objects is.
+besides the task's object) and three two-object sorts of the three other objects. No prior scene
+ever holds the target pair (tested), so the target's compound behaviour is never demonstrated;
+each of its objects is, alone. (A prior whose sorts held one target object each put BC finetune
+at 41%, above the benchmark's 3-20%: measurement 18.)
 
 Task names are instruction strings ("put the red cube in the left bin"). Datasets with the same
 name are identical (the demonstrations' seeds derive from the dataset name), so suites that share
@@ -44,10 +40,8 @@ BIN_SORT_MAX_STEPS = 100
 BINS = scene_lib.BINS
 
 TARGET_PAIR = ("red cube", "blue cylinder")            # left bin, right bin
-PRIOR_SORTS = (("green nut", "yellow block"), ("red cube", "white brick"),
-               ("white brick", "blue cylinder"))
-PRIOR_SORTS_APART = (("green nut", "yellow block"), ("white brick", "green nut"),
-                     ("yellow block", "white brick"))      # bin_sort_apart's: no target object
+PRIOR_SORTS = (("green nut", "yellow block"), ("white brick", "green nut"),
+               ("yellow block", "white brick"))      # no target object
 PRIOR_DEMOS_PER_SETUP = 42      # x 6 training domains = 252 per task
 TARGET_DOMAIN = "simkitchen1"
 PICK_PLACE_TASK = tasks_lib.pick_place("red cube", "left bin")
@@ -143,16 +137,16 @@ def _distractor(task: tasks_lib.Task, domain: str, salt: str) -> tuple[str, ...]
   return (allowed[tasks_lib.stable_seed(salt, task.instruction, domain) % len(allowed)],)
 
 
-def prior_tasks(sorts=PRIOR_SORTS) -> list[tasks_lib.Task]:
+def prior_tasks() -> list[tasks_lib.Task]:
   """The 13 pre-training tasks: every object into either bin, then the two-object sorts."""
   singles = [tasks_lib.pick_place(obj, container)
              for obj in scene_lib.OBJECTS for container in BINS]
-  return singles + [tasks_lib.bin_sort(*pair) for pair in sorts]
+  return singles + [tasks_lib.bin_sort(*pair) for pair in PRIOR_SORTS]
 
 
-def _prior(name: str, sorts=PRIOR_SORTS) -> DatasetSpec:
+def _prior(name: str) -> DatasetSpec:
   setups = []
-  for task in prior_tasks(sorts):
+  for task in prior_tasks():
     for domain in scene_lib.TRAIN_DOMAINS:
       distractors = _distractor(task, domain, name) if task.kind == "pick_place" else ()
       setups.append(tasks_lib.TaskSetup(task, domain, distractors))
@@ -168,17 +162,14 @@ def _target(name: str, task: tasks_lib.Task, domain: str, demos: int) -> Dataset
 
 def _build_suites() -> dict[str, Suite]:
   version = f"ptr_sim_v{scene_lib.SCENE_VERSION}"
-  prior = _prior(f"{version}_prior")
+  # The name seeds the demonstrations: "_apart" (the target objects are sorted apart from each
+  # other and from every other object) is the prior that measurement 19 calibrated.
+  prior = _prior(f"{version}_prior_apart")
   target_task = tasks_lib.bin_sort(*TARGET_PAIR)
   bin_sort_target = _target(f"{version}_bin_sort_target", target_task, TARGET_DOMAIN, 5)
   suites = [
       Suite("bin_sort", "two objects never seen together, one into each bin in one episode",
             prior, bin_sort_target),
-      Suite("bin_sort_held_out", "bin_sort with its target in the held-out domain", prior,
-            _target(f"{version}_bin_sort_held_out_target", target_task,
-                    scene_lib.HELD_OUT_DOMAINS[0], 5)),
-      Suite("bin_sort_apart", "bin_sort from a prior whose sorts hold neither target object",
-            _prior(f"{version}_prior_apart", PRIOR_SORTS_APART), bin_sort_target),
       Suite("bin_sort_100", "bin_sort with 100 target demos instead of the paper's 5", prior,
             _target(f"{version}_bin_sort_100_target", target_task, TARGET_DOMAIN, 100)),
       Suite("pick_place", "a pre-training pick-and-place in the held-out domain, 100 demos",

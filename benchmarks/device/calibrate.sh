@@ -2,8 +2,9 @@
 # the table's scale: by default BC target-only from 100 demos (pick_place) and from 10
 # (pick_place_10), the suites' processes at the same time on the card, each with its SEEDS
 # trained together. METHOD (default bc_target_only) runs another BC method, e.g.
-# METHOD=bc_finetune SUITES="bin_sort_held_out bin_sort_apart" STEPS=5000+2500 for the bin-sort's
-# candidates. For target-only BC only the target datasets are generated (sim_data.sh with
+# METHOD=bc_finetune SUITES=bin_sort STEPS=5000+2500 for the bin-sort's calibration (two suites'
+# BC finetune, 5,000 + 2,500 steps, took two calls at once: 21.4 steps/s each on the H200,
+# 2026-12-24). For target-only BC only the target datasets are generated (sim_data.sh with
 # DATASETS=target: it reads no prior; a warm machine's copy is reused). STEPS
 # (default 4000+1000: a single-phase method trains for the sum), BUDGET (seconds for the whole
 # call from here, default 540), EXTRA (more --config flags for both).

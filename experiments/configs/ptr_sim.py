@@ -5,11 +5,8 @@ table (every method x `seeds`, for launch.reproduce). method: one of `methods.ME
 ptr); suite (`envs.suites`, scene version 4): bin_sort (default: the paper's two-object sort
 from 5 target demos), bin_sort_100 (100 target demos instead of 5), pick_place and
 pick_place_10 (a single pick-and-place from 100 or 10 demos in the held-out domain, the scene's
-learnability check), and the bin-sort's calibration candidates bin_sort_held_out (its target in
-the held-out domain) and bin_sort_apart (a prior whose sorts hold neither target object).
-
-PTR and the CQL methods are not to be compared on scene version 4 until BC's calibration holds
-(issue 45; docs/simulator.md).
+learnability check). BC's calibration (docs/simulator.md, "Calibration") holds for bin_sort and
+pick_place; pick_place_10 stays above its 10-50% (57%).
 
 Data (TF-free npz files; the held-out target demos for checkpoint selection use another seed):
 
@@ -54,12 +51,10 @@ from ptr_jax.agents import configs as agent_configs
 
 # suite -> (prior dataset, target dataset), as `envs.suites` names them (scene version 4).
 SUITE_DATASETS = {
-    "bin_sort": ("ptr_sim_v4_prior", "ptr_sim_v4_bin_sort_target"),
-    "bin_sort_100": ("ptr_sim_v4_prior", "ptr_sim_v4_bin_sort_100_target"),
-    "bin_sort_held_out": ("ptr_sim_v4_prior", "ptr_sim_v4_bin_sort_held_out_target"),
-    "bin_sort_apart": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_bin_sort_target"),
-    "pick_place": ("ptr_sim_v4_prior", "ptr_sim_v4_pick_place_target"),
-    "pick_place_10": ("ptr_sim_v4_prior", "ptr_sim_v4_pick_place_10_target"),
+    "bin_sort": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_bin_sort_target"),
+    "bin_sort_100": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_bin_sort_100_target"),
+    "pick_place": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_pick_place_target"),
+    "pick_place_10": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_pick_place_10_target"),
 }
 TARGET_TASKS_PER_SUITE = {}   # suite -> its number of target tasks, where more than one
 ARCHITECTURE = "resnet18"

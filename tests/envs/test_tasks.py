@@ -102,24 +102,16 @@ def test_no_prior_scene_holds_the_target_pair():
   for suite in suites.SUITES.values():
     for setup in suite.prior.setups:
       assert not target <= set(setup.scene.objects), setup
-  # ... while each of the pair's objects is demonstrated, alone and in a two-object sort.
-  prior_objects = [set(s.task.objects) for s in suites.get_suite("bin_sort").prior.setups]
+  # ... while each of the pair's objects is demonstrated alone, and no two-object sort holds
+  # either (a prior whose sorts held one each calibrated above the benchmark's range).
+  prior_tasks = {s.task for s in suites.get_suite("bin_sort").prior.setups}
+  assert len(prior_tasks) == 13
   for obj in target:
-    assert any(objects == {obj} for objects in prior_objects)
-    assert any(obj in objects and len(objects) == 2 for objects in prior_objects)
-  # The calibration candidates: bin_sort_apart's sorts hold no target object, its singles do;
-  # bin_sort_held_out evaluates the target in a domain that its prior never shows.
-  apart = suites.get_suite("bin_sort_apart")
-  assert apart.target == suites.get_suite("bin_sort").target
-  apart_tasks = {s.task for s in apart.prior.setups}
-  assert len(apart_tasks) == 13 and apart.prior.name != suites.get_suite("bin_sort").prior.name
-  for task in apart_tasks:
+    assert any(task.objects == (obj,) for task in prior_tasks)
+  for task in prior_tasks:
     assert len(task.objects) == 1 or not target & set(task.objects), task
-  assert all(any(t.objects == (obj,) for t in apart_tasks) for obj in target)
-  held_out = suites.get_suite("bin_sort_held_out")
-  assert held_out.target_tasks == suites.get_suite("bin_sort").target_tasks
-  assert set(held_out.target_domains) <= set(scene.HELD_OUT_DOMAINS)
-  assert not set(held_out.target_domains) & set(held_out.prior_domains)
+  # One prior serves every suite.
+  assert len({suite.prior.name for suite in suites.SUITES.values()}) == 1
 
 
 def test_initial_states_are_fixed_separated_and_unused_by_demos():
