@@ -49,13 +49,11 @@ import ml_collections
 from experiments.configs import methods
 from ptr_jax.agents import configs as agent_configs
 
-# suite -> (prior dataset, target dataset), as `envs.suites` names them (scene version 4).
-SUITE_DATASETS = {
-    "bin_sort": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_bin_sort_target"),
-    "bin_sort_100": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_bin_sort_100_target"),
-    "pick_place": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_pick_place_target"),
-    "pick_place_10": ("ptr_sim_v4_prior_apart", "ptr_sim_v4_pick_place_10_target"),
-}
+# suite -> (prior dataset, target dataset), as `envs.suites` names them (scene version 4): one
+# prior serves every suite.
+PRIOR_DATASET = "ptr_sim_v4_prior_apart"
+SUITE_DATASETS = {suite: (PRIOR_DATASET, f"ptr_sim_v4_{suite}_target")
+                  for suite in ("bin_sort", "bin_sort_100", "pick_place", "pick_place_10")}
 TARGET_TASKS_PER_SUITE = {}   # suite -> its number of target tasks, where more than one
 ARCHITECTURE = "resnet18"
 IMAGE_SIZE = 128        # the table's frames: envs.scene.DEFAULT_IMAGE_SIZE, what data is rendered at
