@@ -260,8 +260,9 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str
               "method, a line per seed, the selected checkpoint ringed):", "",
               f"![selection vs success]({selection_file})"]
   if rollouts_file:
-    lines += ["", "Rollouts (the first evaluation episode of each method's first seed; the "
-              "control step under each frame):", "", f"![rollouts]({rollouts_file})"]
+    lines += ["", "Rollouts (the first evaluation episode of each method's first seed, with how "
+              "it ended; the control step under each frame):", "",
+              f"![rollouts]({rollouts_file})"]
   lines.append("")
   path = os.path.join(workdir, REPORT_FILE)
   with open(path, "w", encoding="utf-8") as file:

@@ -202,13 +202,28 @@ def selection_panels(records: Sequence[dict]) -> dict[str, list[dict]]:
   return panels
 
 
+def gif_steps(path: str) -> tuple[np.ndarray, np.ndarray]:
+  """(frames (n, H, W, 3) uint8, the index of the frame on screen at each control step (T,)) of
+  a rollout GIF. The GIF writer merges identical consecutive frames into one of a longer duration
+  (a policy that has stopped moving), so a frame's index is not its step: every duration is a
+  multiple of one control step's, their greatest common divisor."""
+  from PIL import Image, ImageSequence  # pylint: disable=import-outside-toplevel
+  with Image.open(path) as gif:
+    frames, durations = [], []
+    for frame in ImageSequence.Iterator(gif):
+      frames.append(np.asarray(frame.convert("RGB")))
+      durations.append(int(frame.info.get("duration", 0)))
+  durations = np.asarray(durations)
+  repeats = durations // np.gcd.reduce(durations) if durations.all() else np.ones_like(durations)
+  return np.stack(frames), np.repeat(np.arange(len(frames)), repeats)
+
+
 def rollout_frames(workdir: str, records: Sequence[dict],
                    num_frames: int = ROLLOUT_FRAMES) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-  """{method: (steps, frames)}: `num_frames` evenly spaced frames (uint8, (n, H, W, 3)) of the
-  first rollout GIF of each method's lowest seed, and their control steps. A record names its
-  GIFs where they were written (maybe another machine): they are looked for under the
+  """{method: (steps, frames)}: `num_frames` frames (uint8, (n, H, W, 3)) at evenly spaced
+  control steps of the first rollout GIF of each method's lowest seed, and those steps. A record
+  names its GIFs where they were written (maybe another machine): they are looked for under the
   method-seed's directory in `workdir` first. Methods without a GIF are left out."""
-  import imageio.v3 as iio  # pylint: disable=import-outside-toplevel
   rollouts = {}
   for record in sorted(records, key=lambda record: record["seed"]):
     if record["method"] in rollouts:
@@ -222,18 +237,33 @@ def rollout_frames(workdir: str, records: Sequence[dict],
     path = local if os.path.exists(local) else videos[0]
     if not os.path.exists(path):
       continue
-    frames = iio.imread(path)[..., :3]
-    steps = np.linspace(0, len(frames) - 1, min(num_frames, len(frames))).round().astype(int)
-    rollouts[record["method"]] = (steps, frames[steps])
+    frames, frame_of_step = gif_steps(path)
+    num_steps = len(frame_of_step)
+    steps = np.linspace(0, num_steps - 1, min(num_frames, num_steps)).round().astype(int)
+    rollouts[record["method"]] = (steps, frames[frame_of_step[steps]])
   return rollouts
+
+
+def rollout_outcome(record: dict) -> str:
+  """How the episode of a method's rollout GIF (its first task's first episode) ended:
+  "solved at step N", "failed", or "" when the record has no episode records."""
+  tasks = record.get("tasks") or [{}]
+  episodes = tasks[0].get("episodes") or []
+  if not episodes:
+    return ""
+  first = episodes[0]
+  return f"solved at step {first['success_step']}" if first["success"] else "failed"
 
 
 def plot_rollouts(workdir: str, records: Sequence[dict]) -> str | None:
   """<workdir>/rollouts.png: a row of `rollout_frames` per method, labelled with the control
-  steps. None (no file) when no run wrote a GIF."""
+  steps and the episode's outcome. None (no file) when no run wrote a GIF."""
   rollouts = rollout_frames(workdir, records)
   if not rollouts:
     return None
+  outcomes = {}
+  for record in sorted(records, key=lambda record: record["seed"]):
+    outcomes.setdefault(record["method"], rollout_outcome(record))
   width = max(frames.shape[0] for _, frames in rollouts.values())
   figure = Figure(figsize=(1.0 + 0.9 * width, 0.25 + 0.95 * len(rollouts)),
                   constrained_layout=True)
@@ -245,7 +275,8 @@ def plot_rollouts(workdir: str, records: Sequence[dict]) -> str | None:
     ax.set_xticks(size * np.arange(len(steps)) + size / 2, [str(step) for step in steps],
                   fontsize=6)
     ax.set_yticks([])
-    ax.set_ylabel(method, fontsize=7, rotation=0, ha="right", va="center")
+    label = f"{method}\n{outcomes[method]}" if outcomes.get(method) else method
+    ax.set_ylabel(label, fontsize=7, rotation=0, ha="right", va="center")
   path = os.path.join(workdir, ROLLOUTS_FILE)
   figure.savefig(path, dpi=110)
   return path

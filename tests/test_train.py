@@ -824,25 +824,36 @@ def test_report_plots_training_curves_across_both_phases(tmp_path):
 
 def test_report_rollouts_show_each_methods_first_seed_from_the_collected_gifs(tmp_path):
   import imageio
-  # GIFs whose frame t is filled with the value 10 t + seed: which frames and seeds were read
-  # shows in the pixels.
-  def record(method, seed, phase):
+  # GIFs whose frame at control step t is filled with the value 10 t + seed (t capped at 15:
+  # the policy stops, and the writer merges the identical frames of steps 15-20 into one):
+  # which steps and seeds were read shows in the pixels.
+  def record(method, seed, phase, solved_at=-1):
     videos = tmp_path / method / f"seed_{seed}" / phase / "videos"
     videos.mkdir(parents=True)
-    frames = [np.full((8, 8, 3), 10 * t + seed, np.uint8) for t in range(21)]
+    frames = [np.full((8, 8, 3), 10 * min(t, 15) + seed, np.uint8) for t in range(21)]
     imageio.mimsave(videos / "task_000.gif", frames, duration=200, loop=0)
     # As written on another machine, whose paths do not exist here.
     device_path = f"/elsewhere/runs/{method}/{method}/seed_{seed}/{phase}/videos/task_000.gif"
-    return {"method": method, "seed": seed, "tasks": [{"task": "t", "video_paths": [device_path]}]}
-  records = [record("ptr", 1, "finetune"), record("ptr", 0, "finetune"),
+    episode = {"success": solved_at >= 0, "success_step": solved_at}
+    return {"method": method, "seed": seed,
+            "tasks": [{"task": "t", "video_paths": [device_path], "episodes": [episode]}]}
+  records = [record("ptr", 1, "finetune", solved_at=9), record("ptr", 0, "finetune", solved_at=12),
              record("bc_joint", 2, "pretrain"), {"method": "awbc", "seed": 0, "tasks": []}]
+  frames, frame_of_step = report_plots.gif_steps(
+      str(tmp_path / "ptr" / "seed_0" / "finetune" / "videos" / "task_000.gif"))
+  assert len(frames) == 16  # merged on write
+  np.testing.assert_array_equal(frame_of_step, np.minimum(np.arange(21), 15))
   rollouts = report_plots.rollout_frames(str(tmp_path), records, num_frames=5)
   assert list(rollouts) == ["ptr", "bc_joint"]  # awbc wrote no GIF
   steps, frames = rollouts["ptr"]
-  np.testing.assert_array_equal(steps, [0, 5, 10, 15, 20])
+  np.testing.assert_array_equal(steps, [0, 5, 10, 15, 20])  # the episode's 21 steps, not 16
   assert frames.shape == (5, 8, 8, 3)
-  np.testing.assert_array_equal(frames[:, 0, 0, 0], 10 * steps)  # seed 0, the lowest
-  np.testing.assert_array_equal(rollouts["bc_joint"][1][:, 0, 0, 0], 10 * steps + 2)
+  np.testing.assert_array_equal(frames[:, 0, 0, 0], 10 * np.minimum(steps, 15))  # seed 0
+  np.testing.assert_array_equal(rollouts["bc_joint"][1][:, 0, 0, 0],
+                                10 * np.minimum(steps, 15) + 2)
+  assert report_plots.rollout_outcome(records[1]) == "solved at step 12"
+  assert report_plots.rollout_outcome(records[2]) == "failed"
+  assert report_plots.rollout_outcome(records[3]) == ""
   path = report_plots.plot_rollouts(str(tmp_path), records)
   assert path == str(tmp_path / report_plots.ROLLOUTS_FILE) and os.path.getsize(path) > 0
   assert report_plots.plot_rollouts(str(tmp_path), records[3:]) is None
