@@ -163,6 +163,21 @@ class TrainData:
                fingerprint={role: fingerprint_source(source)
                             for role, source in sources.items() if source is not None})
 
+
+def host_data(prior: InMemoryDataset | None, target: InMemoryDataset | None, *, seed: int,
+              vocab: TaskVocabulary | None = None) -> TrainData:
+  """`TrainData.from_datasets` of this host: on several hosts (jax.process_count() > 1) its
+  samplers draw from this host's whole episodes only (`host_shares.process_share`), each on a
+  stream of its own, while the fingerprint stays the whole data's, the same on every host."""
+  data = TrainData.from_datasets(prior, target, seed=seed, vocab=vocab)
+  if jax.process_count() == 1:
+    return data
+  return dataclasses.replace(data, **{
+      role: seeded_sampler(host_shares.process_share(dataset), data.vocab, seed=seed, role=role,
+                           host=jax.process_index())
+      for role, dataset in (("prior", prior), ("target", target)) if dataset is not None})
+
+
 def _transition_config(data_config) -> TransitionConfig:
   """The action bounds data.action_normalization chooses (`data_plan.action_bounds`: the
   dataset's percentiles, or data.action_low / data.action_high, default the WidowX bounds) map
@@ -284,13 +299,7 @@ def experiment_data(config, phase: str = "pretrain", *, loaded: dict | None = No
   heldout = with_vocabulary(heldout, vocab) if heldout is not None else None
   multi_host = jax.process_count() > 1
   if not stream:
-    data = TrainData.from_datasets(prior, target, seed=config.seed, vocab=vocab)
-    if multi_host:
-      data = dataclasses.replace(data, **{
-          role: seeded_sampler(host_shares.process_share(dataset), vocab, seed=config.seed,
-                               role=role, host=jax.process_index())
-          for role, dataset in (("prior", prior), ("target", target)) if dataset is not None})
-    return data, heldout
+    return host_data(prior, target, seed=config.seed, vocab=vocab), heldout
   from ptr_jax.data import pipeline  # pylint: disable=import-outside-toplevel
   phase_config = config[phase]
   prior_rows = MixingSchedule(tau=phase_config.tau).prior_count(0, phase_config.batch_size)

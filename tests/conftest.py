@@ -127,15 +127,15 @@ def batch():
 # started last, and a module split between the workers ran its module fixtures twice (test_train's
 # pre-training run, test_parallel's 4-device and 2-host subprocesses). Unlisted modules go last.
 MODULE_SECONDS = {
-    "tests/test_train.py": 185, "tests/test_agents.py": 110, "tests/test_parallel.py": 71,
-    "tests/test_faults.py": 49, "tests/data/test_pipeline.py": 41,
+    "tests/test_train.py": 185, "tests/test_benchmarks.py": 116, "tests/test_agents.py": 110,
+    "tests/test_parallel.py": 71, "tests/test_faults.py": 49, "tests/data/test_pipeline.py": 41,
     "tests/data/test_end_to_end_rlds.py": 32, "tests/test_networks.py": 30,
-    "tests/envs/test_mjx.py": 29, "tests/test_selection.py": 28, "tests/test_benchmarks.py": 27,
-    "tests/test_probes.py": 15, "tests/envs/test_generation.py": 14,
-    "tests/test_checkpoints.py": 14, "tests/data/test_index.py": 11,
-    "tests/data/test_validate.py": 10, "tests/envs/test_demonstrators.py": 9,
-    "tests/test_notebook.py": 8, "tests/test_augment.py": 7, "tests/data/test_plan.py": 6,
-    "tests/envs/test_evaluation.py": 6, "tests/data/test_integrity.py": 3,
+    "tests/envs/test_mjx.py": 29, "tests/test_selection.py": 28, "tests/test_probes.py": 15,
+    "tests/envs/test_generation.py": 14, "tests/test_checkpoints.py": 14,
+    "tests/data/test_index.py": 11, "tests/data/test_validate.py": 10,
+    "tests/envs/test_demonstrators.py": 9, "tests/test_notebook.py": 8, "tests/test_augment.py": 7,
+    "tests/data/test_plan.py": 6, "tests/envs/test_evaluation.py": 6,
+    "tests/data/test_integrity.py": 3,
 }
 
 

@@ -1,6 +1,10 @@
 """The benchmark helpers that turn traces and flags into numbers (no timing is asserted)."""
 
+import json
+import os
 import re
+import subprocess
+import sys
 
 import ml_collections
 import pytest
@@ -143,3 +147,31 @@ def test_card_share_counts_only_the_steps_that_every_process_shared_the_card_for
   assert card_share.shared_rate(curves)["steps_per_s"] == pytest.approx(15.0)
   with pytest.raises(FileNotFoundError, match="did the process reach its finetune"):
     card_share.progress(str(tmp_path / "a"), "finetune")
+
+
+def test_scaling_times_the_loop_in_one_process_and_in_two(tmp_path):
+  # The CPU smoke run of benchmarks.scaling's loop measure: 1 and 2 forced devices in this
+  # process, then 2 devices as two jax.distributed processes of one each (the multi-host path).
+  out = tmp_path / "rows.json"
+  env = dict(os.environ, JAX_PLATFORMS="cpu",
+             XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
+                        " --xla_force_host_platform_device_count=2").strip())
+  done = subprocess.run(
+      [sys.executable, "-m", "benchmarks.scaling", "--settings=tiny", "--devices=1,2",
+       "--processes=2", "--measure=loop", "--updates_per_dispatch=1", "--loop_steps=10",
+       "--log_every=5", "--prior_steps=400", "--target_steps=80", f"--workdir={tmp_path}",
+       f"--json_out={out}"], env=env, capture_output=True, text=True, timeout=600,
+      cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  assert done.returncode == 0, done.stderr[-3000:]
+  rows = json.loads(out.read_text())
+  runs = sorted((row["devices"], row["processes"], row["phase"]) for row in rows)
+  assert runs == [(devices, processes, phase) for devices, processes in ((1, 1), (2, 1), (2, 2))
+                  for phase in ("finetune", "pretrain")]
+  for row in rows:
+    assert row["placement"] == "host"  # the processes' data path, on every row to compare
+    assert row["global_batch"] == 8 * row["devices"]
+    assert row["samples_per_s"] == pytest.approx(row["steps_per_s"] * row["global_batch"])
+    base = next(other for other in rows if (other["devices"], other["phase"]) == (1, row["phase"]))
+    assert row["efficiency"] == pytest.approx(
+        row["samples_per_s"] / (row["devices"] * base["samples_per_s"]))
+  assert "| loop | pretrain | host | 2 | 2 | 16 |" in done.stdout
