@@ -3,7 +3,7 @@ update alone and for the whole training loop, in one process or in several (mult
 
     python -m benchmarks.scaling --devices=1,2,4                # the paper's setting, both measures
     python -m benchmarks.scaling --settings=sim --devices=1,2,4  # the simulated table's learner
-    python -m benchmarks.scaling --devices=2 --processes=2 --measure=loop   # 2 processes, 1 GPU each
+    python -m benchmarks.scaling --devices=1,2 --processes=2 --measure=loop  # + 2 processes x 1 GPU
     XLA_FLAGS=--xla_force_host_platform_device_count=4 JAX_PLATFORMS=cpu \\
         python -m benchmarks.scaling --settings=tiny --devices=1,2,4 --updates_per_dispatch=1 \\
         --loop_steps=20 --log_every=5                            # a CPU smoke run
@@ -18,10 +18,11 @@ checkpoint at the end of each phase), both phases. Efficiency = samples/s at N /
 at 1) of the same measure, phase and placement.
 
 --processes=P > 1 starts P copies of this script as one multi-host JAX run on this host
-(jax.distributed over localhost; on GPUs each process sees one card, CUDA_VISIBLE_DEVICES), which
-measure the loop on all P devices through the multi-host data path (each process feeds its share
-of every global batch, gathered on the host: device-resident data is single-host); compare it
-with the single-process row at the same device count and --placement=host.
+(jax.distributed over localhost; for N devices each process sees N / P of the first N cards,
+CUDA_VISIBLE_DEVICES), which measure the loop on those N devices through the multi-host data
+path (each process feeds its share of every global batch, gathered on the host: device-resident
+data is single-host); this process then measures the same device counts alone, with
+--placement=host too, to compare.
 
 Forced host devices on CPU share the same cores, so a CPU run checks that the script works, not
 how it scales.
@@ -146,10 +147,12 @@ def run_processes(count: int) -> list[dict]:
     probe.bind(("localhost", 0))
     port = probe.getsockname()[1]
   gpus = visible_gpus()
-  if gpus and len(gpus) < FLAGS.processes:
-    raise app.UsageError(f"--processes={FLAGS.processes} needs a GPU each; {len(gpus)} visible")
   if count % FLAGS.processes:
     raise app.UsageError(f"--devices={count} is not a multiple of --processes={FLAGS.processes}")
+  if gpus and len(gpus) < count:
+    raise app.UsageError(f"--devices={count} over {FLAGS.processes} processes: {len(gpus)} GPUs "
+                         "visible")
+  per_process = count // FLAGS.processes  # the first `count` GPUs, split in process order
   flags_out = [f"--settings={FLAGS.settings}", f"--dtype={FLAGS.dtype}", f"--devices={count}",
                "--measure=loop", f"--per_device_batch={FLAGS.per_device_batch}",
                f"--loop_steps={FLAGS.loop_steps}", f"--log_every={FLAGS.log_every}",
@@ -162,13 +165,11 @@ def run_processes(count: int) -> list[dict]:
   for index in range(FLAGS.processes):
     env = dict(os.environ)
     if gpus:
-      per_process = len(gpus) // FLAGS.processes
       env["CUDA_VISIBLE_DEVICES"] = ",".join(gpus[index * per_process:(index + 1) * per_process])
-    else:  # CPU: the count's devices split over the processes
+    else:  # CPU: forced host devices, as many per process
       kept = [flag for flag in env.get("XLA_FLAGS", "").split()
               if not flag.startswith("--xla_force_host_platform_device_count")]
-      env["XLA_FLAGS"] = " ".join(
-          kept + [f"--xla_force_host_platform_device_count={count // FLAGS.processes}"])
+      env["XLA_FLAGS"] = " ".join(kept + [f"--xla_force_host_platform_device_count={per_process}"])
     children.append(subprocess.Popen(
         [sys.executable, "-m", "benchmarks.scaling", *flags_out, f"--process_id={index}"],
         env=env, stdout=subprocess.PIPE, text=True))
