@@ -102,8 +102,8 @@ def measure_update(name: str, num_devices: int, per_device_batch: int) -> list[d
   if not np.isfinite(float(metrics["critic_loss"])):
     raise FloatingPointError(f"{num_devices} devices: non-finite critic loss")
   seconds = statistics.median(times)
-  return [dict(measure="update", phase="", placement="device", steps_per_s=1.0 / seconds, ms_per_step=1e3 * seconds,
-               spread_ms=1e3 * (max(times) - min(times)))]
+  return [dict(measure="update", phase="", placement="device", steps_per_s=1.0 / seconds,
+               ms_per_step=1e3 * seconds, spread_ms=1e3 * (max(times) - min(times)))]
 
 
 def measure_loop(name: str, num_devices: int, per_device_batch: int, mesh: dict) -> list[dict]:
