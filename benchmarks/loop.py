@@ -16,6 +16,7 @@ import os
 import statistics
 import time
 
+import jax
 import ml_collections
 import numpy as np
 
@@ -97,7 +98,6 @@ def time_phases(configs, prior, target, vocab, root: str):
   phases in `root`/seed_<seed>/<phase>; yields per phase (phase, median steps/s, first interval
   seconds, every interval's steps/s, the phase's seconds). The metrics are written on process 0
   only (on several hosts every process trains, one writes)."""
-  import jax  # pylint: disable=import-outside-toplevel
   log_every = configs[0].pretrain.log_every
   for phase in ("pretrain", "finetune"):
     runs = []

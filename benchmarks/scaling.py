@@ -106,11 +106,11 @@ def measure_update(name: str, num_devices: int, per_device_batch: int) -> list[d
                ms_per_step=1e3 * seconds, spread_ms=1e3 * (max(times) - min(times)))]
 
 
-def measure_loop(name: str, num_devices: int, per_device_batch: int, mesh: dict) -> list[dict]:
-  """Both phases of the training loop on `num_devices` devices: one row per phase (on several
-  processes, process 0's; the others return none)."""
-  prior, target, vocab = loop.random_datasets(SETTINGS[name][1], FLAGS.prior_steps,
-                                              FLAGS.target_steps)
+def measure_loop(name: str, num_devices: int, per_device_batch: int, mesh: dict,
+                 datasets) -> list[dict]:
+  """Both phases of the training loop on `num_devices` devices over `datasets` (prior, target,
+  vocab: `loop.random_datasets`): one row per phase (on several processes, process 0's; the
+  others return none)."""
   root = os.path.join(FLAGS.workdir or tempfile.mkdtemp(prefix="scaling_"),
                       f"{num_devices}_devices_{jax.process_count()}_processes")
   placement = FLAGS.placement or ("host" if FLAGS.processes > 1 else "device")
@@ -119,8 +119,7 @@ def measure_loop(name: str, num_devices: int, per_device_batch: int, mesh: dict)
                            updates_per_dispatch=FLAGS.updates_per_dispatch, placement=placement,
                            batch_size=per_device_batch * num_devices, mesh=mesh)
   rows = []
-  for phase, rate, first_interval, _, seconds in loop.time_phases([config], prior, target, vocab,
-                                                                  root):
+  for phase, rate, first_interval, _, seconds in loop.time_phases([config], *datasets, root):
     if rate is not None:
       rows.append(dict(measure="loop", phase=phase, placement=placement, steps_per_s=rate,
                        ms_per_step=1e3 / rate, first_interval_seconds=first_interval,
@@ -153,13 +152,9 @@ def run_processes(count: int) -> list[dict]:
     raise app.UsageError(f"--devices={count} over {FLAGS.processes} processes: {len(gpus)} GPUs "
                          "visible")
   per_process = count // FLAGS.processes  # the first `count` GPUs, split in process order
-  flags_out = [f"--settings={FLAGS.settings}", f"--dtype={FLAGS.dtype}", f"--devices={count}",
-               "--measure=loop", f"--per_device_batch={FLAGS.per_device_batch}",
-               f"--loop_steps={FLAGS.loop_steps}", f"--log_every={FLAGS.log_every}",
-               f"--updates_per_dispatch={FLAGS.updates_per_dispatch}",
-               f"--prior_steps={FLAGS.prior_steps}", f"--target_steps={FLAGS.target_steps}",
-               f"--placement={FLAGS.placement}",
-               f"--coordinator=localhost:{port}", f"--processes={FLAGS.processes}",
+  # This command's flags, then what each process overrides (absl keeps a flag's last value).
+  flags_out = [*sys.argv[1:], f"--devices={count}", "--measure=loop",
+               f"--coordinator=localhost:{port}",
                f"--workdir={FLAGS.workdir or tempfile.mkdtemp(prefix='scaling_')}"]
   children = []
   for index in range(FLAGS.processes):
@@ -205,10 +200,12 @@ def main(argv):
                          "count=N)")
   print(f"devices: {jax.devices()}  jax {jax.__version__}  {name}  {per_device_batch} per "
         f"device  {jax.process_count()} process(es)", file=sys.stderr, flush=True)
+  datasets = (loop.random_datasets(SETTINGS[name][1], FLAGS.prior_steps, FLAGS.target_steps)
+              if "loop" in FLAGS.measure else None)  # once: every device count trains on them
   for count in counts:
     mesh = dict(num_devices=0 if jax.process_count() > 1 else count)
     found = ((measure_update(name, count, per_device_batch) if "update" in FLAGS.measure
-              else []) + (measure_loop(name, count, per_device_batch, mesh)
+              else []) + (measure_loop(name, count, per_device_batch, mesh, datasets)
                           if "loop" in FLAGS.measure else []))
     for row in found:
       row.update(devices=count, processes=jax.process_count(),

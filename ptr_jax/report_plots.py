@@ -218,15 +218,13 @@ def gif_steps(path: str) -> tuple[np.ndarray, np.ndarray]:
   return np.stack(frames), np.repeat(np.arange(len(frames)), repeats)
 
 
-def rollout_frames(workdir: str, records: Sequence[dict],
-                   num_frames: int = ROLLOUT_FRAMES) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-  """{method: (steps, frames)}: `num_frames` frames (uint8, (n, H, W, 3)) at evenly spaced
-  control steps of the first rollout GIF of each method's lowest seed, and those steps. A record
-  names its GIFs where they were written (maybe another machine): they are looked for under the
-  method-seed's directory in `workdir` first. Methods without a GIF are left out."""
-  rollouts = {}
+def rollout_records(workdir: str, records: Sequence[dict]) -> dict[str, tuple[dict, str]]:
+  """{method: (record, path)}: the first rollout GIF of each method's lowest seed that has one,
+  and that seed's record. A record names its GIFs where they were written (maybe another
+  machine): they are looked for under the method-seed's directory in `workdir` first."""
+  found = {}
   for record in sorted(records, key=lambda record: record["seed"]):
-    if record["method"] in rollouts:
+    if record["method"] in found:
       continue
     videos = [video for task in record.get("tasks", ()) for video in task.get("video_paths", ())]
     if not videos:
@@ -235,12 +233,22 @@ def rollout_frames(workdir: str, records: Sequence[dict],
     local = os.path.join(seed_workdir(workdir, record["method"], record["seed"]), phase, "videos",
                          name)
     path = local if os.path.exists(local) else videos[0]
-    if not os.path.exists(path):
-      continue
+    if os.path.exists(path):
+      found[record["method"]] = (record, path)
+  return found
+
+
+def rollout_frames(workdir: str, records: Sequence[dict],
+                   num_frames: int = ROLLOUT_FRAMES) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+  """{method: (steps, frames)}: `num_frames` frames (uint8, (n, H, W, 3)) at evenly spaced
+  control steps of each method's `rollout_records` GIF, and those steps. Methods without a GIF
+  are left out."""
+  rollouts = {}
+  for method, (_, path) in rollout_records(workdir, records).items():
     frames, frame_of_step = gif_steps(path)
     num_steps = len(frame_of_step)
     steps = np.linspace(0, num_steps - 1, min(num_frames, num_steps)).round().astype(int)
-    rollouts[record["method"]] = (steps, frames[frame_of_step[steps]])
+    rollouts[method] = (steps, frames[frame_of_step[steps]])
   return rollouts
 
 
@@ -261,9 +269,8 @@ def plot_rollouts(workdir: str, records: Sequence[dict]) -> str | None:
   rollouts = rollout_frames(workdir, records)
   if not rollouts:
     return None
-  outcomes = {}
-  for record in sorted(records, key=lambda record: record["seed"]):
-    outcomes.setdefault(record["method"], rollout_outcome(record))
+  outcomes = {method: rollout_outcome(record)
+              for method, (record, _) in rollout_records(workdir, records).items()}
   width = max(frames.shape[0] for _, frames in rollouts.values())
   figure = Figure(figsize=(1.0 + 0.9 * width, 0.25 + 0.95 * len(rollouts)),
                   constrained_layout=True)
