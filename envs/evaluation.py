@@ -70,7 +70,9 @@ class EvalResult:
   diagnostics of the first grasp: the scripted demonstrator closes within about 1 cm of the
   centre, horizontally and vertically, and lifts the object in every successful episode.
   placed: (E, M) bool, each of the task's M object -> container moves held at some step (a
-  two-object task's first stage can succeed alone)."""
+  two-object task's first stage can succeed alone); swapped: (E,) bool, at some step every task
+  object lay in another task object's container (`tasks.objects_swapped`: a sort with its bins
+  exchanged, which tells a policy that ignores which object goes where; False for one move)."""
 
   suite: str
   task: str
@@ -83,6 +85,7 @@ class EvalResult:
   first_close_step: np.ndarray
   lifted: np.ndarray
   placed: np.ndarray
+  swapped: np.ndarray
   video_paths: list[str]
 
   @property
@@ -128,6 +131,11 @@ class EvalResult:
     return [float(rate) for rate in self.placed.mean(axis=0)]
 
   @property
+  def swapped_rate(self) -> float:
+    """The share of episodes that sorted the task's objects into each other's containers."""
+    return float(self.swapped.mean())
+
+  @property
   def closed_fraction(self) -> float:
     """The share of episodes in which the gripper was commanded to close at all."""
     return float(np.isfinite(self.first_close_offset).mean())
@@ -146,19 +154,22 @@ class EvalResult:
             "median_first_close_height": self.median_first_close_height,
             "median_first_close_step": self.median_first_close_step,
             "closed_fraction": self.closed_fraction, "lift_rate": self.lift_rate,
-            "placed_rates": self.placed_rates, "success_steps": self.success_steps,
+            "placed_rates": self.placed_rates, "swapped_rate": self.swapped_rate,
+            "success_steps": self.success_steps,
             "episodes": self.episode_records(), "video_paths": list(self.video_paths)}
 
   def episode_records(self) -> list[dict]:
-    """Per episode: success, its step (-1: never), and the first grasp's step (-1: never
-    closed), offset and height [m] (None: never closed) and whether it lifted the object, so
-    that the failures' grasps can be told from the successes' (docs/simulator.md)."""
+    """Per episode: success, its step (-1: never), the first grasp's step (-1: never closed),
+    offset and height [m] (None: never closed), whether it lifted the object, so that the
+    failures' grasps can be told from the successes' (docs/simulator.md), and whether it sorted
+    the objects swapped."""
     def metres(value):
       return round(float(value), 4) if np.isfinite(value) else None
     return [{"success": bool(self.successes[i]), "success_step": int(self.first_success_step[i]),
              "close_step": int(self.first_close_step[i]),
              "close_offset": metres(self.first_close_offset[i]),
-             "close_height": metres(self.first_close_height[i]), "lifted": bool(self.lifted[i])}
+             "close_height": metres(self.first_close_height[i]), "lifted": bool(self.lifted[i]),
+             "swapped": bool(self.swapped[i])}
             for i in range(self.num_episodes)]
 
 
@@ -186,6 +197,7 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
   first_close_step = np.full(total, -1)
   lifted = np.zeros(total, bool)
   placed = np.zeros((total, len(setup.task.containers)), bool)
+  swapped = np.zeros(total, bool)
   videos = []
   env = vector_env.VectorEnv(setup, batch_size, backend=backend, image_size=image_size)
   bar = tqdm.tqdm(total=math.ceil(total / batch_size) * max_steps, disable=not progress,
@@ -214,6 +226,8 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
         observation, rewards, now = env.step(actions)
         lifted[window] |= observation.object_poses[:real, 0, 2] > start_z + LIFT_HEIGHT
         placed[window] |= tasks_lib.objects_placed(setup, observation.object_poses[:real, :, :3])
+        swapped[window] |= tasks_lib.objects_swapped(setup,
+                                                     observation.object_poses[:real, :, :3])
         first_success[window] = np.where(now[:real] & ~solved[:real], step + 1,
                                          first_success[window])
         solved |= now
@@ -229,7 +243,8 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
     env.close()
   episodes = dict(successes=successes, returns=returns, first_success_step=first_success,
                   first_close_offset=first_close, first_close_height=first_close_z,
-                  first_close_step=first_close_step, lifted=lifted, placed=placed)
+                  first_close_step=first_close_step, lifted=lifted, placed=placed,
+                  swapped=swapped)
   return episodes, videos
 
 

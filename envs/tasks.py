@@ -185,6 +185,23 @@ def objects_placed(setup: TaskSetup, object_positions: np.ndarray) -> np.ndarray
                    for i, container in enumerate(setup.task.containers)], axis=-1)
 
 
+def objects_swapped(setup: TaskSetup, object_positions: np.ndarray) -> np.ndarray:
+  """Whether every task object lies, at once, inside another task object's container instead of
+  its own (a sort done with its bins exchanged), given the scene objects' positions (..., K, 3)
+  [m] (the task's objects first). Returns a bool array of shape (...); False throughout for a
+  task whose objects share one container (a single move), which has no other to be in."""
+  positions = np.asarray(object_positions)
+  containers = setup.task.containers
+  swapped = np.ones(positions.shape[:-2], bool)
+  for i, own in enumerate(containers):
+    others = sorted(set(containers) - {own})
+    if not others:
+      return np.zeros(positions.shape[:-2], bool)
+    swapped &= np.any([inside_container(positions[..., i, :], setup.scene, other)
+                       for other in others], axis=0)
+  return swapped
+
+
 def task_success(setup: TaskSetup, object_positions: np.ndarray) -> np.ndarray:
   """Success of the task given the scene objects' positions (..., K, 3) [m]: every task object
   is inside its container at the same time. Returns a bool array of shape (...)."""

@@ -70,6 +70,8 @@ def aggregate(records: Sequence[dict]) -> list[dict]:
         "lift_rate": mean_over_tasks("lift_rate"),
         # Each object -> container move held at some step (a two-stage task's first stage).
         "placed_rates": mean_over_tasks("placed_rates"),
+        # Every object sorted into another's container (a sort with its bins exchanged).
+        "swapped_rate": mean_over_tasks("swapped_rate"),
         "selected_steps": [run.get("step") for run in runs],
         "wall_seconds": float(np.mean([run["wall_seconds"] for run in runs])),
         "tasks": list(dict.fromkeys(task["task"] for run in runs for task in run["tasks"])),
@@ -144,7 +146,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % (to its gripper "
            "flipped; on the approach) | critic pulls actor to demo % "
-           "| first close offset / height (cm) (control step) | lifted % | placed % (per object) "
+           "| first close offset / height (cm) (control step) | lifted % | placed % (per object; swapped) "
            "| training steps | wall time / seed |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
@@ -154,8 +156,11 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str
   def percent_or_na(value):
     return "n/a" if value is None else f"{100 * value:.0f}"
 
-  def placed(rates):
-    return "n/a" if not rates else " / ".join(f"{100 * rate:.0f}" for rate in rates)
+  def placed(row):  # with the swapped share after a semicolon when recorded
+    rates, swapped = row.get("placed_rates"), row.get("swapped_rate")
+    text = "n/a" if not rates else " / ".join(f"{100 * rate:.0f}" for rate in rates)
+    return text + ("" if swapped is None or not rates or len(rates) < 2
+                   else f"; {100 * swapped:.0f}")
 
   def centimetres(value):
     return "n/a" if value is None else f"{100 * value:.1f}"
@@ -189,7 +194,7 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str
                  f"{centimetres(row.get('first_close_offset'))} / "
                  f"{centimetres(row.get('first_close_height'))}{close_step(row)} | "
                  f"{percent_or_na(row.get('lift_rate'))} | "
-                 f"{placed(row.get('placed_rates'))} | "
+                 f"{placed(row)} | "
                  f"{', '.join(row.get('train_steps', ['n/a']))} | "
                  f"{row['wall_seconds'] / 60:.1f} min |")
   lines += ["", "Selection score (of the selected checkpoints, mean over seeds): for CQL "
@@ -222,7 +227,10 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str
             "start (the first grasp held), mean over tasks and seeds. Placed % (per object): "
             "for each of the task's object -> container moves in order, the share of episodes "
             "in which it held at some step (success needs all of them at once), mean over "
-            "tasks and seeds."]
+            "tasks and seeds; after the semicolon (two-object tasks, where the runs recorded it), "
+            "the share of episodes "
+            "in which every object lay in another's container at once: a sort with its bins "
+            "exchanged, the failure of a policy that ignores which object goes where."]
   selected = [f"{row['method']} " + ", ".join("n/a" if step is None else str(step)
                                              for step in row["selected_steps"])
               for row in rows if row.get("selected_steps")]

@@ -254,13 +254,16 @@ def rollout_frames(workdir: str, records: Sequence[dict],
 
 def rollout_outcome(record: dict) -> str:
   """How the episode of a method's rollout GIF (its first task's first episode) ended:
-  "solved at step N", "failed", or "" when the record has no episode records."""
+  "solved at step N", "failed" ("failed: swapped" when it sorted the objects into each other's
+  bins), or "" when the record has no episode records."""
   tasks = record.get("tasks") or [{}]
   episodes = tasks[0].get("episodes") or []
   if not episodes:
     return ""
   first = episodes[0]
-  return f"solved at step {first['success_step']}" if first["success"] else "failed"
+  if first["success"]:
+    return f"solved at step {first['success_step']}"
+  return "failed: swapped" if first.get("swapped") else "failed"
 
 
 def plot_rollouts(workdir: str, records: Sequence[dict]) -> str | None:

@@ -564,13 +564,13 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
 
   def record(method, seed, successes, score, task="sort both", mse=None, prefers=None,
              per_dim=None, close=None, height=None, lift=None, placed=None, gripper=None,
-             pulls=None, close_step=None, approach=None):
+             pulls=None, close_step=None, approach=None, swapped=None):
     return {"method": method, "seed": seed, "success_rate": successes / 10,
             "tasks": [{"task": task, "success_rate": successes / 10, "num_episodes": 10,
                        "median_first_close_offset": close,
                        "median_first_close_height": height,
                        "median_first_close_step": close_step, "lift_rate": lift,
-                       "placed_rates": placed}],
+                       "placed_rates": placed, "swapped_rate": swapped}],
             "selection_score": score, "heldout_action_mse": mse, "critic_prefers_demo": prefers,
             "critic_prefers_demo_gripper": gripper, "critic_pulls_to_demo": pulls,
             "critic_prefers_demo_gripper_approach": approach,
@@ -578,10 +578,10 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
             "wall_seconds": 60.0}
   records = [record("ptr", 0, 3, 0.5, mse=0.2, prefers=0.9, per_dim=[0.1, 0.3], close=0.02,
                     height=-0.04, lift=0.2, placed=[0.2, 0.0], gripper=0.95, pulls=0.5,
-                    close_step=30, approach=0.2),
+                    close_step=30, approach=0.2, swapped=0.1),
              record("ptr", 1, 5, 0.7, mse=0.4, prefers=0.7, per_dim=[0.3, 0.5], close=0.03,
                     height=-0.02, lift=0.6, placed=[0.4, 0.1], gripper=0.85, pulls=0.3,
-                    close_step=41, approach=0.4),
+                    close_step=41, approach=0.4, swapped=0.3),
              record("ptr", 2, 4, 0.6), record("bc_finetune", 0, 1, None)]
   rows = report.aggregate(records)
   assert [row["method"] for row in rows] == ["ptr", "bc_finetune"]
@@ -608,6 +608,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert ptr["first_close_step"] == pytest.approx(35.5) and bc["first_close_step"] is None
   assert ptr["lift_rate"] == pytest.approx(0.4) and bc["lift_rate"] is None
   assert ptr["placed_rates"] == pytest.approx([0.3, 0.05]) and bc["placed_rates"] is None
+  assert ptr["swapped_rate"] == pytest.approx(0.2) and bc["swapped_rate"] is None
   assert ptr["selected_steps"] == [None] * 3  # these records name no step
   path = report.write_report(rows, str(tmp_path), title="test table", setting="unit test",
                                 paper={"ptr": (17.41, 1.77)})
@@ -615,7 +616,7 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   # Selection score, no every-checkpoint evaluation, held-out action MSE, critic preference.
   # (the last action dimension's MSE in brackets, and the preference over the flipped gripper)
-  assert "| 0.600 | n/a | 0.300 (0.40) | 80 (90; 30) | 40 | 2.5 / -3.0 (36) | 40 | 30 / 5 |" in text
+  assert "| 0.600 | n/a | 0.300 (0.40) | 80 (90; 30) | 40 | 2.5 / -3.0 (36) | 40 | 30 / 5; 20 |" in text
   assert "| n/a | n/a | n/a | n/a | n/a | n/a / n/a | n/a | n/a |" in text
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
@@ -854,6 +855,8 @@ def test_report_rollouts_show_each_methods_first_seed_from_the_collected_gifs(tm
   assert report_plots.rollout_outcome(records[1]) == "solved at step 12"
   assert report_plots.rollout_outcome(records[2]) == "failed"
   assert report_plots.rollout_outcome(records[3]) == ""
+  records[2]["tasks"][0]["episodes"][0]["swapped"] = True
+  assert report_plots.rollout_outcome(records[2]) == "failed: swapped"
   path = report_plots.plot_rollouts(str(tmp_path), records)
   assert path == str(tmp_path / report_plots.ROLLOUTS_FILE) and os.path.getsize(path) > 0
   assert report_plots.plot_rollouts(str(tmp_path), records[3:]) is None

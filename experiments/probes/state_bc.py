@@ -609,7 +609,7 @@ def main(argv):
           "first_close_height_cm": _cm(result.median_first_close_height),
           "first_close_step": result.median_first_close_step,
           "closed_fraction": result.closed_fraction, "lift_rate": result.lift_rate,
-          "placed_rates": result.placed_rates,
+          "placed_rates": result.placed_rates, "swapped_rate": result.swapped_rate,
           "demos_first_close_offset_cm": _cm(demo_offset),
           "demos_first_close_height_cm": _cm(demo_height),
           "success_rate": result.success_rate, "episodes": result.num_episodes,
@@ -632,7 +632,7 @@ def main(argv):
       ["demos", "trained on", "seed", "step", "final train loss", "held-out MSE", "gripper MSE",
        "selection score",
        "critic prefers demo (to its gripper flipped; on the approach; pulls to it)",
-       "first close offset / height (cm)", "lifted", "placed (per object)", "success",
+       "first close offset / height (cm)", "lifted", "placed (per object; swapped)", "success",
        "Wilson 95%"],
       [(r["demos"], _trained_on(r), r["seed"], r["step"], r["train_loss"], r["heldout_mse"],
         r["heldout_mse_per_dim"][6], r["selection_score"],
@@ -640,7 +640,8 @@ def main(argv):
         f"{r.get('critic_prefers_demo_gripper_approach', 'n/a')}; "
         f"{r.get('critic_pulls_to_demo', 'n/a')})",
         f"{r['first_close_offset_cm']} / {r['first_close_height_cm']}",
-        f"{r['lift_rate']:.0%}", " / ".join(f"{rate:.0%}" for rate in r["placed_rates"]),
+        f"{r['lift_rate']:.0%}", " / ".join(f"{rate:.0%}" for rate in r["placed_rates"])
+        + (f"; {r['swapped_rate']:.0%}" if len(r["placed_rates"]) > 1 else ""),
         f"{r['success_rate']:.0%} of {r['episodes']}",
         f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]") for r in rows]))
   if FLAGS.checkpoints > 1:

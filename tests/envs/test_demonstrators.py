@@ -129,3 +129,6 @@ def test_bin_sort_evaluation_counts_each_placed_object():
   # An episode that succeeds has both objects placed at some step.
   assert np.all(result.placed[result.successes]) and result.successes.any()
   assert result.to_dict()["placed_rates"] == result.placed_rates
+  # The demonstrator sorts the right way round: never swapped.
+  assert result.swapped.shape == (2,) and result.to_dict()["swapped_rate"] == 0.0
+  assert [episode["swapped"] for episode in result.episode_records()] == [False, False]

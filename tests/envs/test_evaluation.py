@@ -43,7 +43,8 @@ def test_evaluate_a_policy_and_write_videos(tmp_path):
   assert result.to_dict()["lift_rate"] == 0.0
   assert result.to_dict()["episodes"][2] == {
       "success": False, "success_step": -1, "close_step": -1, "close_offset": None,
-      "close_height": None, "lifted": False}
+      "close_height": None, "lifted": False,
+      "swapped": False}
   low, high = result.interval
   assert low == 0.0 and 0.4 < high < 0.75
   assert len(result.video_paths) == 2 and all(os.path.getsize(p) > 0 for p in result.video_paths)

@@ -39,6 +39,12 @@ def test_bin_sort_needs_both_objects_sorted():
       positions((*left, 0.02), table), positions(table, (*right, 0.02)),
       positions((*right, 0.02), (*left, 0.02)), positions((*left, 0.02), (*right, 0.02))])),
       [[True, False], [False, True], [False, False], [True, True]])
+  # Swapped: both objects in each other's bins at once; one alone, or both in one bin, is not.
+  np.testing.assert_array_equal(tasks.objects_swapped(SORT, np.stack([
+      positions((*right, 0.02), (*left, 0.02)), positions((*right, 0.02), table),
+      positions((*right, 0.02), (*right, 0.02)), positions((*left, 0.02), (*right, 0.02))])),
+      [True, False, False, False])
+  assert not tasks.objects_swapped(PICK, positions((*right, 0.02), table))  # one move: never
 
 
 def test_instruction_round_trip_and_errors():
