@@ -146,7 +146,8 @@ def write_report(rows: Sequence[dict], workdir: str, *, title: str, setting: str
            "| episodes | selection score | rho(score, success) "
            "| held-out action MSE (last dimension) | critic prefers demo % (to its gripper "
            "flipped; on the approach) | critic pulls actor to demo % "
-           "| first close offset / height (cm) (control step) | lifted % | placed % (per object; swapped) "
+           "| first close offset / height (cm) (control step) | lifted % "
+           "| placed % (per object; swapped) "
            "| training steps | wall time / seed |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 

@@ -616,7 +616,8 @@ def test_table_report_aggregates_seeds_with_intervals(tmp_path):
   assert "| ptr | 3 | 40.00 +- 24.84 |" in text and "ptr 17.41 +- 1.77" in text
   # Selection score, no every-checkpoint evaluation, held-out action MSE, critic preference.
   # (the last action dimension's MSE in brackets, and the preference over the flipped gripper)
-  assert "| 0.600 | n/a | 0.300 (0.40) | 80 (90; 30) | 40 | 2.5 / -3.0 (36) | 40 | 30 / 5; 20 |" in text
+  assert ("| 0.600 | n/a | 0.300 (0.40) | 80 (90; 30) | 40 | 2.5 / -3.0 (36) | 40 | 30 / 5; 20 |"
+          in text)
   assert "| n/a | n/a | n/a | n/a | n/a | n/a / n/a | n/a | n/a |" in text
   assert "values the demonstrated action above its actor's" in text and "minus their held-out action MSE" in text
   assert "The suite's target tasks" not in text  # no target tasks given
