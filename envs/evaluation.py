@@ -225,9 +225,9 @@ def _rollouts(setup, initial_states, act, *, backend, image_size, max_steps, bat
         first_close_step[window] = np.where(closing, step, first_close_step[window])
         observation, rewards, now = env.step(actions)
         lifted[window] |= observation.object_poses[:real, 0, 2] > start_z + LIFT_HEIGHT
-        placed[window] |= tasks_lib.objects_placed(setup, observation.object_poses[:real, :, :3])
-        swapped[window] |= tasks_lib.objects_swapped(setup,
-                                                     observation.object_poses[:real, :, :3])
+        positions = observation.object_poses[:real, :, :3]
+        placed[window] |= tasks_lib.objects_placed(setup, positions)
+        swapped[window] |= tasks_lib.objects_swapped(setup, positions)
         first_success[window] = np.where(now[:real] & ~solved[:real], step + 1,
                                          first_success[window])
         solved |= now

@@ -243,13 +243,17 @@ def rollout_frames(workdir: str, records: Sequence[dict],
   """{method: (steps, frames)}: `num_frames` frames (uint8, (n, H, W, 3)) at evenly spaced
   control steps of each method's `rollout_records` GIF, and those steps. Methods without a GIF
   are left out."""
-  rollouts = {}
-  for method, (_, path) in rollout_records(workdir, records).items():
-    frames, frame_of_step = gif_steps(path)
-    num_steps = len(frame_of_step)
-    steps = np.linspace(0, num_steps - 1, min(num_frames, num_steps)).round().astype(int)
-    rollouts[method] = (steps, frames[frame_of_step[steps]])
-  return rollouts
+  return {method: _frames_at_steps(path, num_frames)
+          for method, (_, path) in rollout_records(workdir, records).items()}
+
+
+def _frames_at_steps(path: str, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
+  """(steps, frames): `num_frames` evenly spaced control steps of a rollout GIF, and the frames
+  on screen at them."""
+  frames, frame_of_step = gif_steps(path)
+  num_steps = len(frame_of_step)
+  steps = np.linspace(0, num_steps - 1, min(num_frames, num_steps)).round().astype(int)
+  return steps, frames[frame_of_step[steps]]
 
 
 def rollout_outcome(record: dict) -> str:
@@ -269,11 +273,11 @@ def rollout_outcome(record: dict) -> str:
 def plot_rollouts(workdir: str, records: Sequence[dict]) -> str | None:
   """<workdir>/rollouts.png: a row of `rollout_frames` per method, labelled with the control
   steps and the episode's outcome. None (no file) when no run wrote a GIF."""
-  rollouts = rollout_frames(workdir, records)
-  if not rollouts:
+  found = rollout_records(workdir, records)
+  if not found:
     return None
-  outcomes = {method: rollout_outcome(record)
-              for method, (record, _) in rollout_records(workdir, records).items()}
+  rollouts = {method: _frames_at_steps(path, ROLLOUT_FRAMES) for method, (_, path) in found.items()}
+  outcomes = {method: rollout_outcome(record) for method, (record, _) in found.items()}
   width = max(frames.shape[0] for _, frames in rollouts.values())
   figure = Figure(figsize=(1.0 + 0.9 * width, 0.25 + 0.95 * len(rollouts)),
                   constrained_layout=True)
